@@ -210,8 +210,6 @@ def test_tessellation_warning():
     (msg,) = render.tessellation_warnings(pts, [exp], MPU)
     assert "too peaked" in msg and render.lattice_error(exp, 0.5) > 0.3
     assert render.lattice_error(_gaussian(alpha=2.0), 0.5) < 0.002
-    dome = scene.Light(path="/Dome", kind="dome", transform=np.eye(4), emission=np.ones(3))
-    assert "dome" in render.tessellation_warnings(pts, [_gaussian(alpha=5.0)], MPU, [dome])[0]
 
 
 def _fine_stage():

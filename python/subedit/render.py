@@ -3,11 +3,12 @@
 1. :func:`shading_points`: every mesh vertex is a shading point with its world position,
    normal, ``st``, area ``A_j`` (one third of the adjacent triangles' areas, so the areas sum
    to the surface area) and material index; all triangles go into one ``wp.Mesh``.
-2. :func:`irradiance`: ``E_j`` from ``distant`` and ``point`` lights (``scene.Light.emission``:
-   distant ``E = emission max(0, n . l)``, point ``E = I max(0, n . l) / d^2``), zero when a
-   shadow ray from ``x_j + eps n_j`` to the light hits the mesh, times the Fresnel transmittance
-   into the material normalised at normal incidence, ``Ft(theta_i) / Ft(0)`` with
-   ``Ft = 1 - Fr`` (unpolarised Fresnel reflectance from air into ``ior``; 1 when ``ior = 1``).
+2. :func:`irradiance`: ``E_j`` from every light's emitters (:mod:`subedit.lights`: directional
+   ``E = emission max(0, n . l)``, point ``E = I max(0, n . l) / d^2``, area
+   ``dE = L dA max(0, n . l) max(0, n_l . -l) / d^2``), each zero when a shadow ray from
+   ``x_j + eps n_j`` towards it hits the mesh, times the Fresnel transmittance into the
+   material normalised at normal incidence, ``Ft(theta_i) / Ft(0)`` with ``Ft = 1 - Fr``
+   (unpolarised Fresnel reflectance from air into ``ior``; 1 when ``ior = 1``).
 3. :func:`scatter`: the exitant radiance
 
        B(x_o) = 1/pi sum_j Rd(x_j, x_o) E_j A_j,   Rd(x_j, x_o) = sqrt(P_j(r) P_o(r))   (paper eq. 3-4)
@@ -24,6 +25,12 @@
    mm^2 the same way, so ``Rd A`` is dimensionless and ``B`` has the units of ``E`` per sr.
    The outgoing Fresnel factor is normalised the same way as the incoming one and is 1 for a
    view along the normal: the camera pass multiplies ``B`` by ``Ft(theta_o) / Ft(0)``.
+4. :func:`camera_pass`: one ray per pixel centre (the camera's frustum, clipped to its clipping
+   range) against the ``wp.Mesh``; at a hit, ``B`` interpolated with the hit's barycentrics and
+   the pixel is ``Ft(theta_o) / Ft(0) B + Fr(theta_o) L(reflected ray)`` (``theta_o`` against the
+   interpolated normal; ``Fr = 0`` when ``ior = 1``), where the mirror ray sees the dome, sun
+   discs, spheres and rectangles (:class:`subedit.lights.SpecularTargets`) unless the mesh
+   blocks it. Pixels without a hit show the dome (or black).
 
 The same kernels run on ``cpu`` and ``cuda``. :func:`tessellation_warnings` says when the
 vertices are too sparse for the scattering range.
@@ -39,11 +46,9 @@ import numpy as np
 from . import profile
 from .device import resolve_device, wp
 from .errors import InputError
+from .lights import Emitters, Environment, SpecularTargets, emitters
 from .material import SubEditMaterial
 from .montecarlo import fresnel_reflectance
-
-#: Light kinds the irradiance pass evaluates (the others are skipped with a warning).
-LIGHT_KIND_IDS = {"distant": 0, "point": 1}
 
 #: Shadow-ray origin offset along the normal, relative to the scene's bounding-box diagonal.
 SHADOW_EPS = 1.0e-4
@@ -56,6 +61,9 @@ LATTICE_TOLERANCE = 0.02
 
 #: Hash-grid cells per axis.
 GRID_DIM = 128
+
+#: ln 0 for the profile kernels: exp(0.5 LOG_ZERO + anything finite) underflows to 0.
+LOG_ZERO = -1.0e30
 
 
 # --------------------------------------------------------------------------- shading points
@@ -152,10 +160,18 @@ def load_materials(scene, points: ShadingPoints) -> list[SubEditMaterial]:
 
 
 @wp.func
+def fresnel_outside(cos_i: float, eta: float) -> float:
+    """Fr of light arriving from outside a medium of relative index ``eta`` (inside / outside) at
+    incidence cosine ``cos_i``: the simulator's unpolarised Fresnel with relative index 1 / eta."""
+    if eta == 1.0:
+        return 0.0
+    return fresnel_reflectance(wp.clamp(cos_i, 0.0, 1.0), 1.0 / eta)
+
+
+@wp.func
 def fresnel_transmittance(cos_i: float, eta: float) -> float:
-    """Ft = 1 - Fr for light entering a medium of relative index ``eta`` (inside / outside) at incidence
-    cosine ``cos_i``: the simulator's unpolarised Fresnel seen from outside (relative index 1 / eta)."""
-    return 1.0 - fresnel_reflectance(wp.clamp(cos_i, 0.0, 1.0), 1.0 / eta)
+    """Ft = 1 - Fr into the medium (the same both ways through the interface, by reciprocity)."""
+    return 1.0 - fresnel_outside(cos_i, eta)
 
 
 @wp.func
@@ -171,10 +187,11 @@ def fresnel_ratio(cos_i: float, eta: float) -> float:
 def irradiance_kernel(mesh: wp.uint64, position: wp.array(dtype=wp.vec3), normal: wp.array(dtype=wp.vec3),
                       material: wp.array(dtype=wp.int32), ior: wp.array(dtype=float),
                       kind: wp.array(dtype=wp.int32), where: wp.array(dtype=wp.vec3),
-                      emission: wp.array(dtype=wp.vec3), eps: float, far: float,
-                      out: wp.array(dtype=wp.vec3)):
-    """E_j = sum_lights V emission max(0, n . l) [1 / d^2 for a point light] Ft(theta) / Ft(0)
-    (DESIGN.md section 5 step 2); V = 0 when the shadow ray from x_j + eps n hits the mesh."""
+                      light_normal: wp.array(dtype=wp.vec3), emission: wp.array(dtype=wp.vec3),
+                      eps: float, far: float, out: wp.array(dtype=wp.vec3)):
+    """E_j = sum_emitters V emission max(0, n . l) Ft(theta) / Ft(0), times 1 / d^2 for a point and
+    max(0, n_l . -l) / d^2 for an area emitter (DESIGN.md section 5 step 2; lights.py); V = 0 when
+    the shadow ray from x_j + eps n hits the mesh."""
     i = wp.tid()
     p = position[i]
     n = normal[i]
@@ -185,16 +202,18 @@ def irradiance_kernel(mesh: wp.uint64, position: wp.array(dtype=wp.vec3), normal
         to_light = -where[k]
         falloff = float(1.0)
         max_t = far
-        if kind[k] == 1:
+        if kind[k] != 0:
             d = where[k] - p
             dist = wp.length(d)
             if dist <= 0.0:
                 continue
             to_light = d / dist
             falloff = 1.0 / (dist * dist)
+            if kind[k] == 2:
+                falloff = falloff * wp.max(0.0, -wp.dot(light_normal[k], to_light))
             max_t = wp.length(where[k] - origin)
         cos = wp.dot(n, to_light)
-        if cos <= 0.0:
+        if cos <= 0.0 or falloff <= 0.0:
             continue
         hit = wp.mesh_query_ray(mesh, origin, to_light, max_t)
         if hit.result:
@@ -223,102 +242,223 @@ def lookup_texels(st: wp.array(dtype=wp.vec2), material: wp.array(dtype=wp.int32
 
 
 @wp.func
-def profile_value(c: float, alpha: float, log_shape: wp.array(dtype=float), base: int, n: int,
-                  r: float) -> float:
-    """P(r) = C / alpha^2 S(r / alpha), ln S linear between the knots u_k = k / n, 0 beyond alpha
-    (paper eq. 10; profile.eval_params_profile)."""
-    u = r / alpha
-    if u < 0.0 or u > 1.0:
-        return 0.0
+def log_profile_value(log_norm: float, inv_alpha: float, log_shape: wp.array(dtype=float), base: int, n: int,
+                      r: float) -> float:
+    """ln P(r) = ln(C / alpha^2) + ln S(r / alpha), ln S linear between the knots u_k = k / n and
+    P = 0 (LOG_ZERO) beyond alpha (paper eq. 10; profile.eval_params_profile)."""
+    u = r * inv_alpha
+    if u > 1.0:
+        return LOG_ZERO
     t = u * float(n)
-    k = wp.clamp(int(wp.floor(t)), 0, n - 1)
+    k = wp.min(int(t), n - 1)
     w = t - float(k)
-    ls = (1.0 - w) * log_shape[base + k] + w * log_shape[base + k + 1]
-    return c / (alpha * alpha) * wp.exp(ls)
+    return log_norm + (1.0 - w) * log_shape[base + k] + w * log_shape[base + k + 1]
 
 
 @wp.func
-def profile_rgb(albedo: wp.array(dtype=wp.vec3), rng: wp.array(dtype=wp.vec3),
-                log_shape: wp.array(dtype=float), texel: int, base: int, n: int, r_mm: float,
-                scale: float) -> wp.vec3:
-    """The three channels' P(r_mm / scale) / scale^2 of one texel (distances scaled by ``scale``)."""
-    c = albedo[texel]
-    a = rng[texel]
-    u = r_mm / scale
-    s2 = 1.0 / (scale * scale)
-    return wp.vec3(profile_value(c[0], a[0], log_shape, base, n, u) * s2,
-                   profile_value(c[1], a[1], log_shape, base + (n + 1), n, u) * s2,
-                   profile_value(c[2], a[2], log_shape, base + 2 * (n + 1), n, u) * s2)
+def log_profile_rgb(log_norm: wp.array(dtype=wp.vec3), inv_alpha: wp.array(dtype=wp.vec3),
+                    log_shape: wp.array(dtype=float), i: int, base: int, n: int, r_mm: float) -> wp.vec3:
+    """The three channels' ln P of point ``i`` at real distance ``r_mm``; ``log_norm`` and
+    ``inv_alpha`` already hold the material's scale (ln(C / (scale alpha)^2), 1 / (scale alpha))."""
+    a = inv_alpha[i]
+    c = log_norm[i]
+    return wp.vec3(log_profile_value(c[0], a[0], log_shape, base, n, r_mm),
+                   log_profile_value(c[1], a[1], log_shape, base + (n + 1), n, r_mm),
+                   log_profile_value(c[2], a[2], log_shape, base + 2 * (n + 1), n, r_mm))
 
 
 @wp.kernel
-def profile_kernel(texel: wp.array(dtype=wp.int32), shape_base: wp.array(dtype=wp.int32),
-                   material: wp.array(dtype=wp.int32), segments: wp.array(dtype=wp.int32),
-                   scale: wp.array(dtype=float), albedo: wp.array(dtype=wp.vec3), rng: wp.array(dtype=wp.vec3),
-                   log_shape: wp.array(dtype=float), r_mm: wp.array(dtype=float), out: wp.array(dtype=wp.vec3)):
+def point_constants(texel: wp.array(dtype=wp.int32), material: wp.array(dtype=wp.int32),
+                    scale: wp.array(dtype=float), albedo: wp.array(dtype=wp.vec3), rng: wp.array(dtype=wp.vec3),
+                    log_norm: wp.array(dtype=wp.vec3), inv_alpha: wp.array(dtype=wp.vec3)):
+    """Per point, from its nearest texel: ln(C / a^2) and 1 / a with a = scale alpha, since
+    P(r / scale) / scale^2 = C / a^2 S(r / a) (a material's scale stretches its distances)."""
+    i = wp.tid()
+    c = albedo[texel[i]]
+    a = rng[texel[i]] * scale[material[i]]
+    tiny = 1.0e-30  # a black texel: ln 0 kept finite
+    log_norm[i] = wp.vec3(wp.log(wp.max(c[0], tiny) / (a[0] * a[0])), wp.log(wp.max(c[1], tiny) / (a[1] * a[1])),
+                          wp.log(wp.max(c[2], tiny) / (a[2] * a[2])))
+    inv_alpha[i] = wp.vec3(1.0 / a[0], 1.0 / a[1], 1.0 / a[2])
+
+
+@wp.kernel
+def profile_kernel(shape_base: wp.array(dtype=wp.int32), material: wp.array(dtype=wp.int32),
+                   segments: wp.array(dtype=wp.int32), log_norm: wp.array(dtype=wp.vec3),
+                   inv_alpha: wp.array(dtype=wp.vec3), log_shape: wp.array(dtype=float),
+                   r_mm: wp.array(dtype=float), out: wp.array(dtype=wp.vec3)):
     """P_i(r_i) of each point's nearest texel (for tests and inspection)."""
     i = wp.tid()
-    m = material[i]
-    out[i] = profile_rgb(albedo, rng, log_shape, texel[i], shape_base[i], segments[m], r_mm[i], scale[m])
+    lp = log_profile_rgb(log_norm, inv_alpha, log_shape, i, shape_base[i], segments[material[i]], r_mm[i])
+    out[i] = wp.vec3(wp.exp(lp[0]), wp.exp(lp[1]), wp.exp(lp[2]))
 
 
 @wp.kernel
 def scatter_kernel(grid: wp.uint64, position: wp.array(dtype=wp.vec3), e: wp.array(dtype=wp.vec3),
                    area: wp.array(dtype=float), material: wp.array(dtype=wp.int32),
-                   texel: wp.array(dtype=wp.int32), shape_base: wp.array(dtype=wp.int32),
-                   segments: wp.array(dtype=wp.int32), scale: wp.array(dtype=float),
-                   albedo: wp.array(dtype=wp.vec3), rng: wp.array(dtype=wp.vec3),
+                   shape_base: wp.array(dtype=wp.int32), segments: wp.array(dtype=wp.int32),
+                   log_norm: wp.array(dtype=wp.vec3), inv_alpha: wp.array(dtype=wp.vec3),
                    log_shape: wp.array(dtype=float), radius: wp.array(dtype=float), mm_per_unit: float,
-                   out: wp.array(dtype=wp.vec3)):
+                   out: wp.array(dtype=wp.vec3), pairs: wp.array(dtype=wp.int32)):
     """B(x_o) = 1/pi sum_j sqrt(P_j(r) P_o(r)) E_j A_j over j within x_o's range, itself
-    included (paper eq. 3-4; Jensen and Buhler 2002); r and A in mm, mm^2."""
+    included (paper eq. 3-4; Jensen and Buhler 2002); r and A in mm, mm^2. The square root is
+    taken in the log domain, exp((ln P_j + ln P_o) / 2): one exp per channel and pair."""
     tid = wp.tid()
     o = wp.hash_grid_point_id(grid, tid)
     p = position[o]
-    mo = material[o]
-    to = texel[o]
     bo = shape_base[o]
-    no = segments[mo]
-    so = scale[mo]
+    no = segments[material[o]]
     query_r = radius[o]
+    area_scale = mm_per_unit * mm_per_unit
     acc = wp.vec3(0.0)
+    count = int(0)
     query = wp.hash_grid_query(grid, p, query_r)
     j = int(0)
     while wp.hash_grid_query_next(query, j):
         d = wp.length(position[j] - p)
         if d <= query_r:
             r_mm = d * mm_per_unit
-            mj = material[j]
-            po = profile_rgb(albedo, rng, log_shape, to, bo, no, r_mm, so)
-            pj = profile_rgb(albedo, rng, log_shape, texel[j], shape_base[j], segments[mj], r_mm, scale[mj])
-            rd = wp.vec3(wp.sqrt(po[0] * pj[0]), wp.sqrt(po[1] * pj[1]), wp.sqrt(po[2] * pj[2]))
-            acc = acc + wp.cw_mul(rd, e[j]) * (area[j] * mm_per_unit * mm_per_unit)
+            lo = log_profile_rgb(log_norm, inv_alpha, log_shape, o, bo, no, r_mm)
+            lj = log_profile_rgb(log_norm, inv_alpha, log_shape, j, shape_base[j], segments[material[j]], r_mm)
+            rd = wp.vec3(wp.exp(0.5 * (lo[0] + lj[0])), wp.exp(0.5 * (lo[1] + lj[1])), wp.exp(0.5 * (lo[2] + lj[2])))
+            acc = acc + wp.cw_mul(rd, e[j]) * (area[j] * area_scale)
+            count += 1
     out[o] = acc / wp.pi
+    pairs[o] = count
 
 
 @wp.kernel
-def point_radius(texel: wp.array(dtype=wp.int32), material: wp.array(dtype=wp.int32),
-                 scale: wp.array(dtype=float), rng: wp.array(dtype=wp.vec3), mm_per_unit: float,
+def point_radius(inv_alpha: wp.array(dtype=wp.vec3), cutoff: float, mm_per_unit: float,
                  out: wp.array(dtype=float)):
-    """Query radius of a point in scene units: its largest channel range times scale, over mm per unit."""
+    """Query radius of a point in scene units: ``cutoff`` times its largest channel range (scaled)."""
     i = wp.tid()
-    a = rng[texel[i]]
-    out[i] = wp.max(a[0], wp.max(a[1], a[2])) * scale[material[i]] / mm_per_unit
+    a = inv_alpha[i]
+    out[i] = cutoff / (wp.min(a[0], wp.min(a[1], a[2])) * mm_per_unit)
+
+
+@wp.func
+def environment_radiance(env: wp.array2d(dtype=wp.vec3), world_to_dome: wp.mat33, d: wp.vec3) -> wp.vec3:
+    """The dome's latlong radiance along world direction d, bilinear, wrapping in longitude
+    (OpenEXR latlong convention; lights.latlong_coordinates)."""
+    h = env.shape[0]
+    w = env.shape[1]
+    q = world_to_dome * d
+    x = (wp.pi - wp.atan2(q[0], q[2])) / (2.0 * wp.pi) * float(w) - 0.5
+    y = (0.5 * wp.pi - wp.asin(wp.clamp(q[1], -1.0, 1.0))) / wp.pi * float(h) - 0.5
+    x0 = int(wp.floor(x))
+    y0 = int(wp.floor(y))
+    fx = x - float(x0)
+    fy = y - float(y0)
+    xa = ((x0 % w) + w) % w
+    xb = (xa + 1) % w
+    ya = wp.clamp(y0, 0, h - 1)
+    yb = wp.clamp(y0 + 1, 0, h - 1)
+    top = (1.0 - fx) * env[ya, xa] + fx * env[ya, xb]
+    bottom = (1.0 - fx) * env[yb, xa] + fx * env[yb, xb]
+    return (1.0 - fy) * top + fy * bottom
+
+
+@wp.func
+def target_radiance(kind: wp.array(dtype=wp.int32), centre: wp.array(dtype=wp.vec3), u: wp.array(dtype=wp.vec3),
+                    v: wp.array(dtype=wp.vec3), param: wp.array(dtype=float), radiance: wp.array(dtype=wp.vec3),
+                    o: wp.vec3, d: wp.vec3) -> wp.vec3:
+    """Radiance of the lights a ray (o, d) sees (lights.SpecularTargets): a sun disc when d is within its
+    half angle, a sphere it intersects, a rectangle it meets from the emitting (-Z) side."""
+    out = wp.vec3(0.0)
+    for k in range(kind.shape[0]):
+        if kind[k] == 0:
+            if wp.dot(d, centre[k]) >= param[k]:
+                out = out + radiance[k]
+        elif kind[k] == 1:
+            oc = o - centre[k]
+            b = wp.dot(oc, d)
+            disc = b * b - (wp.dot(oc, oc) - param[k] * param[k])
+            if disc >= 0.0 and -b + wp.sqrt(disc) > 0.0:
+                out = out + radiance[k]
+        else:
+            z = wp.normalize(wp.cross(u[k], v[k]))  # the light's +Z; it emits along -Z
+            dz = wp.dot(d, z)
+            if dz > 0.0:
+                t = wp.dot(centre[k] - o, z) / dz
+                if t > 0.0:
+                    q = o + t * d - centre[k]
+                    a = wp.dot(q, u[k]) / wp.dot(u[k], u[k])
+                    c = wp.dot(q, v[k]) / wp.dot(v[k], v[k])
+                    if wp.abs(a) <= 1.0 and wp.abs(c) <= 1.0:
+                        out = out + radiance[k]
+    return out
+
+
+@wp.kernel
+def camera_kernel(mesh: wp.uint64, indices: wp.array(dtype=wp.int32), b: wp.array(dtype=wp.vec3),
+                  normal: wp.array(dtype=wp.vec3), material: wp.array(dtype=wp.int32), ior: wp.array(dtype=float),
+                  eye: wp.vec3, right: wp.vec3, up: wp.vec3, back: wp.vec3, lo: wp.vec2, hi: wp.vec2,
+                  orthographic: int, width: int, height: int, near: float, far: float, eps: float,
+                  env: wp.array2d(dtype=wp.vec3), world_to_dome: wp.mat33, has_env: int, background: int,
+                  kind: wp.array(dtype=wp.int32), centre: wp.array(dtype=wp.vec3), u: wp.array(dtype=wp.vec3),
+                  v: wp.array(dtype=wp.vec3), param: wp.array(dtype=float), radiance: wp.array(dtype=wp.vec3),
+                  out: wp.array(dtype=wp.vec3), alpha: wp.array(dtype=float)):
+    """Pixel = Ft(theta_o)/Ft(0) B(hit) + Fr(theta_o) L(reflected) (module notes, step 4). The ray
+    through pixel (i, j)'s centre: window point (x, y) = lo + ((i + 0.5) / W, 1 - (j + 0.5) / H)
+    (hi - lo) on the unit-distance plane (perspective) or the camera plane (orthographic);
+    clipped to [near, far] in view depth t (d . forward)."""
+    tid = wp.tid()
+    i = tid % width
+    j = tid // width
+    x = lo[0] + (float(i) + 0.5) / float(width) * (hi[0] - lo[0])
+    y = hi[1] - (float(j) + 0.5) / float(height) * (hi[1] - lo[1])
+    o = eye
+    d = wp.normalize(x * right + y * up - back)
+    if orthographic != 0:
+        o = eye + x * right + y * up
+        d = wp.normalize(-back)
+    depth_per_t = wp.dot(d, -wp.normalize(back))
+    t0 = near / depth_per_t
+    hit = wp.mesh_query_ray(mesh, o + t0 * d, d, far / depth_per_t - t0)
+    colour = wp.vec3(0.0)
+    a = float(0.0)
+    if hit.result:
+        f = hit.face
+        i0 = indices[f * 3 + 0]
+        i1 = indices[f * 3 + 1]
+        i2 = indices[f * 3 + 2]
+        w = 1.0 - hit.u - hit.v
+        n = wp.normalize(hit.u * normal[i0] + hit.v * normal[i1] + w * normal[i2])
+        cos_o = -wp.dot(n, d)
+        if cos_o < 0.0:  # seen from behind its shading normal: shade the side facing the camera
+            n = -n
+            cos_o = -cos_o
+        eta = ior[material[i0]]
+        colour = fresnel_ratio(cos_o, eta) * (hit.u * b[i0] + hit.v * b[i1] + w * b[i2])
+        fr = fresnel_outside(cos_o, eta)
+        if fr > 0.0:
+            p = o + (t0 + hit.t) * d
+            r = d + 2.0 * cos_o * n
+            origin = p + eps * hit.normal * wp.sign(wp.dot(hit.normal, r))
+            blocked = wp.mesh_query_ray(mesh, origin, r, 1.0e30)
+            if not blocked.result:
+                spec = target_radiance(kind, centre, u, v, param, radiance, origin, r)
+                if has_env != 0:
+                    spec = spec + environment_radiance(env, world_to_dome, r)
+                colour = colour + fr * spec
+        a = 1.0
+    elif has_env != 0 and background != 0:
+        colour = environment_radiance(env, world_to_dome, d)
+    out[tid] = colour
+    alpha[tid] = a
 
 
 # --------------------------------------------------------------------------- host side
 @dataclass
 class _Textures:
-    """Per-material textures uploaded as flat arrays, and each point's nearest texel."""
+    """Per-material textures uploaded as flat arrays, and each point's nearest texel and profile constants."""
 
-    albedo: wp.array
-    range: wp.array
     log_shape: wp.array
     segments: wp.array
-    scale: wp.array
     material: wp.array
-    texel: wp.array
     shape_base: wp.array
+    log_norm: wp.array
+    inv_alpha: wp.array
     max_range_mm: float
 
 
@@ -337,74 +477,90 @@ def _upload(points: ShadingPoints, materials: list[SubEditMaterial], dev) -> _Te
     tex_off = np.concatenate([[0], np.cumsum(w * h)[:-1]]).astype(np.int32)
     shape_off = np.concatenate([[0], np.cumsum(w * h * 3 * (n + 1))[:-1]]).astype(np.int32)
     count = len(points)
-    t = _Textures(
-        albedo=wp.array(albedo, dtype=wp.vec3, device=dev), range=wp.array(rng, dtype=wp.vec3, device=dev),
-        log_shape=wp.array(log_shape, dtype=float, device=dev), segments=wp.array(n, dtype=wp.int32, device=dev),
-        scale=wp.array(np.array([m.scale for m in materials], np.float32), dtype=float, device=dev),
-        material=wp.array(points.material, dtype=wp.int32, device=dev),
-        texel=wp.zeros(count, dtype=wp.int32, device=dev), shape_base=wp.zeros(count, dtype=wp.int32, device=dev),
-        max_range_mm=max(float(m.range.max()) * m.scale for m in materials))
+    material = wp.array(points.material, dtype=wp.int32, device=dev)
+    segments = wp.array(n, dtype=wp.int32, device=dev)
+    texel = wp.zeros(count, dtype=wp.int32, device=dev)
+    shape_base = wp.zeros(count, dtype=wp.int32, device=dev)
     wp.launch(lookup_texels, dim=count, device=dev,
-              inputs=[wp.array(points.st, dtype=wp.vec2, device=dev), t.material,
+              inputs=[wp.array(points.st, dtype=wp.vec2, device=dev), material,
                       wp.array(w, dtype=wp.int32, device=dev), wp.array(h, dtype=wp.int32, device=dev),
                       wp.array(tex_off, dtype=wp.int32, device=dev), wp.array(shape_off, dtype=wp.int32, device=dev),
-                      t.segments],
-              outputs=[t.texel, t.shape_base])
-    return t
+                      segments],
+              outputs=[texel, shape_base])
+    log_norm = wp.zeros(count, dtype=wp.vec3, device=dev)
+    inv_alpha = wp.zeros(count, dtype=wp.vec3, device=dev)
+    wp.launch(point_constants, dim=count, device=dev,
+              inputs=[texel, material, wp.array(np.array([m.scale for m in materials], np.float32), dtype=float,
+                                                device=dev),
+                      wp.array(albedo, dtype=wp.vec3, device=dev), wp.array(rng, dtype=wp.vec3, device=dev)],
+              outputs=[log_norm, inv_alpha])
+    return _Textures(log_shape=wp.array(log_shape, dtype=float, device=dev), segments=segments, material=material,
+                     shape_base=shape_base, log_norm=log_norm, inv_alpha=inv_alpha,
+                     max_range_mm=max(float(m.range.max()) * m.scale for m in materials))
 
 
-def _light_arrays(lights) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    used = [lt for lt in lights if lt.kind in LIGHT_KIND_IDS]
-    kind = np.array([LIGHT_KIND_IDS[lt.kind] for lt in used], np.int32)
-    where = np.array([lt.direction if lt.kind == "distant" else lt.position for lt in used],
-                     np.float32).reshape(-1, 3)
-    emission = np.array([lt.emission for lt in used], np.float32).reshape(-1, 3)
-    return kind, where, emission
+def _iors(points: ShadingPoints, materials: list[SubEditMaterial] | None) -> np.ndarray:
+    return np.array([m.ior for m in materials] if materials else [1.0] * max(1, len(points.material_paths)),
+                    np.float32)
 
 
 def irradiance(points: ShadingPoints, lights, device: str = "cpu",
                materials: list[SubEditMaterial] | None = None) -> np.ndarray:
     """Irradiance ``E_j`` (N, 3) of every shading point (module notes, step 2). ``lights`` are
-    :class:`subedit.scene.Light`; only ``distant`` and ``point`` ones contribute. The Fresnel
-    factor uses each point's material ``ior`` (index-matched when ``materials`` is None)."""
+    :class:`subedit.lights.Emitters` or :class:`subedit.scene.Light` (turned into emitters with
+    the default sample counts). The Fresnel factor uses each point's material ``ior``
+    (index-matched when ``materials`` is None)."""
     dev = resolve_device(device)
-    kind, where, emission = _light_arrays(lights)
-    iors = np.array([m.ior for m in materials] if materials else [1.0] * max(1, len(points.material_paths)),
-                    np.float32)
+    em = lights if isinstance(lights, Emitters) else emitters(lights)
     out = wp.zeros(len(points), dtype=wp.vec3, device=dev)
     eps = SHADOW_EPS * max(points.size, 1e-12)
     far = 1.0e3 * max(points.size, 1e-12)
     mesh = points.mesh(device)
     wp.launch(irradiance_kernel, dim=len(points), device=dev,
               inputs=[mesh.id, mesh.points, wp.array(points.normal, dtype=wp.vec3, device=dev),
-                      wp.array(points.material, dtype=wp.int32, device=dev), wp.array(iors, dtype=float, device=dev),
-                      wp.array(kind, dtype=wp.int32, device=dev), wp.array(where, dtype=wp.vec3, device=dev),
-                      wp.array(emission, dtype=wp.vec3, device=dev), float(eps), float(far)],
+                      wp.array(points.material, dtype=wp.int32, device=dev),
+                      wp.array(_iors(points, materials), dtype=float, device=dev),
+                      wp.array(em.kind, dtype=wp.int32, device=dev), wp.array(em.where, dtype=wp.vec3, device=dev),
+                      wp.array(em.normal, dtype=wp.vec3, device=dev), wp.array(em.emission, dtype=wp.vec3, device=dev),
+                      float(eps), float(far)],
               outputs=[out])
     return out.numpy()
 
 
+@dataclass
+class ScatterResult:
+    """Exitant radiance ``b`` (N, 3) and the number of (point, neighbour) pairs the sum evaluated."""
+
+    b: np.ndarray
+    pairs: int
+
+
 def scatter(points: ShadingPoints, e: np.ndarray, materials: list[SubEditMaterial], device: str = "cpu",
-            meters_per_unit: float = 0.01) -> np.ndarray:
+            meters_per_unit: float = 0.01, cutoff: float = 1.0, stats: bool = False) -> np.ndarray | ScatterResult:
     """Exitant radiance ``B`` (N, 3) at normal exitance (module notes, step 3) from the irradiance
-    ``e`` (N, 3); ``materials[k]`` is the material of ``points.material_paths[k]``."""
+    ``e`` (N, 3); ``materials[k]`` is the material of ``points.material_paths[k]``. Neighbours are
+    gathered within ``cutoff`` times each point's largest range (1: the whole profile, which is
+    zero beyond its range; below 1 trades accuracy for speed). With ``stats``, a
+    :class:`ScatterResult` with the pair count."""
     dev = resolve_device(device)
     mm_per_unit = float(meters_per_unit) * 1000.0
     tex = _upload(points, materials, dev)
     count = len(points)
     pos = wp.array(points.position, dtype=wp.vec3, device=dev)
     radius = wp.zeros(count, dtype=float, device=dev)
-    wp.launch(point_radius, dim=count, device=dev,
-              inputs=[tex.texel, tex.material, tex.scale, tex.range, mm_per_unit], outputs=[radius])
-    cell = tex.max_range_mm / mm_per_unit
+    wp.launch(point_radius, dim=count, device=dev, inputs=[tex.inv_alpha, float(cutoff), mm_per_unit],
+              outputs=[radius])
     grid = wp.HashGrid(GRID_DIM, GRID_DIM, GRID_DIM, device=dev)
-    grid.build(pos, cell)
+    grid.build(pos, cutoff * tex.max_range_mm / mm_per_unit)
     out = wp.zeros(count, dtype=wp.vec3, device=dev)
+    pairs = wp.zeros(count, dtype=wp.int32, device=dev)
     wp.launch(scatter_kernel, dim=count, device=dev,
               inputs=[grid.id, pos, wp.array(np.asarray(e, np.float32).reshape(-1, 3), dtype=wp.vec3, device=dev),
-                      wp.array(points.area, dtype=float, device=dev), tex.material, tex.texel, tex.shape_base,
-                      tex.segments, tex.scale, tex.albedo, tex.range, tex.log_shape, radius, mm_per_unit],
-              outputs=[out])
+                      wp.array(points.area, dtype=float, device=dev), tex.material, tex.shape_base, tex.segments,
+                      tex.log_norm, tex.inv_alpha, tex.log_shape, radius, mm_per_unit],
+              outputs=[out, pairs])
+    if stats:
+        return ScatterResult(out.numpy(), int(pairs.numpy().astype(np.int64).sum()))
     return out.numpy()
 
 
@@ -416,10 +572,59 @@ def sample_profiles(points: ShadingPoints, materials: list[SubEditMaterial], r_m
     tex = _upload(points, materials, dev)
     out = wp.zeros(len(points), dtype=wp.vec3, device=dev)
     wp.launch(profile_kernel, dim=len(points), device=dev,
-              inputs=[tex.texel, tex.shape_base, tex.material, tex.segments, tex.scale, tex.albedo, tex.range,
-                      tex.log_shape, wp.array(np.asarray(r_mm, np.float32), dtype=float, device=dev)],
+              inputs=[tex.shape_base, tex.material, tex.segments, tex.log_norm, tex.inv_alpha, tex.log_shape,
+                      wp.array(np.asarray(r_mm, np.float32), dtype=float, device=dev)],
               outputs=[out])
     return out.numpy()
+
+
+@dataclass
+class Image:
+    """A rendered image: ``rgb`` (H, W, 3) linear radiance and ``alpha`` (H, W), 1 where a ray hit the mesh."""
+
+    rgb: np.ndarray
+    alpha: np.ndarray
+
+
+def camera_pass(points: ShadingPoints, b: np.ndarray, camera, width: int, height: int,
+                materials: list[SubEditMaterial] | None = None, targets: SpecularTargets | None = None,
+                env: Environment | None = None, background: bool = True, device: str = "cpu") -> Image:
+    """The image of ``camera`` (a :class:`subedit.scene.Camera`) at ``width x height`` from the shading
+    points' radiance ``b`` (N, 3) (module notes, step 4); ``targets`` and ``env`` are what mirror rays
+    (``ior > 1``) and missed rays see."""
+    dev = resolve_device(device)
+    fr = camera.frustum
+    win = fr.GetWindow()
+    view_inv = np.array(fr.ComputeViewInverse(), dtype=np.float64).reshape(4, 4)
+    rows = [wp.vec3(*view_inv[k, :3].astype(np.float32)) for k in range(4)]
+    near, far = camera.clipping_range
+    if targets is None:
+        from .lights import specular_targets
+
+        targets = specular_targets([])
+    image = env.image if env is not None else np.zeros((1, 1, 3), np.float32)
+    rotation = env.world_to_dome.T if env is not None else np.eye(3)  # column-vector form of the row-vector matrix
+    mesh = points.mesh(device)
+    count = width * height
+    out = wp.zeros(count, dtype=wp.vec3, device=dev)
+    alpha = wp.zeros(count, dtype=float, device=dev)
+
+    def v3(x) -> wp.array:
+        return wp.array(np.asarray(x, np.float32).reshape(-1, 3), dtype=wp.vec3, device=dev)
+
+    wp.launch(camera_kernel, dim=count, device=dev,
+              inputs=[mesh.id, mesh.indices, v3(b), v3(points.normal),
+                      wp.array(points.material, dtype=wp.int32, device=dev),
+                      wp.array(_iors(points, materials), dtype=float, device=dev),
+                      rows[3], rows[0], rows[1], rows[2], wp.vec2(*win.GetMin()), wp.vec2(*win.GetMax()),
+                      int(fr.GetProjectionType() != fr.Perspective), int(width), int(height), float(near), float(far),
+                      float(SHADOW_EPS * max(points.size, 1e-12)),
+                      wp.array(np.ascontiguousarray(image, np.float32), dtype=wp.vec3, device=dev),
+                      wp.mat33(*np.asarray(rotation, np.float32).ravel()), int(env is not None), int(background),
+                      wp.array(targets.kind, dtype=wp.int32, device=dev), v3(targets.centre), v3(targets.u),
+                      v3(targets.v), wp.array(targets.param, dtype=float, device=dev), v3(targets.radiance)],
+              outputs=[out, alpha])
+    return Image(out.numpy().reshape(height, width, 3), alpha.numpy().reshape(height, width))
 
 
 def lattice_error(material: SubEditMaterial, spacing_mm: float, texels: int = 8) -> float:
@@ -447,12 +652,11 @@ def lattice_error(material: SubEditMaterial, spacing_mm: float, texels: int = 8)
     return worst
 
 
-def tessellation_warnings(points: ShadingPoints, materials: list[SubEditMaterial], meters_per_unit: float,
-                          lights=()) -> list[str]:
-    """Messages for a tessellation too coarse for the scattering and for lights the irradiance
-    pass skips. Two tests: the mean edge above :data:`EDGE_FRACTION` of the smallest range (scene
-    units), and, since that rule alone lets peaked profiles through (an exponential of range 2 mm,
-    mean free path 0.22 mm, is off by 40 % at 0.5 mm spacing), :func:`lattice_error` at the
+def tessellation_warnings(points: ShadingPoints, materials: list[SubEditMaterial], meters_per_unit: float
+                          ) -> list[str]:
+    """Messages for a tessellation too coarse for the scattering. Two tests: the mean edge above :data:`EDGE_FRACTION`
+    of the smallest range (scene units), and, since that rule alone lets peaked profiles through (an exponential
+    of range 2 mm, mean free path 0.22 mm, is off by 40 % at 0.5 mm spacing), :func:`lattice_error` at the
     vertex spacing ``sqrt(median area)`` above :data:`LATTICE_TOLERANCE`."""
     msgs = []
     mm_per_unit = meters_per_unit * 1000.0
@@ -470,8 +674,5 @@ def tessellation_warnings(points: ShadingPoints, materials: list[SubEditMaterial
             msgs.append(f"material {name}: at the vertex spacing of about {spacing_mm:.3g} mm the scattering "
                         f"sum is off by up to {100 * err:.1f} % of the albedo (the profile is too peaked for "
                         f"the spacing); refine the mesh until it is below {100 * LATTICE_TOLERANCE:g} %")
-    for lt in lights:
-        if lt.kind not in LIGHT_KIND_IDS:
-            msgs.append(f"{lt.path}: {lt.kind} lights are not rendered yet (only distant and point lights)")
     return msgs
 
