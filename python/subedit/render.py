@@ -449,59 +449,153 @@ def camera_kernel(mesh: wp.uint64, indices: wp.array(dtype=wp.int32), b: wp.arra
 
 
 # --------------------------------------------------------------------------- host side
-@dataclass
-class _Textures:
-    """Per-material textures uploaded as flat arrays, and each point's nearest texel and profile constants."""
-
-    log_shape: wp.array
-    segments: wp.array
-    material: wp.array
-    shape_base: wp.array
-    log_norm: wp.array
-    inv_alpha: wp.array
-    max_range_mm: float
-
-
-def _upload(points: ShadingPoints, materials: list[SubEditMaterial], dev) -> _Textures:
-    if len(materials) < len(points.material_paths):
-        raise InputError(f"{len(points.material_paths)} materials are bound but {len(materials)} were given")
-    albedo = np.concatenate([m.albedo.reshape(-1, 3) for m in materials]).astype(np.float32)
-    rng = np.concatenate([m.range.reshape(-1, 3) for m in materials]).astype(np.float32)
-    if not np.all(rng > 0):
-        raise InputError("every texel's range must be positive")
-    log_shape = np.concatenate([np.log(np.maximum(m.shape.astype(np.float64), 1e-30)).reshape(-1)
-                                for m in materials]).astype(np.float32)
-    w = np.array([m.width for m in materials], np.int32)
-    h = np.array([m.height for m in materials], np.int32)
-    n = np.array([m.segments for m in materials], np.int32)
-    tex_off = np.concatenate([[0], np.cumsum(w * h)[:-1]]).astype(np.int32)
-    shape_off = np.concatenate([[0], np.cumsum(w * h * 3 * (n + 1))[:-1]]).astype(np.int32)
-    count = len(points)
-    material = wp.array(points.material, dtype=wp.int32, device=dev)
-    segments = wp.array(n, dtype=wp.int32, device=dev)
-    texel = wp.zeros(count, dtype=wp.int32, device=dev)
-    shape_base = wp.zeros(count, dtype=wp.int32, device=dev)
-    wp.launch(lookup_texels, dim=count, device=dev,
-              inputs=[wp.array(points.st, dtype=wp.vec2, device=dev), material,
-                      wp.array(w, dtype=wp.int32, device=dev), wp.array(h, dtype=wp.int32, device=dev),
-                      wp.array(tex_off, dtype=wp.int32, device=dev), wp.array(shape_off, dtype=wp.int32, device=dev),
-                      segments],
-              outputs=[texel, shape_base])
-    log_norm = wp.zeros(count, dtype=wp.vec3, device=dev)
-    inv_alpha = wp.zeros(count, dtype=wp.vec3, device=dev)
-    wp.launch(point_constants, dim=count, device=dev,
-              inputs=[texel, material, wp.array(np.array([m.scale for m in materials], np.float32), dtype=float,
-                                                device=dev),
-                      wp.array(albedo, dtype=wp.vec3, device=dev), wp.array(rng, dtype=wp.vec3, device=dev)],
-              outputs=[log_norm, inv_alpha])
-    return _Textures(log_shape=wp.array(log_shape, dtype=float, device=dev), segments=segments, material=material,
-                     shape_base=shape_base, log_norm=log_norm, inv_alpha=inv_alpha,
-                     max_range_mm=max(float(m.range.max()) * m.scale for m in materials))
-
-
 def _iors(points: ShadingPoints, materials: list[SubEditMaterial] | None) -> np.ndarray:
     return np.array([m.ior for m in materials] if materials else [1.0] * max(1, len(points.material_paths)),
                     np.float32)
+
+
+@dataclass
+class Image:
+    """A rendered image: ``rgb`` (H, W, 3) linear radiance and ``alpha`` (H, W), 1 where a ray hit the mesh."""
+
+    rgb: np.ndarray
+    alpha: np.ndarray
+
+
+class DeviceScene:
+    """Shading points, their materials' profiles and the acceleration structures, resident on one
+    device, so a frame's passes launch kernels without host round trips (an interactive preview
+    re-runs them for every light, camera or edit change on unchanged geometry).
+
+    ``materials[k]`` is the material of ``points.material_paths[k]`` (``None`` for none: only
+    irradiance is then available). ``cutoff`` scales every point's gather radius (1 gathers the
+    whole profile, which is zero beyond its range).
+    """
+
+    def __init__(self, points: ShadingPoints, materials: list[SubEditMaterial] | None, meters_per_unit: float,
+                 device: str = "cpu", cutoff: float = 1.0):
+        self.points = points
+        self.dev = dev = resolve_device(device)
+        self.mm_per_unit = float(meters_per_unit) * 1000.0
+        self.mesh = points.mesh(device)
+        self.eps = float(SHADOW_EPS * max(points.size, 1e-12))
+        self.normal = wp.array(points.normal, dtype=wp.vec3, device=dev)
+        self.material = wp.array(points.material, dtype=wp.int32, device=dev)
+        self.ior = wp.array(_iors(points, materials), dtype=float, device=dev)
+        self.area = wp.array(points.area, dtype=float, device=dev)
+        self.grid = None
+        if materials is not None:
+            self._upload(materials)
+            self.radius = wp.zeros(len(points), dtype=float, device=dev)
+            wp.launch(point_radius, dim=len(points), device=dev,
+                      inputs=[self.inv_alpha, float(cutoff), self.mm_per_unit], outputs=[self.radius])
+            self.grid = wp.HashGrid(GRID_DIM, GRID_DIM, GRID_DIM, device=dev)
+            self.grid.build(self.mesh.points, cutoff * self.max_range_mm / self.mm_per_unit)
+
+    def _upload(self, materials: list[SubEditMaterial]) -> None:
+        """Flat texture arrays of all materials, each point's nearest texel and profile constants."""
+        points, dev = self.points, self.dev
+        if len(materials) < len(points.material_paths):
+            raise InputError(f"{len(points.material_paths)} materials are bound but {len(materials)} were given")
+        albedo = np.concatenate([m.albedo.reshape(-1, 3) for m in materials]).astype(np.float32)
+        rng = np.concatenate([m.range.reshape(-1, 3) for m in materials]).astype(np.float32)
+        if not np.all(rng > 0):
+            raise InputError("every texel's range must be positive")
+        log_shape = np.concatenate([np.log(np.maximum(m.shape.astype(np.float64), 1e-30)).reshape(-1)
+                                    for m in materials]).astype(np.float32)
+        w = np.array([m.width for m in materials], np.int32)
+        h = np.array([m.height for m in materials], np.int32)
+        n = np.array([m.segments for m in materials], np.int32)
+        tex_off = np.concatenate([[0], np.cumsum(w * h)[:-1]]).astype(np.int32)
+        shape_off = np.concatenate([[0], np.cumsum(w * h * 3 * (n + 1))[:-1]]).astype(np.int32)
+        count = len(points)
+        self.segments = wp.array(n, dtype=wp.int32, device=dev)
+        self.log_shape = wp.array(log_shape, dtype=float, device=dev)
+        texel = wp.zeros(count, dtype=wp.int32, device=dev)
+        self.shape_base = wp.zeros(count, dtype=wp.int32, device=dev)
+        wp.launch(lookup_texels, dim=count, device=dev,
+                  inputs=[wp.array(points.st, dtype=wp.vec2, device=dev), self.material,
+                          wp.array(w, dtype=wp.int32, device=dev), wp.array(h, dtype=wp.int32, device=dev),
+                          wp.array(tex_off, dtype=wp.int32, device=dev),
+                          wp.array(shape_off, dtype=wp.int32, device=dev), self.segments],
+                  outputs=[texel, self.shape_base])
+        self.log_norm = wp.zeros(count, dtype=wp.vec3, device=dev)
+        self.inv_alpha = wp.zeros(count, dtype=wp.vec3, device=dev)
+        scale = np.array([m.scale for m in materials], np.float32)
+        wp.launch(point_constants, dim=count, device=dev,
+                  inputs=[texel, self.material, wp.array(scale, dtype=float, device=dev),
+                          wp.array(albedo, dtype=wp.vec3, device=dev), wp.array(rng, dtype=wp.vec3, device=dev)],
+                  outputs=[self.log_norm, self.inv_alpha])
+        self.max_range_mm = max(float(m.range.max()) * m.scale for m in materials)
+
+    def _vec3(self, x) -> wp.array:
+        return wp.array(np.asarray(x, np.float32).reshape(-1, 3), dtype=wp.vec3, device=self.dev)
+
+    def irradiance(self, lights) -> wp.array:
+        """E_j (N vec3) from :class:`~subedit.lights.Emitters` or scene lights (module notes, step 2)."""
+        em = lights if isinstance(lights, Emitters) else emitters(lights)
+        out = wp.zeros(len(self.points), dtype=wp.vec3, device=self.dev)
+        wp.launch(irradiance_kernel, dim=len(self.points), device=self.dev,
+                  inputs=[self.mesh.id, self.mesh.points, self.normal, self.material, self.ior,
+                          wp.array(em.kind, dtype=wp.int32, device=self.dev), self._vec3(em.where),
+                          self._vec3(em.normal), self._vec3(em.emission), self.eps,
+                          1.0e3 * max(self.points.size, 1e-12)],
+                  outputs=[out])
+        return out
+
+    def scatter(self, e) -> tuple[wp.array, wp.array]:
+        """B (N vec3) from the irradiance ``e`` (a device array or (N, 3) numpy) and each point's pair count."""
+        if self.grid is None:
+            raise InputError("scatter needs the points' materials")
+        e = e if isinstance(e, wp.array) else self._vec3(e)
+        out = wp.zeros(len(self.points), dtype=wp.vec3, device=self.dev)
+        pairs = wp.zeros(len(self.points), dtype=wp.int32, device=self.dev)
+        wp.launch(scatter_kernel, dim=len(self.points), device=self.dev,
+                  inputs=[self.grid.id, self.mesh.points, e, self.area, self.material, self.shape_base,
+                          self.segments, self.log_norm, self.inv_alpha, self.log_shape, self.radius, self.mm_per_unit],
+                  outputs=[out, pairs])
+        return out, pairs
+
+    def profiles(self, r_mm: np.ndarray) -> np.ndarray:
+        """Each point's P at its own real distance ``r_mm[i]`` (N, 3) (the scatter kernel's lookup)."""
+        out = wp.zeros(len(self.points), dtype=wp.vec3, device=self.dev)
+        wp.launch(profile_kernel, dim=len(self.points), device=self.dev,
+                  inputs=[self.shape_base, self.material, self.segments, self.log_norm, self.inv_alpha, self.log_shape,
+                          wp.array(np.asarray(r_mm, np.float32), dtype=float, device=self.dev)],
+                  outputs=[out])
+        return out.numpy()
+
+    def camera(self, b, camera, width: int, height: int, targets: SpecularTargets | None = None,
+               env: Environment | None = None, background: bool = True) -> tuple[wp.array, wp.array]:
+        """Radiance (H*W vec3, row-major from the top-left pixel) and alpha of ``camera`` (a
+        :class:`subedit.scene.Camera`) from the points' ``b`` (module notes, step 4)."""
+        from .lights import specular_targets
+
+        dev = self.dev
+        fr = camera.frustum
+        win = fr.GetWindow()
+        view_inv = np.array(fr.ComputeViewInverse(), dtype=np.float64).reshape(4, 4)
+        rows = [wp.vec3(*view_inv[k, :3].astype(np.float32)) for k in range(4)]
+        near, far = camera.clipping_range
+        targets = targets if targets is not None else specular_targets([])
+        image = env.image if env is not None else np.zeros((1, 1, 3), np.float32)
+        rotation = env.world_to_dome.T if env is not None else np.eye(3)  # column-vector form of the row-vector matrix
+        b = b if isinstance(b, wp.array) else self._vec3(b)
+        count = width * height
+        out = wp.zeros(count, dtype=wp.vec3, device=dev)
+        alpha = wp.zeros(count, dtype=float, device=dev)
+        wp.launch(camera_kernel, dim=count, device=dev,
+                  inputs=[self.mesh.id, self.mesh.indices, b, self.normal, self.material, self.ior,
+                          rows[3], rows[0], rows[1], rows[2], wp.vec2(*win.GetMin()), wp.vec2(*win.GetMax()),
+                          int(fr.GetProjectionType() != fr.Perspective), int(width), int(height), float(near),
+                          float(far), self.eps,
+                          wp.array(np.ascontiguousarray(image, np.float32), dtype=wp.vec3, device=dev),
+                          wp.mat33(*np.asarray(rotation, np.float32).ravel()), int(env is not None), int(background),
+                          wp.array(targets.kind, dtype=wp.int32, device=dev), self._vec3(targets.centre),
+                          self._vec3(targets.u), self._vec3(targets.v),
+                          wp.array(targets.param, dtype=float, device=dev), self._vec3(targets.radiance)],
+                  outputs=[out, alpha])
+        return out, alpha
 
 
 def irradiance(points: ShadingPoints, lights, device: str = "cpu",
@@ -510,21 +604,9 @@ def irradiance(points: ShadingPoints, lights, device: str = "cpu",
     :class:`subedit.lights.Emitters` or :class:`subedit.scene.Light` (turned into emitters with
     the default sample counts). The Fresnel factor uses each point's material ``ior``
     (index-matched when ``materials`` is None)."""
-    dev = resolve_device(device)
-    em = lights if isinstance(lights, Emitters) else emitters(lights)
-    out = wp.zeros(len(points), dtype=wp.vec3, device=dev)
-    eps = SHADOW_EPS * max(points.size, 1e-12)
-    far = 1.0e3 * max(points.size, 1e-12)
-    mesh = points.mesh(device)
-    wp.launch(irradiance_kernel, dim=len(points), device=dev,
-              inputs=[mesh.id, mesh.points, wp.array(points.normal, dtype=wp.vec3, device=dev),
-                      wp.array(points.material, dtype=wp.int32, device=dev),
-                      wp.array(_iors(points, materials), dtype=float, device=dev),
-                      wp.array(em.kind, dtype=wp.int32, device=dev), wp.array(em.where, dtype=wp.vec3, device=dev),
-                      wp.array(em.normal, dtype=wp.vec3, device=dev), wp.array(em.emission, dtype=wp.vec3, device=dev),
-                      float(eps), float(far)],
-              outputs=[out])
-    return out.numpy()
+    ds = DeviceScene(points, None, 1.0, device)
+    ds.ior = wp.array(_iors(points, materials), dtype=float, device=ds.dev)
+    return ds.irradiance(lights).numpy()
 
 
 @dataclass
@@ -538,93 +620,31 @@ class ScatterResult:
 def scatter(points: ShadingPoints, e: np.ndarray, materials: list[SubEditMaterial], device: str = "cpu",
             meters_per_unit: float = 0.01, cutoff: float = 1.0, stats: bool = False) -> np.ndarray | ScatterResult:
     """Exitant radiance ``B`` (N, 3) at normal exitance (module notes, step 3) from the irradiance
-    ``e`` (N, 3); ``materials[k]`` is the material of ``points.material_paths[k]``. Neighbours are
-    gathered within ``cutoff`` times each point's largest range (1: the whole profile, which is
-    zero beyond its range; below 1 trades accuracy for speed). With ``stats``, a
-    :class:`ScatterResult` with the pair count."""
-    dev = resolve_device(device)
-    mm_per_unit = float(meters_per_unit) * 1000.0
-    tex = _upload(points, materials, dev)
-    count = len(points)
-    pos = wp.array(points.position, dtype=wp.vec3, device=dev)
-    radius = wp.zeros(count, dtype=float, device=dev)
-    wp.launch(point_radius, dim=count, device=dev, inputs=[tex.inv_alpha, float(cutoff), mm_per_unit],
-              outputs=[radius])
-    grid = wp.HashGrid(GRID_DIM, GRID_DIM, GRID_DIM, device=dev)
-    grid.build(pos, cutoff * tex.max_range_mm / mm_per_unit)
-    out = wp.zeros(count, dtype=wp.vec3, device=dev)
-    pairs = wp.zeros(count, dtype=wp.int32, device=dev)
-    wp.launch(scatter_kernel, dim=count, device=dev,
-              inputs=[grid.id, pos, wp.array(np.asarray(e, np.float32).reshape(-1, 3), dtype=wp.vec3, device=dev),
-                      wp.array(points.area, dtype=float, device=dev), tex.material, tex.shape_base, tex.segments,
-                      tex.log_norm, tex.inv_alpha, tex.log_shape, radius, mm_per_unit],
-              outputs=[out, pairs])
+    ``e`` (N, 3); ``materials[k]`` is the material of ``points.material_paths[k]``. ``cutoff`` as in
+    :class:`DeviceScene`. With ``stats``, a :class:`ScatterResult` with the pair count."""
+    b, pairs = DeviceScene(points, materials, meters_per_unit, device, cutoff).scatter(e)
     if stats:
-        return ScatterResult(out.numpy(), int(pairs.numpy().astype(np.int64).sum()))
-    return out.numpy()
+        return ScatterResult(b.numpy(), int(pairs.numpy().astype(np.int64).sum()))
+    return b.numpy()
 
 
 def sample_profiles(points: ShadingPoints, materials: list[SubEditMaterial], r_mm: np.ndarray,
                     device: str = "cpu") -> np.ndarray:
     """``P(r_mm / scale) / scale^2`` (N, 3) of every point's nearest texel at its own real
     distance ``r_mm[i]`` (the scatter kernel's profile lookup, exposed for tests)."""
-    dev = resolve_device(device)
-    tex = _upload(points, materials, dev)
-    out = wp.zeros(len(points), dtype=wp.vec3, device=dev)
-    wp.launch(profile_kernel, dim=len(points), device=dev,
-              inputs=[tex.shape_base, tex.material, tex.segments, tex.log_norm, tex.inv_alpha, tex.log_shape,
-                      wp.array(np.asarray(r_mm, np.float32), dtype=float, device=dev)],
-              outputs=[out])
-    return out.numpy()
-
-
-@dataclass
-class Image:
-    """A rendered image: ``rgb`` (H, W, 3) linear radiance and ``alpha`` (H, W), 1 where a ray hit the mesh."""
-
-    rgb: np.ndarray
-    alpha: np.ndarray
+    return DeviceScene(points, materials, 1.0, device).profiles(r_mm)
 
 
 def camera_pass(points: ShadingPoints, b: np.ndarray, camera, width: int, height: int,
                 materials: list[SubEditMaterial] | None = None, targets: SpecularTargets | None = None,
                 env: Environment | None = None, background: bool = True, device: str = "cpu") -> Image:
-    """The image of ``camera`` (a :class:`subedit.scene.Camera`) at ``width x height`` from the shading
-    points' radiance ``b`` (N, 3) (module notes, step 4); ``targets`` and ``env`` are what mirror rays
-    (``ior > 1``) and missed rays see."""
-    dev = resolve_device(device)
-    fr = camera.frustum
-    win = fr.GetWindow()
-    view_inv = np.array(fr.ComputeViewInverse(), dtype=np.float64).reshape(4, 4)
-    rows = [wp.vec3(*view_inv[k, :3].astype(np.float32)) for k in range(4)]
-    near, far = camera.clipping_range
-    if targets is None:
-        from .lights import specular_targets
-
-        targets = specular_targets([])
-    image = env.image if env is not None else np.zeros((1, 1, 3), np.float32)
-    rotation = env.world_to_dome.T if env is not None else np.eye(3)  # column-vector form of the row-vector matrix
-    mesh = points.mesh(device)
-    count = width * height
-    out = wp.zeros(count, dtype=wp.vec3, device=dev)
-    alpha = wp.zeros(count, dtype=float, device=dev)
-
-    def v3(x) -> wp.array:
-        return wp.array(np.asarray(x, np.float32).reshape(-1, 3), dtype=wp.vec3, device=dev)
-
-    wp.launch(camera_kernel, dim=count, device=dev,
-              inputs=[mesh.id, mesh.indices, v3(b), v3(points.normal),
-                      wp.array(points.material, dtype=wp.int32, device=dev),
-                      wp.array(_iors(points, materials), dtype=float, device=dev),
-                      rows[3], rows[0], rows[1], rows[2], wp.vec2(*win.GetMin()), wp.vec2(*win.GetMax()),
-                      int(fr.GetProjectionType() != fr.Perspective), int(width), int(height), float(near), float(far),
-                      float(SHADOW_EPS * max(points.size, 1e-12)),
-                      wp.array(np.ascontiguousarray(image, np.float32), dtype=wp.vec3, device=dev),
-                      wp.mat33(*np.asarray(rotation, np.float32).ravel()), int(env is not None), int(background),
-                      wp.array(targets.kind, dtype=wp.int32, device=dev), v3(targets.centre), v3(targets.u),
-                      v3(targets.v), wp.array(targets.param, dtype=float, device=dev), v3(targets.radiance)],
-              outputs=[out, alpha])
-    return Image(out.numpy().reshape(height, width, 3), alpha.numpy().reshape(height, width))
+    """The image of ``camera`` at ``width x height`` from the shading points' radiance ``b`` (N, 3)
+    (module notes, step 4); ``targets`` and ``env`` are what mirror rays (``ior > 1``) and missed
+    rays see; ``materials`` give the ``ior``."""
+    ds = DeviceScene(points, None, 1.0, device)
+    ds.ior = wp.array(_iors(points, materials), dtype=float, device=ds.dev)
+    rgb, alpha = ds.camera(b, camera, width, height, targets, env, background)
+    return Image(rgb.numpy().reshape(height, width, 3), alpha.numpy().reshape(height, width))
 
 
 def lattice_error(material: SubEditMaterial, spacing_mm: float, texels: int = 8) -> float:
