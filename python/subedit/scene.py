@@ -497,10 +497,9 @@ def _binding_rel(rel: Usd.Relationship) -> bool:
     return rel.GetName().startswith("material:binding")
 
 
-def open_scene(path: str | os.PathLike, prims: list[str] | None = None, time=DEFAULT_TIME,
-               camera_path: str | None = None, settings_path: str | None = None,
-               require_materials: bool = False, require_camera: bool = True) -> Scene:
-    """Open the stage at ``path`` and :func:`load_scene` it.
+def open_render_stage(path: str | os.PathLike, prims: list[str] | None = None, camera_path: str | None = None,
+                      settings_path: str | None = None) -> tuple[Usd.Stage, str | None]:
+    """Open the stage at ``path`` for rendering, and the camera path to use (None: the default rule).
 
     With ``prims``, only what a render needs is composed: a first open with no payloads loaded
     (``Usd.Stage.LoadNone``) finds every light, the camera (``camera_path``, the settings'
@@ -508,14 +507,17 @@ def open_scene(path: str | os.PathLike, prims: list[str] | None = None, time=DEF
     opened with a ``Usd.StagePopulationMask`` of ``prims`` plus those, all payloads loaded, and
     the mask is expanded (``Usd.Stage.ExpandPopulationMask``) along ``material:binding*``
     relationships and, inside the bound materials, every relationship and attribute
-    connection, so the materials and their shader networks are composed too. Lights inside
+    connection, so the materials and their shader networks (and SubEdit op prims, which the
+    ``subedit:edits`` relationship of a material targets) are composed too. Lights inside
     unloaded payloads are not found by the first pass."""
     path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise InputError(f"{path}: no such file")
     if prims is None:
         stage = Usd.Stage.Open(path)
         if not stage:
             raise InputError(f"{path}: cannot open the stage")
-        return load_scene(stage, time, camera_path, settings_path, require_materials, require_camera)
+        return stage, camera_path
 
     probe = Usd.Stage.Open(path, Usd.Stage.LoadNone)
     if not probe:
@@ -546,17 +548,25 @@ def open_scene(path: str | os.PathLike, prims: list[str] | None = None, time=DEF
     if not stage:
         raise InputError(f"{path}: cannot open the stage")
 
+    def in_material(obj) -> bool:
+        prim = obj.GetPrim()
+        return prim.IsA(UsdShade.Shader) or prim.IsA(UsdShade.Material) or prim.IsA(UsdShade.NodeGraph)
+
     def rel_pred(rel: Usd.Relationship) -> bool:
-        return _binding_rel(rel) or rel.GetPrim().IsA(UsdShade.Shader) or rel.GetPrim().IsA(UsdShade.Material)
+        return _binding_rel(rel) or in_material(rel) or rel.GetPrim().GetTypeName().startswith("SubEdit")
 
-    def attr_pred(attr: Usd.Attribute) -> bool:
-        return attr.GetPrim().IsA(UsdShade.Shader) or attr.GetPrim().IsA(UsdShade.Material) or \
-            attr.GetPrim().IsA(UsdShade.NodeGraph)
-
-    stage.ExpandPopulationMask(rel_pred, attr_pred)
+    stage.ExpandPopulationMask(rel_pred, in_material)
     for p in prims:
         if not stage.GetPrimAtPath(p):
             raise InputError(f"{p}: prim not found in {path}")
+    return stage, cam
+
+
+def open_scene(path: str | os.PathLike, prims: list[str] | None = None, time=DEFAULT_TIME,
+               camera_path: str | None = None, settings_path: str | None = None,
+               require_materials: bool = False, require_camera: bool = True) -> Scene:
+    """Open the stage at ``path`` (:func:`open_render_stage`) and :func:`load_scene` it."""
+    stage, cam = open_render_stage(path, prims, camera_path, settings_path)
     return load_scene(stage, time, cam, settings_path, require_materials, require_camera)
 
 
