@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 from pxr import Gf, Usd, UsdGeom, UsdLux, UsdShade
-from subedit import analytic, profile, render, scene
+from subedit import analytic, lights, profile, render, scene
 from subedit.material import SubEditMaterial, texel_st
 
 MPU = 0.01  # scene units are centimetres: exercises the scene-unit -> mm conversion
@@ -234,3 +234,133 @@ def test_two_materials_render_as_each_alone(small_material):
     alone = [render.scatter(pts, e, [m, m], "cpu", MPU) for m in (_gaussian(alpha=1.5), small_material)]
     np.testing.assert_allclose(both[:441], alone[0][:441], rtol=1e-6)
     np.testing.assert_allclose(both[441:], alone[1][441:], rtol=1e-6)
+
+
+# --------------------------------------------------------------------------- camera pass
+def _camera(stage, path, eye, rotate_x=0.0, ortho=False, clip=(0.1, 1000.0), aperture=20.0):
+    """A camera at ``eye`` turned about X; apertures ``aperture`` x 3/4 of it (tenths of a unit)."""
+    if stage.GetPrimAtPath(path):
+        stage.RemovePrim(path)
+    cam = UsdGeom.Camera.Define(stage, path)
+    cam.AddTranslateOp().Set(Gf.Vec3d(*eye))
+    if rotate_x:
+        cam.AddRotateXOp().Set(rotate_x)
+    cam.CreateFocalLengthAttr(35.0)
+    cam.CreateHorizontalApertureAttr(aperture)
+    cam.CreateVerticalApertureAttr(0.75 * aperture)
+    cam.CreateClippingRangeAttr(Gf.Vec2f(*clip))
+    if ortho:
+        cam.CreateProjectionAttr(UsdGeom.Tokens.orthographic)
+    return cam
+
+
+def _plane_hits(camera: scene.Camera, w: int, h: int, lo: float, hi: float):
+    """Where scene.Camera.rays meet the plane z = 0 and whether inside [lo, hi]^2 (the reference)."""
+    org, d = camera.rays(w, h)
+    t = -org[:, 2] / d[:, 2]
+    p = org + t[:, None] * d
+    inside = (t > 0) & np.all((p[:, :2] > lo) & (p[:, :2] < hi), axis=1)
+    return p, inside
+
+
+@pytest.mark.parametrize("ortho", [False, True], ids=["perspective", "orthographic"])
+def test_camera_rays_and_interpolation(ortho):
+    """The kernel's pixel rays are scene.Camera.rays (hit mask of a tilted view onto a plane,
+    pixels off the plane's border by float32 rounding excepted), and B is interpolated
+    linearly: with B = x + 2 y on the vertices, an index-matched surface shows x + 2 y of the
+    hit point (exact for a linear function on planar triangles, float32 rounding aside)."""
+    stage = _stage()
+    scene.define_grid_mesh(stage, "/Plane", 4.0, 9, x0=-2.0, y0=-2.0)
+    _camera(stage, "/Cam", (0.0, -6.0, 6.0), rotate_x=45.0, ortho=ortho, aperture=60.0 if ortho else 20.0)
+    sc = scene.load_scene(stage)
+    pts = render.shading_points(sc)
+    b = np.repeat((pts.position[:, 0] + 2 * pts.position[:, 1])[:, None], 3, axis=1)
+    w, h = 64, 48
+    img = render.camera_pass(pts, b, sc.camera, w, h)
+    p, inside = _plane_hits(sc.camera, w, h, -2.0, 2.0)
+    hit = img.alpha.reshape(-1) > 0
+    near_border = np.any(np.abs(np.abs(p[:, :2]) - 2.0) < 1e-4, axis=1)
+    assert np.array_equal(hit[~near_border], inside[~near_border]) and 0.2 < hit.mean() < 0.9
+    expected = p[:, 0] + 2 * p[:, 1]
+    got = img.rgb.reshape(-1, 3)
+    np.testing.assert_allclose(got[hit], np.repeat(expected[hit][:, None], 3, axis=1), atol=2e-5)
+    assert np.all(got[~hit] == 0.0)
+
+
+def test_camera_clipping_range():
+    """Geometry outside [near, far] along the view axis is not seen; inside it is."""
+    stage = _stage()
+    scene.define_grid_mesh(stage, "/Plane", 4.0, 3, x0=-2.0, y0=-2.0)
+    for clip, seen in (((1.0, 4.0), False), ((6.0, 9.0), False), ((4.0, 6.0), True)):
+        _camera(stage, "/Cam", (0.0, 0.0, 5.0), clip=clip)
+        sc = scene.load_scene(stage)
+        img = render.camera_pass(render.shading_points(sc), np.ones((9, 3)), sc.camera, 8, 8)
+        assert bool(img.alpha.any()) is seen
+
+
+def _fresnel(cos: np.ndarray, eta: float) -> np.ndarray:
+    """Unpolarised Fresnel reflectance from air into index eta (an independent numpy form)."""
+    sin_t = np.sqrt(1 - cos**2) / eta
+    cos_t = np.sqrt(1 - sin_t**2)
+    rs = (cos - eta * cos_t) / (cos + eta * cos_t)
+    rp = (eta * cos - cos_t) / (eta * cos + cos_t)
+    return 0.5 * (rs**2 + rp**2)
+
+
+def test_camera_fresnel_and_mirror_reflection_of_the_dome():
+    """ior 1.5, B = 1 everywhere, a uniform dome of radiance L, an orthographic camera at 60
+    degrees from the normal: pixel = Ft(60) / Ft(0) + Fr(60) L; with ior 1 the pixel is B; rays
+    that miss see the dome (background) or black (background off)."""
+    stage = _stage()
+    scene.define_grid_mesh(stage, "/Plane", 40.0, 3, x0=-20.0, y0=-20.0)
+    UsdLux.DomeLight.Define(stage, "/Dome").CreateIntensityAttr(0.75)
+    _camera(stage, "/Cam", (0.0, -5.0 * math.sqrt(3), 5.0), rotate_x=60.0, ortho=True)
+    sc = scene.load_scene(stage)
+    pts = render.shading_points(sc)
+    env = lights.environment(sc.lights)
+    ones = np.ones((len(pts), 3))
+    eta = 1.5
+    img = render.camera_pass(pts, ones, sc.camera, 8, 8, [_gaussian(ior=eta)], lights.specular_targets(sc.lights), env)
+    cos = np.array(0.5)
+    fr, f0 = _fresnel(cos, eta), _fresnel(np.array(1.0), eta)
+    np.testing.assert_allclose(img.rgb, (1 - fr) / (1 - f0) + fr * 0.75, rtol=1e-5)
+    img = render.camera_pass(pts, ones, sc.camera, 8, 8, [_gaussian()], None, env)
+    np.testing.assert_allclose(img.rgb, 1.0, rtol=1e-6)
+    _camera(stage, "/Cam", (0.0, 0.0, 5.0), rotate_x=-90.0)  # looking along the horizon, away from the plane
+    sc = scene.load_scene(stage)
+    img = render.camera_pass(pts, ones, sc.camera, 8, 8, None, None, env)
+    assert np.all(img.alpha == 0) and np.allclose(img.rgb, 0.75, rtol=1e-6)
+    img = render.camera_pass(pts, ones, sc.camera, 8, 8, None, None, env, background=False)
+    assert np.all(img.rgb == 0)
+
+
+def test_mirror_reflection_sees_sun_disc_and_blocker():
+    """An orthographic camera 45 degrees from the normal of a mirror-like plane (ior 1.5, B = 0)
+    and a sun of angle 10 degrees in the mirror direction: the reflection is Fr(45) E / Omega;
+    a card out of the camera's view but across the reflected rays of the far left quarter
+    (x < 0, y > 0.5 on the plane) removes it there."""
+    stage = _stage()
+    scene.define_grid_mesh(stage, "/Plane", 4.0, 5, x0=-2.0, y0=-2.0)
+    sun = _distant(stage, "/Sun", 2.0, rotate_x=-45.0)
+    sun.CreateAngleAttr(10.0)
+    _camera(stage, "/Cam", (0.0, -5.0, 5.0), rotate_x=45.0, ortho=True)
+    w, h = 16, 16
+    eta = 1.5
+    omega = 2 * math.pi * (1 - math.cos(math.radians(5.0)))
+    expected = _fresnel(np.array(math.cos(math.radians(45.0))), eta) * 2.0 / omega
+    for blocked in (False, True):
+        if blocked:
+            scene.define_grid_mesh(stage, "/Card", 3.0, 2, z=1.0, x0=-3.0, y0=1.5)
+        sc = scene.load_scene(stage)
+        pts = render.shading_points(sc)
+        img = render.camera_pass(pts, np.zeros((len(pts), 3)), sc.camera, w, h, [_gaussian(ior=eta)],
+                                 lights.specular_targets(sc.lights))
+        assert np.all(img.alpha == 1)
+        p, _ = _plane_hits(sc.camera, w, h, -2.0, 2.0)
+        shade = (p[:, 0] < 0) & (p[:, 1] > 0.5)
+        rgb = img.rgb.reshape(-1, 3)
+        if blocked:
+            assert 0 < shade.sum() < len(shade) and np.all(rgb[shade] == 0)
+            np.testing.assert_allclose(rgb[~shade], expected, rtol=1e-4)
+        else:
+            np.testing.assert_allclose(rgb, expected, rtol=1e-4)
