@@ -5,10 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 
-from . import bake, check, edit, edits_list, fit, simulate
+from . import bake, check, edit, edits_list, fit, mesh, render, simulate
 from .cli import EXIT_CODES_HELP, EXIT_INTERRUPTED, fail
 
-VERBS = (simulate, fit, edit, edits_list, bake, check)
+VERBS = (simulate, fit, edit, edits_list, bake, mesh, render, check)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,157 @@
+"""``subedit render STAGE -o OUT``: render a composed stage's SubEdit materials with the Warp renderer."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from contextlib import ExitStack
+
+from .cli import EXIT_OK, print_json, progress_bar
+
+NAME = "render"
+HELP = "render a stage with its SubEdit materials (EXR, PNG or JPEG per frame)"
+DESCRIPTION = """Render the stage's meshes with their bound SubEdit materials (edit stacks baked in memory)
+under its UsdLux lights, through its camera, with the two-pass subsurface renderer (DESIGN.md
+section 5), on the CPU or a CUDA GPU.
+
+Outputs: OUT may be given several times (e.g. an EXR and a PNG of the same render). .exr files are
+linear, scene-referred lin_rec709_scene with the camera, frame and stage in the header; .png and
+.jpg files are display images through the OpenColorIO studio config's view transform (--display,
+--view). Without -o the render settings' products' productName are used.
+
+Frames: --frames takes usdrecord's specs, comma-separated: 101, 101:110, 101:110x2, 1:2x0.25.
+OUT then needs one frame token: a run of # (####: zero-padded to 4; ####.##: two decimals) or
+%04d. Without --frames the stage's start time code is rendered when it has a time range, else
+its default time.
+
+Camera and image size: --camera, else the render settings' camera, else the first camera;
+--resolution, else the settings' resolution, else 960 wide at the camera's aspect. The
+settings are --settings or the stage's renderSettingsPrimPath."""
+
+
+def resolution(text: str) -> tuple[int, int]:
+    """``WxH`` as two positive integers."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"resolution must be WxH, e.g. 1920x1080, not {text!r}") from None
+    if w < 1 or h < 1:
+        raise argparse.ArgumentTypeError(f"resolution must be positive, not {text!r}")
+    return w, h
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from subedit import images
+
+    views = "; ".join(f"{d}: {', '.join(v)}" for d, v in images.displays_and_views().items())
+    display, view = images.default_display_view()
+    parser.add_argument("stage", help="the stage to render")
+    parser.add_argument("-o", "--output", action="append", metavar="OUT",
+                        help="image to write (.exr, .png, .jpg), with a frame token for several frames; repeatable")
+    parser.add_argument("--frames", metavar="SPEC", help="usdrecord frame spec(s), e.g. 101:110x2 or 1,5,9")
+    parser.add_argument("--prims", nargs="+", metavar="PATH",
+                        help="render only these prims (with the lights, camera and settings they need)")
+    parser.add_argument("--camera", metavar="PRIM", help="camera prim (default: the settings' camera or the first)")
+    parser.add_argument("--settings", metavar="PRIM", help="RenderSettings prim (default: renderSettingsPrimPath)")
+    parser.add_argument("--resolution", type=resolution, metavar="WxH", help="image size in pixels")
+    parser.add_argument("--device", default="cpu", help="Warp device: cpu or cuda (default cpu)")
+    parser.add_argument("--display", help=f"OCIO display for PNG/JPEG (default {display!r})")
+    parser.add_argument("--view", help=f"OCIO view for PNG/JPEG (default {view!r}; views per display: {views})")
+    parser.add_argument("--cutoff", type=float, default=1.0,
+                        help="gather radius in scattering ranges (default 1: the whole profile; less is faster)")
+    parser.add_argument("--dome-samples", type=int, default=128, help="directions per dome light (default 128)")
+    parser.add_argument("--area-samples", type=int, default=16,
+                        help="points per sphere or rect light (default 16)")
+    parser.add_argument("--no-background", action="store_true", help="black where rays miss (not the dome)")
+    parser.add_argument("--half", action="store_true", help="write EXRs as half floats")
+    parser.add_argument("--json", action="store_true", help="print per-frame seconds, shading points and pairs")
+
+
+class FrameBars:
+    """A progress bar per frame, fed by the library's ``progress(frame, done, total)``."""
+
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+        self.frame: object = object()
+        self.stack: ExitStack | None = None
+        self.update = None
+
+    def __call__(self, frame: float | None, done: int, total: int) -> None:
+        if frame != self.frame:
+            self.close()
+            self.frame, self.stack = frame, ExitStack()
+            label = "default time" if frame is None else f"frame {frame:g}"
+            self.update = self.stack.enter_context(progress_bar(f"render {label}", "pass", self.enabled))
+        self.update(done, total)
+
+    def close(self) -> None:
+        if self.stack is not None:
+            self.stack.close()
+            self.stack = None
+
+
+def _outputs(args: argparse.Namespace, stage_path: str, frames: list[float]) -> list[list[str]]:
+    """Per frame, the files to write."""
+    from subedit import frames as frame_specs
+    from subedit import scene
+    from subedit.errors import InputError
+
+    patterns = args.output
+    if not patterns:
+        stage, _ = scene.open_render_stage(stage_path, args.prims, args.camera, args.settings)
+        settings = scene.read_render_settings(stage, args.settings)
+        patterns = [name for name in (settings.products.values() if settings else []) if name]
+        if not patterns:
+            raise InputError(f"{stage_path}: no output: give -o OUT or author a RenderProduct productName")
+    per_pattern = [frame_specs.check_output_pattern(p, frames) for p in patterns]
+    return [list(files) for files in zip(*per_pattern, strict=True)]
+
+
+def _check_options(args: argparse.Namespace) -> None:
+    from subedit import images
+    from subedit.errors import InputError
+
+    if not args.cutoff > 0:
+        raise InputError(f"--cutoff must be positive, not {args.cutoff}")
+    if args.dome_samples < 1 or args.area_samples < 1:
+        raise InputError("--dome-samples and --area-samples must be at least 1")
+    images.resolve_display_view(args.display, args.view)
+
+
+def run(args: argparse.Namespace) -> int:
+    from subedit import frames as frame_specs
+    from subedit import images, shot
+
+    _check_options(args)
+    span = shot.stage_frame_range(args.stage) if args.frames is None else None
+    frames = frame_specs.parse_frames(args.frames, span[0] if span else None)
+    outputs = _outputs(args, args.stage, frames)
+    options = shot.RenderOptions(resolution=args.resolution, device=args.device, dome_samples=args.dome_samples,
+                                 area_samples=args.area_samples, cutoff=args.cutoff,
+                                 background=not args.no_background)
+    times = [None if frame_specs.is_default_time(f) else f for f in frames]
+    records, warned = [], set()
+    bars = FrameBars(enabled=not args.json)
+    try:
+        for frame, files in zip(shot.render_frames(args.stage, times, args.prims, args.camera, args.settings,
+                                                   options, bars), outputs, strict=True):
+            meta = frame.metadata(args.stage)
+            written = [str(images.write_frame(f, frame.image.rgb, meta, args.display, args.view, half=args.half))
+                       for f in files]
+            for w in frame.warnings:
+                if w not in warned:
+                    warned.add(w)
+                    print(f"subedit render: warning: {w}", file=sys.stderr)
+            records.append({"frame": frame.time, "outputs": written, "camera": frame.camera.path,
+                            "resolution": list(frame.resolution), "shading_points": frame.shading_points,
+                            "pairs": frame.pairs, "seconds": frame.seconds, "warnings": frame.warnings})
+            if not args.json:
+                label = "default time" if frame.time is None else f"frame {frame.time:g}"
+                print(f"{label}: {', '.join(written)} ({frame.resolution[0]}x{frame.resolution[1]}, "
+                      f"{frame.shading_points:,} shading points, {frame.pairs:,} pairs, "
+                      f"{frame.seconds['total']:.2f} s on {args.device})")
+    finally:
+        bars.close()
+    if args.json:
+        print_json({"stage": args.stage, "device": args.device, "frames": records})
+    return EXIT_OK
