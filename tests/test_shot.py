@@ -9,6 +9,8 @@ from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, Vt
 from subedit import analytic, capture, edits, fit, render, scene, shot, usd_io, volumes
 from subedit.errors import InputError
 
+from .conftest import run_subedit
+
 # Two wax-like media with ranges of 1-2 mm on a 0.2 mm grid (as tests/test_fit.py).
 DENSE_A = volumes.Medium(sigma_s=(3.0, 3.5, 4.0), sigma_a=(0.8, 1.2, 2.0))
 DENSE_B = volumes.Medium(sigma_s=(4.0, 3.0, 3.0), sigma_a=(2.0, 1.2, 0.8))
@@ -239,3 +241,57 @@ def test_bad_shots_fail_with_one_clear_message(wax_shot, tmp_path):
 
     with pytest.raises(InputError, match="missing.usda: no such file"):
         render(tmp_path / "missing.usda")
+
+
+# ----------------------------------------------------------------------------- subedit render
+def test_render_command_frames_outputs_and_json(wax_shot, tmp_path):
+    """Frame tokens (# and %04d) per frame, an EXR and a PNG from one render, the EXR header, and
+    --json records; then the render settings' product names when -o is left out."""
+    import json
+
+    import OpenImageIO as oiio
+
+    out = tmp_path / "out"
+    result = run_subedit("render", wax_shot, "-o", out / "wax.####.exr", "-o", out / "wax.%04d.png",
+                         "--frames", "101:103x2", "--resolution", "8x6", "--json")
+    assert result.returncode == 0, result.stderr
+    record = json.loads(result.stdout)
+    assert [f["frame"] for f in record["frames"]] == [101.0, 103.0]
+    first = record["frames"][0]
+    assert first["outputs"] == [str(out / "wax.0101.exr"), str(out / "wax.0101.png")]
+    assert first["resolution"] == [8, 6] and first["shading_points"] == 17 * 17 and first["pairs"] > 0
+    assert set(shot.PASSES) <= set(first["seconds"])
+    assert sorted(p.name for p in out.iterdir()) == ["wax.0101.exr", "wax.0101.png", "wax.0103.exr", "wax.0103.png"]
+    spec = oiio.ImageInput.open(str(out / "wax.0103.exr")).spec()
+    assert (spec.width, spec.height) == (8, 6) and spec.getattribute("subedit:frame") == 103.0
+    assert spec.getattribute("subedit:camera") == "/Cam" and spec.getattribute("oiio:ColorSpace") == "lin_rec709_scene"
+
+    def products(stage):
+        settings = UsdRender.Settings.Define(stage, "/Render/Settings")
+        product = UsdRender.Product.Define(stage, "/Render/Beauty")
+        product.CreateProductNameAttr(str(tmp_path / "beauty.#.exr"))
+        settings.CreateProductsRel().SetTargets([product.GetPath()])
+        settings.CreateResolutionAttr(Gf.Vec2i(4, 4))
+        stage.SetMetadata("renderSettingsPrimPath", "/Render/Settings")
+
+    staged = _variant(wax_shot, wax_shot.parent / "products.usda", products)
+    result = run_subedit("render", staged, "--frames", "7")
+    assert result.returncode == 0, result.stderr
+    assert (tmp_path / "beauty.7.exr").is_file() and "frame 7: " in result.stdout
+
+
+def test_render_command_bad_input_exits_2_with_one_line(wax_shot, tmp_path):
+    cases = [
+        (["--frames", "1:3"], "has no frame token (# or %04d) but 3 frames were asked for"),
+        (["--resolution", "12"], "resolution must be WxH"),
+        (["--view", "Nope"], "Nope"),
+        (["--camera", "/Nowhere"], "/Nowhere: camera not found on the stage"),
+    ]
+    for extra, message in cases:
+        result = run_subedit("render", wax_shot, "-o", tmp_path / "x.exr", *extra)
+        assert result.returncode == 2 and message in result.stderr, (extra, result.stderr)
+        assert len(result.stderr.strip().splitlines()) == 1 or "usage:" in result.stderr
+    nocam = _variant(wax_shot, tmp_path / "nocam.usda", lambda s: s.GetPrimAtPath("/Cam").SetActive(False))
+    result = run_subedit("render", nocam, "-o", tmp_path / "x.exr")
+    assert result.returncode == 2 and result.stderr.strip().endswith("nocam.usda: the stage has no camera")
+    assert len(result.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.exr").exists()
