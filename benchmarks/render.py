@@ -1,17 +1,28 @@
-"""The renderer's scattering pass: shading points per second, and B = C E / pi on a lit plane.
+"""The renderer: shading points and frames per second, and image error against cost.
 
-Builds a flat plane of N shading points (a square grid at 0.5 mm spacing in a cm-unit scene)
-under a distant light, with the demo's heterogeneous wax (ranges 3.5-7 mm) or a short-range
-Gaussian profile, and times irradiance and scattering on the Warp device (kernel compilation
-excluded by a warm-up). Prints the interior B / (C E / pi) ratio for the homogeneous case.
+Speed (always): a flat plane of N shading points (a square grid) carrying the demo wax (ranges
+3.5-7 mm), tessellated as ``subedit mesh`` would (edges of ``render.EDGE_FRACTION`` times the
+smallest range), under a distant key light (and, second row, the key plus a 128-sample dome),
+seen by a perspective camera that the plane fills at the given resolution. Geometry and
+materials are uploaded once (``setup``: BVH, hash grid, profile constants); a frame is the three
+passes on resident data: irradiance, scattering, camera rays (no file output), best of several
+runs after a warm-up (kernel compilation excluded).
 
-    python benchmarks/render.py --device cpu --points 1e4
-    python benchmarks/render.py --device cuda --points 1e6
+Accuracy (``--accuracy``): a 48 mm plane of the same wax under an oblique key light, half of it
+shadowed by a card, 640 x 480 pixels. The reference is the finest tessellation (a twelfth of the
+smallest range) with the whole profile gathered; the chart plots the relative RMS image error
+over the plane's pixels against the frame time, for coarser tessellations (whole profile) and for
+gather radii cut below the range (fine tessellation).
+
+    python benchmarks/render.py --device cpu --points 1e5
+    python benchmarks/render.py --device cuda --points 1e5 1e6
+    python benchmarks/render.py --device cpu --accuracy --points   # chart only
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -21,64 +32,194 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 
-from pxr import Usd, UsdGeom, UsdLux  # noqa: E402
-from subedit import analytic, profile, render, scene  # noqa: E402
-from subedit.material import SubEditMaterial  # noqa: E402
+from pxr import Gf, Usd, UsdGeom, UsdLux  # noqa: E402
+from subedit import analytic, lights, render, scene  # noqa: E402
+from subedit.device import resolve_device, wp  # noqa: E402
+
+MPU = 0.001  # millimetre scene units
+OUT = Path(__file__).resolve().parents[1] / "docs" / "benchmarks"
 
 
-def gaussian_material(c: float = 0.8, alpha: float = 2.0, n: int = 32) -> SubEditMaterial:
-    """A homogeneous material with a Gaussian-shaped profile of range ``alpha`` mm."""
-    u = profile.shape_knots(n)
-    s = profile.normalize_shape(np.exp(-((math.sqrt(-2 * math.log(profile.RANGE_EPS)) * u) ** 2) / 2))
-    return SubEditMaterial(albedo=np.full((1, 1, 3), c), range=np.full((1, 1, 3), alpha),
-                           shape=np.broadcast_to(s, (1, 1, 3, n + 1)), max_radius=alpha, pixel_pitch=1.0)
+def wax():
+    return analytic.demo_material(64, 64)
 
 
-def plane_scene(points: int, spacing_mm: float = 0.5):
+def plane_stage(size_mm: float, count: int, aspect: float, dome: bool = False, card: bool = False,
+                key_angle: float = 0.0) -> Usd.Stage:
+    """A ``size_mm`` square plane of ``count x count`` vertices at z = 0, a key light, optionally a
+    dome and a shadowing card, and a perspective camera 1.2 sizes above that the plane fills."""
     stage = Usd.Stage.CreateInMemory()
-    UsdGeom.SetStageMetersPerUnit(stage, 0.01)
+    UsdGeom.SetStageMetersPerUnit(stage, MPU)
     UsdGeom.SetStageUpAxis(stage, "Z")
+    scene.define_grid_mesh(stage, "/Plane", size_mm, count, x0=-size_mm / 2, y0=-size_mm / 2)
+    key = UsdLux.DistantLight.Define(stage, "/Key")
+    key.CreateIntensityAttr(3.0)
+    key.CreateNormalizeAttr(True)
+    if key_angle:
+        key.AddRotateYOp().Set(key_angle)
+    if dome:
+        UsdLux.DomeLight.Define(stage, "/Dome").CreateIntensityAttr(0.3)
+    if card:  # far above the plane (out of scattering range): a straight shadow edge across the middle
+        scene.define_grid_mesh(stage, "/Card", size_mm, 2, z=size_mm, x0=-1.5 * size_mm, y0=-size_mm)
+    cam = UsdGeom.Camera.Define(stage, "/Cam")
+    height = 1.2 * size_mm
+    cam.AddTranslateOp().Set(Gf.Vec3d(0, 0, height))
+    cam.CreateFocalLengthAttr(35.0)
+    aperture = 35.0 * size_mm / height  # the plane's width fills the frame
+    cam.CreateHorizontalApertureAttr(aperture * 0.95)
+    cam.CreateVerticalApertureAttr(aperture * 0.95 / aspect)
+    cam.CreateClippingRangeAttr(Gf.Vec2f(1.0, 10.0 * height))
+    return stage
+
+
+def frame_passes(ds: render.DeviceScene, em, sc, width: int, height: int, env) -> dict[str, float]:
+    """One frame on resident data, timed per pass (device synchronised)."""
+    out = {}
+    t = time.perf_counter()
+    e = ds.irradiance(em)
+    wp.synchronize_device(ds.dev)
+    out["irradiance"] = time.perf_counter() - t
+    t = time.perf_counter()
+    b, _ = ds.scatter(e)
+    wp.synchronize_device(ds.dev)
+    out["scatter"] = time.perf_counter() - t
+    t = time.perf_counter()
+    rgb, _ = ds.camera(b, sc.camera, width, height, None, env)
+    wp.synchronize_device(ds.dev)
+    out["camera"] = time.perf_counter() - t
+    out["frame"] = sum(out.values())
+    return out
+
+
+def setup(stage: Usd.Stage, device: str, cutoff: float = 1.0):
+    sc = scene.load_scene(stage)
+    t = time.perf_counter()
+    pts = render.shading_points(sc, device)
+    materials = [wax()] * len(pts.material_paths)
+    ds = render.DeviceScene(pts, materials, MPU, device, cutoff)
+    wp.synchronize_device(ds.dev)
+    return sc, pts, ds, time.perf_counter() - t
+
+
+def speed(points: int, device: str, width: int, height: int, repeats: int) -> list[dict]:
+    material = wax()
+    spacing = render.EDGE_FRACTION * float(material.range.min())
     count = int(round(math.sqrt(points)))
-    scene.define_grid_mesh(stage, "/Plane", (count - 1) * spacing_mm / 10.0, count)
-    light = UsdLux.DistantLight.Define(stage, "/Sun")
-    light.CreateIntensityAttr(2.5)
-    light.CreateNormalizeAttr(True)
-    return scene.load_scene(stage, require_camera=False)
+    rows = []
+    for dome in (False, True):
+        stage = plane_stage((count - 1) * spacing, count, width / height, dome=dome)
+        sc, pts, ds, t_setup = setup(stage, device)
+        em = lights.emitters(sc.lights)
+        env = lights.environment(sc.lights)
+        frame_passes(ds, em, sc, width, height, env)  # warm-up: compilation, allocations
+        runs = [frame_passes(ds, em, sc, width, height, env) for _ in range(repeats)]
+        best = {k: min(r[k] for r in runs) for k in runs[0]}
+        _, pairs = ds.scatter(ds.irradiance(em))
+        n = len(pts)
+        row = {"device": str(ds.dev), "gpu": wp.get_device(ds.dev).name if ds.dev.is_cuda else "cpu",
+               "shading_points": n, "spacing_mm": spacing, "lights": "key + dome 128" if dome else "key",
+               "emitters": len(em), "resolution": [width, height], "setup_s": t_setup,
+               "pairs_per_point": float(pairs.numpy().mean()), **{f"{k}_s": v for k, v in best.items()},
+               "scatter_points_per_s": n / best["scatter"], "fps": 1.0 / best["frame"]}
+        rows.append(row)
+        print(f"{n:>9,d} points {row['lights']:>15s}  setup {t_setup:7.3f} s"
+              f"  irradiance {best['irradiance'] * 1e3:8.2f} ms"
+              f"  scatter {best['scatter'] * 1e3:8.2f} ms ({row['scatter_points_per_s']:,.0f} points/s,"
+              f" {row['pairs_per_point']:.0f} pairs/point)  camera {best['camera'] * 1e3:7.2f} ms"
+              f"  frame {best['frame'] * 1e3:8.2f} ms = {row['fps']:.1f} fps  on {row['gpu']}", flush=True)
+    return rows
 
 
-def timed(fn, *args, repeats: int = 3):
-    """``fn(*args)`` and its best wall time over ``repeats`` runs."""
-    best = float("inf")
-    for _ in range(repeats):
-        start = time.perf_counter()
-        out = fn(*args)
-        best = min(best, time.perf_counter() - start)
-    return out, best
+def render_image(stage: Usd.Stage, device: str, cutoff: float, width: int, height: int):
+    sc, pts, ds, _ = setup(stage, device, cutoff)
+    em = lights.emitters(sc.lights)
+    frame_passes(ds, em, sc, width, height, None)
+    timing = min((frame_passes(ds, em, sc, width, height, None) for _ in range(2)), key=lambda r: r["frame"])
+    b, _ = ds.scatter(ds.irradiance(em))
+    rgb, alpha = ds.camera(b, sc.camera, width, height)
+    return rgb.numpy().reshape(height, width, 3), alpha.numpy().reshape(height, width), timing["frame"], len(pts)
+
+
+def accuracy(device: str) -> dict:
+    material = wax()
+    smallest = float(material.range.min())
+    size, width, height = 48.0, 640, 480
+
+    def stage_at(spacing: float) -> Usd.Stage:
+        return plane_stage(size, int(round(size / spacing)) + 1, width / height, card=True, key_angle=30.0)
+
+    ref_spacing = smallest / 12
+    ref, alpha, ref_time, ref_points = render_image(stage_at(ref_spacing), device, 1.0, width, height)
+    on = alpha > 0
+    scale = float(ref[on].mean())
+
+    def error(img: np.ndarray) -> float:
+        return float(np.sqrt(np.mean((img[on] - ref[on]) ** 2)) / scale)
+
+    record = {"device": device, "reference": {"spacing_mm": ref_spacing, "points": ref_points, "frame_s": ref_time},
+              "density": [], "cutoff": []}
+    for fraction in (1.5, 1.0, 0.75, render.EDGE_FRACTION, 0.35, 0.25, 0.15):
+        img, _, t, n = render_image(stage_at(fraction * smallest), device, 1.0, width, height)
+        record["density"].append({"edge_over_range": fraction, "points": n, "frame_s": t, "error": error(img)})
+        print(f"density: edge {fraction:5.2f} x smallest range  {n:>7,d} points  frame {t * 1e3:8.1f} ms  "
+              f"error {error(img):.4f}", flush=True)
+    fine = stage_at(0.25 * smallest)
+    for cutoff in (0.15, 0.25, 0.35, 0.5, 0.7, 1.0):
+        img, _, t, n = render_image(fine, device, cutoff, width, height)
+        record["cutoff"].append({"cutoff": cutoff, "points": n, "frame_s": t, "error": error(img)})
+        print(f"cutoff: {cutoff:4.2f} x range  {n:>7,d} points  frame {t * 1e3:8.1f} ms  error {error(img):.4f}",
+              flush=True)
+    return record
+
+
+def chart(record: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    d = record["density"]
+    ax.loglog([r["frame_s"] for r in d], [r["error"] for r in d], "o-", label="tessellation (edge / smallest range)")
+    for r in d:
+        ax.annotate(f"{r['edge_over_range']:g}", (r["frame_s"], r["error"]), textcoords="offset points",
+                    xytext=(4, 4), fontsize=8)
+    c = record["cutoff"]
+    ax.loglog([r["frame_s"] for r in c], [r["error"] for r in c], "s--", label="gather radius (x range), edge 0.25")
+    for r in c:
+        ax.annotate(f"{r['cutoff']:g}", (r["frame_s"], r["error"]), textcoords="offset points", xytext=(4, -10),
+                    fontsize=8)
+    ax.axvline(record["reference"]["frame_s"], color="0.6", lw=0.8, ls=":")
+    ax.set_xlabel(f"frame time (s, {record['device']}: irradiance + scatter + 640x480 camera)")
+    ax.set_ylabel("relative RMS image error")
+    ax.set_title("Renderer: speed against accuracy (demo wax, ranges 3.5-7 mm)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--points", type=float, nargs="+", default=[1e4])
+    parser.add_argument("--points", type=float, nargs="*", default=[1e5])
+    parser.add_argument("--resolution", default="1920x1080")
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--accuracy", action="store_true", help="also chart image error against frame time")
+    parser.add_argument("--out", type=Path, default=OUT, help="folder for the JSON and chart")
     args = parser.parse_args()
-    for n in (int(p) for p in args.points):
-        sc = plane_scene(n)
-        pts = render.shading_points(sc, args.device)
-        for name, material in (("gaussian 2 mm", gaussian_material()),
-                               ("demo wax 3.5-7 mm", analytic.demo_material(64, 64))):
-            render.scatter(pts, np.ones((len(pts.position), 3), np.float32), [material], args.device, 0.01)
-            e, t_irr = timed(render.irradiance, pts, sc.lights, args.device)
-            b, t_sc = timed(render.scatter, pts, e, [material], args.device, sc.meters_per_unit, repeats=2)
-            line = (f"{len(pts.position):>8d} points  {name:18s} irradiance {t_irr * 1e3:8.2f} ms  "
-                    f"scatter {t_sc * 1e3:9.2f} ms  ({len(pts.position) / t_sc:,.0f} points/s) on {args.device}")
-            if material.albedo.shape[:2] == (1, 1):
-                reach = float(material.range.max()) / 10.0
-                p = pts.position
-                size = p[:, 0].max()
-                inner = np.all((p[:, :2] > reach + 0.01) & (p[:, :2] < size - reach - 0.01), axis=1)
-                ratio = b[inner] / (material.albedo[0, 0] * 2.5 / math.pi)
-                line += f"  B/(CE/pi) interior {ratio.min():.4f}..{ratio.max():.4f}"
-            print(line, flush=True)
+    width, height = (int(v) for v in args.resolution.split("x"))
+    dev = resolve_device(args.device)
+    tag = "cpu" if not dev.is_cuda else wp.get_device(dev).name.replace(" ", "_").lower()
+    args.out.mkdir(parents=True, exist_ok=True)
+    rows = [row for n in args.points for row in speed(int(n), args.device, width, height, args.repeats)]
+    if rows:
+        (args.out / f"render_speed_{tag}.json").write_text(json.dumps(rows, indent=2))
+    if args.accuracy:
+        record = accuracy(args.device)
+        (args.out / f"render_accuracy_{tag}.json").write_text(json.dumps(record, indent=2))
+        chart(record, args.out / f"render_speed_accuracy_{tag}.png")
     return 0
 
 

@@ -200,16 +200,35 @@ def test_tessellation_warning():
     sc = scene.load_scene(stage, require_camera=False)
     pts = render.shading_points(sc)
     msgs = render.tessellation_warnings(pts, [_gaussian(alpha=2.0)], MPU)
-    assert "too coarse" in msgs[0] and "0.1 scene units" in msgs[0] and "too peaked" in msgs[1]
+    assert "too coarse" in msgs[0] and "0.1 scene units" in msgs[0] and "off by up to 5.2 %" in msgs[1]
     assert render.tessellation_warnings(pts, [_gaussian(alpha=5.0)], MPU) == []
-    # Edges at a quarter of the range pass the edge rule, but an exponential profile (mean free
-    # path alpha / 9.2) is far too peaked for them; a Gaussian of the same range is fine.
+    # Edges at a quarter of the range: an exponential profile (mean free path alpha / 9.2), whose
+    # energy sits mostly within the point's own disc, is integrated as well as a Gaussian.
     pts = render.shading_points(scene.load_scene(_fine_stage(), require_camera=False))
-    assert render.tessellation_warnings(pts, [_gaussian(alpha=2.0)], MPU) == []
     exp = _homogeneous(0.8, 2.0, math.log(profile.RANGE_EPS) * profile.shape_knots(32))
-    (msg,) = render.tessellation_warnings(pts, [exp], MPU)
-    assert "too peaked" in msg and render.lattice_error(exp, 0.5) > 0.3
-    assert render.lattice_error(_gaussian(alpha=2.0), 0.5) < 0.002
+    for mat in (_gaussian(alpha=2.0), exp):
+        assert render.tessellation_warnings(pts, [mat], MPU) == []
+        assert render.lattice_error(mat, 0.5) < 0.02
+
+
+def test_quadrature_converges_on_peaked_profiles():
+    """The scatter kernel's quadrature on a flat, uniformly lit plane (B = C E / pi), for the
+    exponential profile whose vertex-sampled sum is 3.5x too large at half-range spacing: the
+    kernel agrees with lattice_error's host evaluation of the same rule (to float32 and the
+    plane's finite size, 0.5 %), and the error falls with the spacing."""
+    exp = _homogeneous(0.8, 2.0, math.log(profile.RANGE_EPS) * profile.shape_knots(32))
+    errors = []
+    for count in (21, 41):  # 1 mm and 0.5 mm spacing over a 20 mm plane
+        stage = _stage()
+        scene.define_grid_mesh(stage, "/Plane", 2.0, count)
+        pts = render.shading_points(scene.load_scene(stage, require_camera=False))
+        b = render.scatter(pts, np.ones((len(pts), 3)), [exp], "cpu", MPU)
+        centre = np.argmin(np.linalg.norm(pts.position[:, :2] - 1.0, axis=1))
+        err = float(b[centre, 0] * math.pi / 0.8 - 1.0)
+        spacing = 20.0 / (count - 1)
+        assert abs(abs(err) - render.lattice_error(exp, spacing, texels=1)) < 0.005
+        errors.append(abs(err))
+    assert errors[1] < errors[0] < 0.05
 
 
 def _fine_stage():

@@ -92,9 +92,12 @@ def test_render_matches_the_captures_measured_transport(tmp_path):
     range), seen from above with a pixel on every vertex: the image matches the direct sum
     B_o = 1/pi sum_j Rd_meas(j, o) E_j A_j of the capture itself.
 
-    Tolerance per pixel: 3 sigma of the noise in the measured sum (its relative std is
+    Compared where the light arrives only by scattering (the shadowed pixels, E_o = 0): there
+    both are plain sums over lit neighbours. (A lit pixel's own term differs by design: the
+    renderer integrates its profile over the vertex's area, the capture holds one value per
+    pixel.) Tolerance per pixel: 3 sigma of the noise in the measured sum (its relative std is
     0.05 sqrt(sum t_j^2) / sum t_j, from the capture's own terms t_j) plus the fit's reported
-    average stored-material error (the model's systematic part), where B is at least 3 % of its
+    average stored-material error (the model's systematic part), where B is at least 1 % of its
     maximum (below that, B is the far tails the range cut-off drops, DESIGN.md section 3). The
     energy carried into the shadow, the pattern's signature, is within the average error."""
     truth = analytic.blended_material(analytic.marble_pattern(H, W, seed=2), DENSE_A, DENSE_B, max_radius=RS,
@@ -124,12 +127,12 @@ def test_render_matches_the_captures_measured_transport(tmp_path):
     direct = _direct_sum(tensor, weight).reshape(H, W, 3)
     noise = NOISE * np.sqrt(_direct_sum(tensor, weight, 2)).reshape(H, W, 3) / np.maximum(direct, 1e-30)
     seen = frame.image.alpha[..., None] > 0  # the last row and column fall off the mesh by the nudge
-    use = seen & (direct >= 0.03 * direct.max())
-    assert use.sum() > 0.5 * W * H * 3  # the lit half and the band the light scatters into
+    shadow = seen & (pts[:, 0] < cut).reshape(H, W, 1)
+    use = shadow & (direct >= 0.01 * direct.max())
+    assert use.sum() >= 2 * 3 * (H - 1)  # the band within reach of the shadow's edge, every row and channel
     tolerance = 3 * noise + result.error[1]
     assert np.all(np.abs(img / np.where(use, direct, 1) - 1)[use] <= tolerance[use])
 
-    shadow = seen & (pts[:, 0] < cut).reshape(H, W, 1)
     a = area.reshape(H, W, 1)
     carried = (img * a * shadow).sum(axis=(0, 1)) / (direct * a * shadow).sum(axis=(0, 1))
     assert np.all(carried > 0) and np.all(np.abs(carried - 1) <= result.error[1])

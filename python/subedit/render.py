@@ -13,8 +13,18 @@
 
        B(x_o) = 1/pi sum_j Rd(x_j, x_o) E_j A_j,   Rd(x_j, x_o) = sqrt(P_j(r) P_o(r))   (paper eq. 3-4)
 
-   over the neighbours ``j`` within range (a ``wp.HashGrid``), the point itself included
-   (``r = 0``). ``P(r) = C / alpha^2 S(r / alpha)`` (paper eq. 10), ``S`` interpolated in the
+   over the neighbours ``j`` within range (a ``wp.HashGrid``), the point itself included.
+   **Quadrature**: each shading point stands for a disc of its area ``A`` (radius
+   ``rho = sqrt(A / pi)``). Sampling peaked profiles (dipole-like, most energy within a fraction
+   of a millimetre) at the vertices alone overestimates ``B`` several times over at edges of half
+   the range, so the point's own term is its disc's exact energy ``E_o C G(rho / alpha)``
+   (``G(u) = 2 pi int_0^u S v dv`` in closed form per log-linear segment), neighbours nearer than
+   :data:`NEAR_DISCS` disc radii are averaged over their disc with the four-point degree-3 disc
+   rule (radius of the pair's mean area, so ``Rd A_o A_j`` stays symmetric), farther ones sampled
+   at their centre. On a flat lattice this integrates the profile to within 4 % at half the range,
+   3 % at a quarter and 1 % at an eighth (:func:`lattice_error`; sampling every point at its
+   centre makes the demo wax's sum 2.4 to 3.8 times too large at edges of half the smallest range).
+   ``P(r) = C / alpha^2 S(r / alpha)`` (paper eq. 10), ``S`` interpolated in the
    log domain between its ``n + 1`` knots and zero beyond ``alpha``, exactly as
    :func:`subedit.profile.eval_params_profile`. Each point's ``(C, alpha, S)`` is the
    **nearest texel** of its material at its ``st`` (texel ``(x, y)`` covers
@@ -56,11 +66,16 @@ SHADOW_EPS = 1.0e-4
 #: Tessellation rule: mean edge length at most this fraction of the smallest scattering range.
 EDGE_FRACTION = 0.5
 
-#: Largest tolerated relative error of the scattering sum on a flat lattice (tessellation_warnings).
-LATTICE_TOLERANCE = 0.02
+#: Largest tolerated relative error of the scattering sum on a flat lattice (tessellation_warnings): the
+#: quadrature's worst case at EDGE_FRACTION edges is 4 % (module notes), below the fits' own 2-9 % error.
+LATTICE_TOLERANCE = 0.05
 
 #: Hash-grid cells per axis.
 GRID_DIM = 128
+
+#: Neighbours nearer than this many disc radii (rho = sqrt(A / pi)) are integrated over their disc
+#: (four-point rule), farther ones sampled at their centre (scatter_kernel; lattice_error).
+NEAR_DISCS = 4.0
 
 #: ln 0 for the profile kernels: exp(0.5 LOG_ZERO + anything finite) underflows to 0.
 LOG_ZERO = -1.0e30
@@ -267,6 +282,62 @@ def log_profile_rgb(log_norm: wp.array(dtype=wp.vec3), inv_alpha: wp.array(dtype
                    log_profile_value(c[2], a[2], log_shape, base + 2 * (n + 1), n, r_mm))
 
 
+@wp.func
+def expm1_over_x(x: float) -> float:
+    """(e^x - 1) / x, stable at x -> 0 (profile._expm1_over_x)."""
+    if wp.abs(x) < 1.0e-4:
+        return 1.0 + x / 2.0 + x * x / 6.0
+    return (wp.exp(x) - 1.0) / x
+
+
+@wp.func
+def moment1_factor(x: float) -> float:
+    """int_0^1 e^(x t) t dt = (e^x (x - 1) + 1) / x^2, stable at x -> 0 (profile._moment1_factor)."""
+    if wp.abs(x) < 1.0e-3:
+        return 0.5 + x / 3.0 + x * x / 8.0 + x * x * x / 30.0
+    return (wp.exp(x) * (x - 1.0) + 1.0) / (x * x)
+
+
+@wp.func
+def disc_energy(log_shape: wp.array(dtype=float), base: int, n: int, u: float) -> float:
+    """G(u) = 2 pi int_0^u S(v) v dv: the fraction of a profile's energy within u ranges of the entry
+    point (1 at u >= 1 for a normalised shape), in closed form per log-linear segment
+    (profile.segment_moments: e^a L (v0 E1(s) + L E2(s)) over a segment of length L from v0)."""
+    h = 1.0 / float(n)
+    total = float(0.0)
+    for k in range(n):
+        v0 = float(k) * h
+        if v0 >= u:
+            break
+        a = log_shape[base + k]
+        s = log_shape[base + k + 1] - a
+        length = wp.min(h, u - v0)
+        s = s * length / h  # the log-linear piece over the part of the segment inside u
+        total = total + wp.exp(a) * length * (v0 * expm1_over_x(s) + length * moment1_factor(s))
+    return 2.0 * wp.pi * total
+
+
+@wp.kernel
+def self_energy_kernel(area: wp.array(dtype=float), shape_base: wp.array(dtype=wp.int32),
+                       material: wp.array(dtype=wp.int32), segments: wp.array(dtype=wp.int32),
+                       log_norm: wp.array(dtype=wp.vec3), inv_alpha: wp.array(dtype=wp.vec3),
+                       log_shape: wp.array(dtype=float), mm_per_unit: float, out: wp.array(dtype=wp.vec3)):
+    """int_disc P dA = C G(rho / a) over the point's own disc of area A (radius rho = sqrt(A / pi), mm):
+    the energy a point's own irradiance scatters out within its area (the scattering sum's self term,
+    exact where a lattice sample P(0) A would not be: peaked profiles concentrate energy near r = 0)."""
+    i = wp.tid()
+    n = segments[material[i]]
+    rho = wp.sqrt(area[i] / wp.pi) * mm_per_unit
+    a = inv_alpha[i]
+    c = log_norm[i]
+    base = shape_base[i]
+    e = wp.vec3(0.0)
+    for ch in range(3):
+        albedo = wp.exp(c[ch]) / (a[ch] * a[ch])  # C = e^(ln(C / a^2)) a^2
+        e[ch] = albedo * disc_energy(log_shape, base + ch * (n + 1), n, wp.min(rho * a[ch], 1.0))
+    out[i] = e
+
+
 @wp.kernel
 def point_constants(texel: wp.array(dtype=wp.int32), material: wp.array(dtype=wp.int32),
                     scale: wp.array(dtype=float), albedo: wp.array(dtype=wp.vec3), rng: wp.array(dtype=wp.vec3),
@@ -293,16 +364,26 @@ def profile_kernel(shape_base: wp.array(dtype=wp.int32), material: wp.array(dtyp
     out[i] = wp.vec3(wp.exp(lp[0]), wp.exp(lp[1]), wp.exp(lp[2]))
 
 
+@wp.func
+def pair_rd(log_norm: wp.array(dtype=wp.vec3), inv_alpha: wp.array(dtype=wp.vec3), log_shape: wp.array(dtype=float),
+            o: int, bo: int, no: int, j: int, bj: int, nj: int, r_mm: float) -> wp.vec3:
+    """Rd = sqrt(P_o(r) P_j(r)) = exp((ln P_o + ln P_j) / 2) per channel (paper eq. 4)."""
+    lo = log_profile_rgb(log_norm, inv_alpha, log_shape, o, bo, no, r_mm)
+    lj = log_profile_rgb(log_norm, inv_alpha, log_shape, j, bj, nj, r_mm)
+    return wp.vec3(wp.exp(0.5 * (lo[0] + lj[0])), wp.exp(0.5 * (lo[1] + lj[1])), wp.exp(0.5 * (lo[2] + lj[2])))
+
+
 @wp.kernel
 def scatter_kernel(grid: wp.uint64, position: wp.array(dtype=wp.vec3), e: wp.array(dtype=wp.vec3),
                    area: wp.array(dtype=float), material: wp.array(dtype=wp.int32),
                    shape_base: wp.array(dtype=wp.int32), segments: wp.array(dtype=wp.int32),
                    log_norm: wp.array(dtype=wp.vec3), inv_alpha: wp.array(dtype=wp.vec3),
-                   log_shape: wp.array(dtype=float), radius: wp.array(dtype=float), mm_per_unit: float,
+                   log_shape: wp.array(dtype=float), radius: wp.array(dtype=float),
+                   self_energy: wp.array(dtype=wp.vec3), mm_per_unit: float,
                    out: wp.array(dtype=wp.vec3), pairs: wp.array(dtype=wp.int32)):
-    """B(x_o) = 1/pi sum_j sqrt(P_j(r) P_o(r)) E_j A_j over j within x_o's range, itself
-    included (paper eq. 3-4; Jensen and Buhler 2002); r and A in mm, mm^2. The square root is
-    taken in the log domain, exp((ln P_j + ln P_o) / 2): one exp per channel and pair."""
+    """B(x_o) = 1/pi [sum_{j != o} Rd(o, j) E_j A_j + E_o int_disc P_o dA] over j within x_o's range,
+    Rd = sqrt(P_j(r) P_o(r)) (paper eq. 3-4; Jensen and Buhler 2002), averaged over j's disc for
+    near neighbours (module notes, quadrature); r and A in mm, mm^2."""
     tid = wp.tid()
     o = wp.hash_grid_point_id(grid, tid)
     p = position[o]
@@ -315,12 +396,27 @@ def scatter_kernel(grid: wp.uint64, position: wp.array(dtype=wp.vec3), e: wp.arr
     query = wp.hash_grid_query(grid, p, query_r)
     j = int(0)
     while wp.hash_grid_query_next(query, j):
+        if j == o:
+            acc = acc + wp.cw_mul(self_energy[o], e[o])
+            count += 1
+            continue
         d = wp.length(position[j] - p)
         if d <= query_r:
             r_mm = d * mm_per_unit
-            lo = log_profile_rgb(log_norm, inv_alpha, log_shape, o, bo, no, r_mm)
-            lj = log_profile_rgb(log_norm, inv_alpha, log_shape, j, shape_base[j], segments[material[j]], r_mm)
-            rd = wp.vec3(wp.exp(0.5 * (lo[0] + lj[0])), wp.exp(0.5 * (lo[1] + lj[1])), wp.exp(0.5 * (lo[2] + lj[2])))
+            bj = shape_base[j]
+            nj = segments[material[j]]
+            rho = wp.sqrt((area[o] + area[j]) / (2.0 * wp.pi)) * mm_per_unit
+            rd = wp.vec3(0.0)
+            if r_mm < NEAR_DISCS * rho:
+                # j's disc (of the pair's mean area, so the weight stays symmetric) by the degree-3
+                # four-point disc rule: points rho / sqrt(2) from its centre, along and across o-j.
+                q = rho * 0.70710678
+                rd = 0.25 * (pair_rd(log_norm, inv_alpha, log_shape, o, bo, no, j, bj, nj, r_mm + q)
+                             + pair_rd(log_norm, inv_alpha, log_shape, o, bo, no, j, bj, nj, wp.abs(r_mm - q))
+                             + 2.0 * pair_rd(log_norm, inv_alpha, log_shape, o, bo, no, j, bj, nj,
+                                             wp.sqrt(r_mm * r_mm + q * q)))
+            else:
+                rd = pair_rd(log_norm, inv_alpha, log_shape, o, bo, no, j, bj, nj, r_mm)
             acc = acc + wp.cw_mul(rd, e[j]) * (area[j] * area_scale)
             count += 1
     out[o] = acc / wp.pi
@@ -489,6 +585,11 @@ class DeviceScene:
             self.radius = wp.zeros(len(points), dtype=float, device=dev)
             wp.launch(point_radius, dim=len(points), device=dev,
                       inputs=[self.inv_alpha, float(cutoff), self.mm_per_unit], outputs=[self.radius])
+            self.self_energy = wp.zeros(len(points), dtype=wp.vec3, device=dev)
+            wp.launch(self_energy_kernel, dim=len(points), device=dev,
+                      inputs=[self.area, self.shape_base, self.material, self.segments, self.log_norm,
+                              self.inv_alpha, self.log_shape, self.mm_per_unit],
+                      outputs=[self.self_energy])
             self.grid = wp.HashGrid(GRID_DIM, GRID_DIM, GRID_DIM, device=dev)
             self.grid.build(self.mesh.points, cutoff * self.max_range_mm / self.mm_per_unit)
 
@@ -552,7 +653,8 @@ class DeviceScene:
         pairs = wp.zeros(len(self.points), dtype=wp.int32, device=self.dev)
         wp.launch(scatter_kernel, dim=len(self.points), device=self.dev,
                   inputs=[self.grid.id, self.mesh.points, e, self.area, self.material, self.shape_base,
-                          self.segments, self.log_norm, self.inv_alpha, self.log_shape, self.radius, self.mm_per_unit],
+                          self.segments, self.log_norm, self.inv_alpha, self.log_shape, self.radius,
+                          self.self_energy, self.mm_per_unit],
                   outputs=[out, pairs])
         return out, pairs
 
@@ -650,13 +752,16 @@ def camera_pass(points: ShadingPoints, b: np.ndarray, camera, width: int, height
 def lattice_error(material: SubEditMaterial, spacing_mm: float, texels: int = 8) -> float:
     """Largest relative error of the scattering sum on a regular grid of ``spacing_mm``: for the
     ``texels`` texels of smallest range and of most peaked shape (largest ``S(0)``), every channel,
-    ``|sum_lattice P(|x|) h^2 / C - 1|`` (the scatter pass's quadrature of ``2 pi int P r dr = C``
-    on a flat, uniformly lit plane), in the material's own distances times ``scale``."""
+    ``|sum / C - 1|`` where ``sum`` is the scatter pass's quadrature of ``2 pi int P r dr = C`` on a
+    flat, uniformly lit plane (module notes: the point's own disc exactly, near neighbours by the
+    four-point disc rule, far ones at their centre), in the material's own distances times ``scale``."""
     alpha = material.range.reshape(-1, 3) * material.scale
     s0 = material.shape[..., 0].reshape(-1, 3)
     pick = np.unique(np.concatenate([np.argsort(alpha.min(axis=1))[:texels], np.argsort(-s0.max(axis=1))[:texels]]))
     worst = 0.0
     h = float(spacing_mm)
+    rho = h / math.sqrt(math.pi)
+    q = rho / math.sqrt(2.0)
     for t in pick:
         y, x = divmod(int(t), material.width)
         for c in range(3):
@@ -666,18 +771,26 @@ def lattice_error(material: SubEditMaterial, spacing_mm: float, texels: int = 8)
                 continue
             g = np.arange(-k, k + 1) * h
             r = np.hypot(*np.meshgrid(g, g)).ravel()
-            p = profile.eval_params_profile(material.albedo[y, x, c], material.range[y, x, c],
-                                            material.shape[y, x, c], r / material.scale) / material.scale**2
-            worst = max(worst, abs(float(p.sum()) * h * h / float(material.albedo[y, x, c]) - 1.0))
+            r = r[r > 0]
+            albedo, shape, rng = float(material.albedo[y, x, c]), material.shape[y, x, c], material.range[y, x, c]
+
+            def p(radius, albedo=albedo, rng=rng, shape=shape):
+                return profile.eval_params_profile(albedo, rng, shape, radius / material.scale)
+
+            near = r < NEAR_DISCS * rho
+            disc = 0.25 * (p(r + q) + p(np.abs(r - q)) + 2.0 * p(np.sqrt(r * r + q * q)))
+            total = float(np.where(near, disc, p(r)).sum()) * h * h / material.scale**2
+            total += albedo * float(profile.disc_energy(shape, min(rho / a, 1.0)))
+            worst = max(worst, abs(total / albedo - 1.0))
     return worst
 
 
 def tessellation_warnings(points: ShadingPoints, materials: list[SubEditMaterial], meters_per_unit: float
                           ) -> list[str]:
-    """Messages for a tessellation too coarse for the scattering. Two tests: the mean edge above :data:`EDGE_FRACTION`
-    of the smallest range (scene units), and, since that rule alone lets peaked profiles through (an exponential
-    of range 2 mm, mean free path 0.22 mm, is off by 40 % at 0.5 mm spacing), :func:`lattice_error` at the
-    vertex spacing ``sqrt(median area)`` above :data:`LATTICE_TOLERANCE`."""
+    """Messages for a tessellation too coarse for the scattering. Two tests: the mean edge above
+    :data:`EDGE_FRACTION` of the smallest range (scene units; finer detail of ``B`` cannot be shown
+    between vertices), and :func:`lattice_error` at the vertex spacing ``sqrt(median area)`` above
+    :data:`LATTICE_TOLERANCE` (the scattering sum itself is inaccurate)."""
     msgs = []
     mm_per_unit = meters_per_unit * 1000.0
     smallest = min(float(m.range.min()) * m.scale for m in materials) / mm_per_unit
@@ -692,7 +805,7 @@ def tessellation_warnings(points: ShadingPoints, materials: list[SubEditMaterial
         if err > LATTICE_TOLERANCE:
             name = points.material_paths[k] if k < len(points.material_paths) else k
             msgs.append(f"material {name}: at the vertex spacing of about {spacing_mm:.3g} mm the scattering "
-                        f"sum is off by up to {100 * err:.1f} % of the albedo (the profile is too peaked for "
-                        f"the spacing); refine the mesh until it is below {100 * LATTICE_TOLERANCE:g} %")
+                        f"sum is off by up to {100 * err:.1f} % of the albedo; refine the mesh until it is below "
+                        f"{100 * LATTICE_TOLERANCE:g} %")
     return msgs
 
