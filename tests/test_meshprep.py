@@ -217,6 +217,19 @@ def test_units_set_meters_per_unit_and_scale_the_target(tmp_path, units, radius)
     assert extent[1] == pytest.approx([radius] * 3, rel=0.02)  # points kept in the input's units
 
 
+def test_scale_resizes_the_input_before_remeshing(tmp_path):
+    """--scale 0.25 on a sphere of radius 40: the layer holds a sphere of radius 10 remeshed to the
+    asked edge, so the vertex count is that of the small sphere, not of the large one."""
+    path = save(tmp_path / "big.obj", *sphere(40.0))
+    small = meshprep.prepare_mesh(save(tmp_path / "small.obj", *sphere(10.0)), tmp_path / "a.usda", edge_length_mm=2.0)
+    scaled = meshprep.prepare_mesh(path, tmp_path / "b.usda", edge_length_mm=2.0, scale=0.25)
+    _, mesh = read_layer(tmp_path / "b.usda")
+    assert np.array(mesh.GetExtentAttr().Get())[1] == pytest.approx([10.0] * 3, rel=0.02)
+    assert scaled.vertices_after == pytest.approx(small.vertices_after, rel=0.1)
+    with pytest.raises(InputError, match="scale must be a positive number"):
+        meshprep.prepare_mesh(path, tmp_path / "c.usda", edge_length_mm=2.0, scale=0.0)
+
+
 @pytest.mark.parametrize("scale", [1.0, 0.5])
 def test_for_material_takes_edge_fraction_of_the_smallest_range(tmp_path, small_material, scale):
     material = dataclasses.replace(small_material, scale=scale)

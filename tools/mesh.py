@@ -35,6 +35,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="texture coordinates (default: box)")
     parser.add_argument("--units", choices=("mm", "cm", "m"), default="mm",
                         help="units of the input's coordinates, kept in the output (default: mm)")
+    parser.add_argument("--scale", type=float, default=1.0,
+                        help="multiply the input's coordinates first (e.g. 0.25: pymeshlab's sample bunny at its real "
+                             "15.6 cm with --units m); the edge length applies to the scaled mesh")
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
 
 
@@ -43,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
 
     with progress_bar("mesh", "step", enabled=not args.json) as progress:
         result = meshprep.prepare_mesh(args.input, args.output, edge_length_mm=args.edge_length,
-                                       material=args.for_material, uv=args.uv, units=args.units, progress=progress)
+                                       material=args.for_material, uv=args.uv, units=args.units, progress=progress,
+                                       scale=args.scale)
     for note in result.warnings:
         print(f"subedit mesh: warning: {note}", file=sys.stderr)
     if args.json:

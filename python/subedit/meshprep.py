@@ -535,11 +535,14 @@ def _parameterise(ms: pymeshlab.MeshSet, uv: str) -> tuple[pymeshlab.MeshSet, np
 
 def prepare_mesh(source: str | os.PathLike, output: str | os.PathLike, edge_length_mm: float | None = None,
                  material: str | os.PathLike | None = None, uv: str = "box", units: str = "mm",
-                 name: str | None = None, progress: Callable[[int, int], None] | None = None) -> MeshResult:
+                 name: str | None = None, progress: Callable[[int, int], None] | None = None,
+                 scale: float = 1.0) -> MeshResult:
     """Load, clean, remesh, parameterise and write ``source`` as the USD mesh layer ``output``.
 
     Exactly one of ``edge_length_mm`` (the target, mm) and ``material`` (a SubEdit material layer
     whose smallest range sets it) is given; ``units`` are the input's (and the output's) units.
+    ``scale`` multiplies the input's coordinates first (pymeshlab's uniform scaling filter), for
+    inputs not modelled at real size; the edge length applies to the scaled mesh.
     ``progress(done, total)`` is called after each of the :data:`STEPS`.
     """
     source, output = Path(source), Path(output)
@@ -557,8 +560,12 @@ def prepare_mesh(source: str | os.PathLike, output: str | os.PathLike, edge_leng
         if progress is not None:
             progress(next(step), len(STEPS))
 
+    if not (math.isfinite(scale) and scale > 0):
+        raise InputError(f"scale must be a positive number, not {scale}")
     start = time.perf_counter()
     ms = load_mesh(source)
+    if scale != 1.0:
+        ms.compute_matrix_from_scaling_or_normalization(axisx=scale, uniformflag=True)
     points, faces = _arrays(ms.current_mesh())
     before = (len(points), len(faces), mean_edge_length(points, faces) * mm_per_unit)
     done("load", start)
