@@ -200,7 +200,7 @@ def test_tessellation_warning():
     sc = scene.load_scene(stage, require_camera=False)
     pts = render.shading_points(sc)
     msgs = render.tessellation_warnings(pts, [_gaussian(alpha=2.0)], MPU)
-    assert "too coarse" in msgs[0] and "0.1 scene units" in msgs[0] and "off by up to 5.2 %" in msgs[1]
+    assert "too coarse" in msgs[0] and "0.1 scene units" in msgs[0] and "off by up to 5.1 %" in msgs[1]
     assert render.tessellation_warnings(pts, [_gaussian(alpha=5.0)], MPU) == []
     # Edges at a quarter of the range: an exponential profile (mean free path alpha / 9.2), whose
     # energy sits mostly within the point's own disc, is integrated as well as a Gaussian.

@@ -19,11 +19,12 @@
    of a millimetre) at the vertices alone overestimates ``B`` several times over at edges of half
    the range, so the point's own term is its disc's exact energy ``E_o C G(rho / alpha)``
    (``G(u) = 2 pi int_0^u S v dv`` in closed form per log-linear segment), neighbours nearer than
-   :data:`NEAR_DISCS` disc radii are averaged over their disc with the four-point degree-3 disc
+   :data:`NEAR_DISCS` disc radii are averaged over their disc with the seven-point degree-5 disc
    rule (radius of the pair's mean area, so ``Rd A_o A_j`` stays symmetric), farther ones sampled
-   at their centre. On a flat lattice this integrates the profile to within 4 % at half the range,
-   3 % at a quarter and 1 % at an eighth (:func:`lattice_error`; sampling every point at its
-   centre makes the demo wax's sum 2.4 to 3.8 times too large at edges of half the smallest range).
+   at their centre. On a flat lattice with edges of half the smallest range this integrates the
+   demo wax's profiles to within 3 % (1 % at a quarter; :func:`lattice_error`), where sampling
+   every point at its centre makes the sum 2.4 to 3.8 times too large; profiles fitted to
+   simulated captures, whose first segment holds the capture pixel's spike, reach 4-9 %.
    ``P(r) = C / alpha^2 S(r / alpha)`` (paper eq. 10), ``S`` interpolated in the
    log domain between its ``n + 1`` knots and zero beyond ``alpha``, exactly as
    :func:`subedit.profile.eval_params_profile`. Each point's ``(C, alpha, S)`` is the
@@ -66,15 +67,15 @@ SHADOW_EPS = 1.0e-4
 #: Tessellation rule: mean edge length at most this fraction of the smallest scattering range.
 EDGE_FRACTION = 0.5
 
-#: Largest tolerated relative error of the scattering sum on a flat lattice (tessellation_warnings): the
-#: quadrature's worst case at EDGE_FRACTION edges is 4 % (module notes), below the fits' own 2-9 % error.
+#: Largest tolerated relative error of the scattering sum on a flat lattice (tessellation_warnings): above
+#: the quadrature's 3 % at EDGE_FRACTION edges for smooth profiles (module notes), below the fits' 2-9 %.
 LATTICE_TOLERANCE = 0.05
 
 #: Hash-grid cells per axis.
 GRID_DIM = 128
 
 #: Neighbours nearer than this many disc radii (rho = sqrt(A / pi)) are integrated over their disc
-#: (four-point rule), farther ones sampled at their centre (scatter_kernel; lattice_error).
+#: (seven-point rule), farther ones sampled at their centre (scatter_kernel; lattice_error).
 NEAR_DISCS = 4.0
 
 #: ln 0 for the profile kernels: exp(0.5 LOG_ZERO + anything finite) underflows to 0.
@@ -406,17 +407,19 @@ def scatter_kernel(grid: wp.uint64, position: wp.array(dtype=wp.vec3), e: wp.arr
             bj = shape_base[j]
             nj = segments[material[j]]
             rho = wp.sqrt((area[o] + area[j]) / (2.0 * wp.pi)) * mm_per_unit
-            rd = wp.vec3(0.0)
+            rd = pair_rd(log_norm, inv_alpha, log_shape, o, bo, no, j, bj, nj, r_mm)
             if r_mm < NEAR_DISCS * rho:
-                # j's disc (of the pair's mean area, so the weight stays symmetric) by the degree-3
-                # four-point disc rule: points rho / sqrt(2) from its centre, along and across o-j.
-                q = rho * 0.70710678
-                rd = 0.25 * (pair_rd(log_norm, inv_alpha, log_shape, o, bo, no, j, bj, nj, r_mm + q)
-                             + pair_rd(log_norm, inv_alpha, log_shape, o, bo, no, j, bj, nj, wp.abs(r_mm - q))
-                             + 2.0 * pair_rd(log_norm, inv_alpha, log_shape, o, bo, no, j, bj, nj,
-                                             wp.sqrt(r_mm * r_mm + q * q)))
-            else:
-                rd = pair_rd(log_norm, inv_alpha, log_shape, o, bo, no, j, bj, nj, r_mm)
+                # j's disc (of the pair's mean area, so the weight stays symmetric) by the seven-point
+                # degree-5 disc rule: its centre (1/4) and six points at rho sqrt(2/3) (1/8 each),
+                # whose distances from o are r +- q and sqrt(r^2 + q^2 +- r q) (twice each).
+                q = rho * 0.81649658
+                across_far = wp.sqrt(r_mm * r_mm + q * q + r_mm * q)
+                across_near = wp.sqrt(r_mm * r_mm + q * q - r_mm * q)
+                rd = 0.25 * rd + 0.125 * (
+                    pair_rd(log_norm, inv_alpha, log_shape, o, bo, no, j, bj, nj, r_mm + q)
+                    + pair_rd(log_norm, inv_alpha, log_shape, o, bo, no, j, bj, nj, wp.abs(r_mm - q))) + 0.25 * (
+                    pair_rd(log_norm, inv_alpha, log_shape, o, bo, no, j, bj, nj, across_far)
+                    + pair_rd(log_norm, inv_alpha, log_shape, o, bo, no, j, bj, nj, across_near))
             acc = acc + wp.cw_mul(rd, e[j]) * (area[j] * area_scale)
             count += 1
     out[o] = acc / wp.pi
@@ -754,14 +757,14 @@ def lattice_error(material: SubEditMaterial, spacing_mm: float, texels: int = 8)
     ``texels`` texels of smallest range and of most peaked shape (largest ``S(0)``), every channel,
     ``|sum / C - 1|`` where ``sum`` is the scatter pass's quadrature of ``2 pi int P r dr = C`` on a
     flat, uniformly lit plane (module notes: the point's own disc exactly, near neighbours by the
-    four-point disc rule, far ones at their centre), in the material's own distances times ``scale``."""
+    seven-point disc rule, far ones at their centre), in the material's own distances times ``scale``."""
     alpha = material.range.reshape(-1, 3) * material.scale
     s0 = material.shape[..., 0].reshape(-1, 3)
     pick = np.unique(np.concatenate([np.argsort(alpha.min(axis=1))[:texels], np.argsort(-s0.max(axis=1))[:texels]]))
     worst = 0.0
     h = float(spacing_mm)
     rho = h / math.sqrt(math.pi)
-    q = rho / math.sqrt(2.0)
+    q = rho * math.sqrt(2.0 / 3.0)
     for t in pick:
         y, x = divmod(int(t), material.width)
         for c in range(3):
@@ -778,7 +781,8 @@ def lattice_error(material: SubEditMaterial, spacing_mm: float, texels: int = 8)
                 return profile.eval_params_profile(albedo, rng, shape, radius / material.scale)
 
             near = r < NEAR_DISCS * rho
-            disc = 0.25 * (p(r + q) + p(np.abs(r - q)) + 2.0 * p(np.sqrt(r * r + q * q)))
+            disc = 0.25 * p(r) + 0.125 * (p(r + q) + p(np.abs(r - q))) + 0.25 * (
+                p(np.sqrt(r * r + q * q + r * q)) + p(np.sqrt(r * r + q * q - r * q)))
             total = float(np.where(near, disc, p(r)).sum()) * h * h / material.scale**2
             total += albedo * float(profile.disc_energy(shape, min(rho / a, 1.0)))
             worst = max(worst, abs(total / albedo - 1.0))
