@@ -8,8 +8,9 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.subedit-installed
 SOURCES := setup.cfg pyproject.toml $(shell find python tools schemas -type f -not -path '*/__pycache__/*')
 DEMO   := build/demo
+DEVICE ?= cpu
 
-.PHONY: demo test schema lint clean
+.PHONY: demo figures test schema lint clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -20,9 +21,14 @@ $(STAMP): $(BIN)/python $(SOURCES)
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check '.[dev]'
 	@touch $@
 
+# The whole job (examples/demo.py): simulate, fit, mesh, shot, edits, review, bake, render, check.
+# DEVICE=cuda runs it at full size on a GPU.
 demo: $(STAMP)
-	$(BIN)/python examples/demo.py $(DEMO)
-	$(BIN)/subedit check $(DEMO)/demo.usda
+	$(BIN)/python examples/demo.py $(DEMO) --device $(DEVICE)
+
+# The README's pictures: the demo's renders and the fit and render speed-accuracy charts, as small PNGs.
+figures: demo
+	$(BIN)/python examples/figures.py $(DEMO) docs
 
 test: $(STAMP)
 	$(BIN)/ruff check .

@@ -5,8 +5,6 @@ from __future__ import annotations
 import subprocess
 import sys
 
-from subedit import usd_io
-
 from .conftest import REPO, run_subedit
 
 
@@ -28,12 +26,27 @@ def test_unknown_verb_is_a_usage_error():
     assert result.returncode == 2 and "invalid choice" in result.stderr
 
 
-def test_demo_writes_a_stage_that_checks_clean(tmp_path):
+def test_demo_chain_runs_end_to_end_at_a_tiny_size(tmp_path):
+    """examples/demo.py --tiny: simulate, fit, mesh, shot, edits, review, bake, render and check, as
+    `make demo` runs them; the outputs exist, the shot checks clean, and each edit changed the image
+    (after differs from before, the review's disabled op brings part of it back)."""
+    import numpy as np
+    import OpenImageIO as oiio
+
     out = tmp_path / "demo"
-    subprocess.run([sys.executable, str(REPO / "examples" / "demo.py"), str(out), "--size", "12"], check=True,
-                   capture_output=True)
-    result = run_subedit("check", out / "demo.usda", "--json")
-    assert result.returncode == 0, result.stdout
-    stage = usd_io.open_stage(out / "demo.usda")
-    material = usd_io.read_material(stage.GetDefaultPrim())
-    assert (material.width, material.height, material.segments) == (12, 12, 24)
+    result = subprocess.run([sys.executable, str(REPO / "examples" / "demo.py"), str(out), "--tiny"],
+                            capture_output=True, text=True)
+    assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-2000:]
+    assert "fit error" in result.stdout and "Timings:" in result.stdout
+    for name in ("shot.usda", "shot_assembly.usda", "lookdev_a.usda", "lookdev_b.usda", "review.usda",
+                 "material/yellow_wax.usda", "bunny.usda", "renders/review.0003.exr", "renders/review.0002.png"):
+        assert (out / name).is_file(), name
+    assert run_subedit("check", out / "shot.usda").returncode == 0
+
+    def pixels(name):
+        return oiio.ImageBuf(str(out / "renders" / name)).get_pixels(oiio.FLOAT)
+
+    before, after, review = pixels("before.exr"), pixels("after.exr"), pixels("review.0001.exr")
+    assert before.shape == (48, 64, 3) and before.max() > 0
+    assert np.abs(after - before).max() > 0.01 * before.max()
+    assert 0 < np.abs(review - before).sum() < np.abs(after - before).sum()
