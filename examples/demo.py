@@ -62,11 +62,11 @@ SIZES = {
 
 # Scribbled regions as fractions (s, t) of the texture (s right, t up, as st), mapped onto the bunny by
 # the planar UVs of step 3 (the front view). Each region's points are scribbled 1; a coarse grid of
-# "keep out" scribbles (0) covers the rest of the texture, as a TD marks what must not change.
+# "keep out" scribbles (0) away from all regions covers the rest, as a TD marks what must not change.
 EARS = [(0.58, 0.88), (0.52, 0.82), (0.45, 0.75)]
 BACK = [(0.77, 0.55), (0.70, 0.48), (0.62, 0.40)]
 TAIL = [(0.93, 0.24), (0.86, 0.30)]
-KEEP_OUT = 0.2     # no 0-scribbles within this distance (in s, t) of the region
+KEEP_OUT = 0.2     # no 0-scribbles within this distance (in s, t) of any region
 GRID = 0.15        # spacing of the 0-scribbles
 
 
@@ -78,19 +78,29 @@ def bunny() -> Path:
     return path
 
 
-def scribbles(region, width: int, height: int) -> list[str]:
-    """``--scribble X,Y=V`` arguments: the region's points selected, the grid away from it kept out,
-    and a ``--spatial-sigma`` of (an eighth of the texture)^2 so the selection stays local."""
-    def texel(s: float, t: float) -> str:
-        return f"{min(width - 1, int(s * width))},{min(height - 1, int((1.0 - t) * height))}"
+def _texel(s: float, t: float, width: int, height: int) -> str:
+    return f"{min(width - 1, int(s * width))},{min(height - 1, int((1.0 - t) * height))}"
 
-    args = [arg for s, t in region for arg in ("--scribble", f"{texel(s, t)}=1")]
+
+def keep_out(width: int, height: int) -> list[str]:
+    """``--scribble X,Y=0`` on a coarse grid away from every region, shared by the ops."""
+    args = []
     grid = [GRID / 3 + GRID * k for k in range(int(1 / GRID))]
     for s in grid:
         for t in grid:
-            if min(((s - a) ** 2 + (t - b) ** 2) ** 0.5 for a, b in region) > KEEP_OUT:
-                args += ["--scribble", f"{texel(s, t)}=0"]
-    return [*args, "--spatial-sigma", f"{(max(width, height) / 8) ** 2:g}"]
+            if min(((s - a) ** 2 + (t - b) ** 2) ** 0.5 for a, b in EARS + BACK + TAIL) > KEEP_OUT:
+                args += ["--scribble", f"{_texel(s, t, width, height)}=0"]
+    return args
+
+
+def scribbles(region, width: int, height: int) -> list[str]:
+    """An op's selection: the region's points scribbled 1, the other regions' first points and the
+    shared keep-out grid 0, and a ``--spatial-sigma`` of (an eighth of the texture)^2 so the
+    selection stays local."""
+    args = [arg for s, t in region for arg in ("--scribble", f"{_texel(s, t, width, height)}=1")]
+    others = [other[0] for other in (EARS, BACK, TAIL) if other is not region]
+    args += [arg for s, t in others for arg in ("--scribble", f"{_texel(s, t, width, height)}=0")]
+    return [*args, *keep_out(width, height), "--spatial-sigma", f"{(max(width, height) / 8) ** 2:g}"]
 
 
 def _shown(arg: str) -> str:
