@@ -242,7 +242,7 @@ def test_bad_shots_fail_with_one_clear_message(wax_shot, tmp_path):
     with pytest.raises(InputError, match="Wax_range.exr"):
         render(wax_shot)
 
-    with pytest.raises(InputError, match="missing.usda: no such file"):
+    with pytest.raises(InputError, match="missing.usda: stage file not found"):
         render(tmp_path / "missing.usda")
 
 

@@ -160,18 +160,6 @@ def shading_points(scene, device: str = "cpu") -> ShadingPoints:
     return points
 
 
-def load_materials(scene, points: ShadingPoints) -> list[SubEditMaterial]:
-    """The SubEdit materials of ``points.material_paths`` read from ``scene.stage``."""
-    from . import usd_io
-
-    out = []
-    for path in points.material_paths:
-        if path is None:
-            raise InputError("a mesh has no bound material")
-        out.append(usd_io.read_material(scene.stage.GetPrimAtPath(path)))
-    return out
-
-
 # --------------------------------------------------------------------------- kernels
 
 
@@ -714,23 +702,12 @@ def irradiance(points: ShadingPoints, lights, device: str = "cpu",
     return ds.irradiance(lights).numpy()
 
 
-@dataclass
-class ScatterResult:
-    """Exitant radiance ``b`` (N, 3) and the number of (point, neighbour) pairs the sum evaluated."""
-
-    b: np.ndarray
-    pairs: int
-
-
 def scatter(points: ShadingPoints, e: np.ndarray, materials: list[SubEditMaterial], device: str = "cpu",
-            meters_per_unit: float = 0.01, cutoff: float = 1.0, stats: bool = False) -> np.ndarray | ScatterResult:
+            meters_per_unit: float = 0.01, cutoff: float = 1.0) -> np.ndarray:
     """Exitant radiance ``B`` (N, 3) at normal exitance (module notes, step 3) from the irradiance
     ``e`` (N, 3); ``materials[k]`` is the material of ``points.material_paths[k]``. ``cutoff`` as in
-    :class:`DeviceScene`. With ``stats``, a :class:`ScatterResult` with the pair count."""
-    b, pairs = DeviceScene(points, materials, meters_per_unit, device, cutoff).scatter(e)
-    if stats:
-        return ScatterResult(b.numpy(), int(pairs.numpy().astype(np.int64).sum()))
-    return b.numpy()
+    :class:`DeviceScene`."""
+    return DeviceScene(points, materials, meters_per_unit, device, cutoff).scatter(e)[0].numpy()
 
 
 def sample_profiles(points: ShadingPoints, materials: list[SubEditMaterial], r_mm: np.ndarray,

@@ -510,18 +510,13 @@ def open_render_stage(path: str | os.PathLike, prims: list[str] | None = None, c
     connection, so the materials and their shader networks (and SubEdit op prims, which the
     ``subedit:edits`` relationship of a material targets) are composed too. Lights inside
     unloaded payloads are not found by the first pass."""
-    path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise InputError(f"{path}: no such file")
-    if prims is None:
-        stage = Usd.Stage.Open(path)
-        if not stage:
-            raise InputError(f"{path}: cannot open the stage")
-        return stage, camera_path
+    from .usd_io import open_stage  # here, not at import: the kernels' hosts may lack OpenImageIO
 
-    probe = Usd.Stage.Open(path, Usd.Stage.LoadNone)
-    if not probe:
-        raise InputError(f"{path}: cannot open the stage")
+    path = os.fspath(path)
+    if prims is None:
+        return open_stage(path), camera_path
+
+    probe = open_stage(path, Usd.Stage.LoadNone)
     needed = set(prims)
     for prim in probe.Traverse():
         if prim.HasAPI(UsdLux.LightAPI):

@@ -193,8 +193,8 @@ def render_frames(path: str | os.PathLike, frames: list[float | None], prims: li
 
 def stage_frame_range(path: str | os.PathLike) -> tuple[float, float] | None:
     """The stage's authored ``startTimeCode``/``endTimeCode``, if any."""
-    layer = Usd.Stage.Open(os.fspath(path), Usd.Stage.LoadNone)
-    if layer is None or not layer.HasAuthoredTimeCodeRange():
+    stage = usd_io.open_stage(path, Usd.Stage.LoadNone)
+    if stage is None or not stage.HasAuthoredTimeCodeRange():
         return None
-    return layer.GetStartTimeCode(), layer.GetEndTimeCode()
+    return stage.GetStartTimeCode(), stage.GetEndTimeCode()
 
