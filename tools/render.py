@@ -43,8 +43,10 @@ def resolution(text: str) -> tuple[int, int]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from subedit import images
 
-    views = "; ".join(f"{d}: {', '.join(v)}" for d, v in images.displays_and_views().items())
     display, view = images.default_display_view()
+    choices = images.displays_and_views()
+    views = f"{display}'s views: {', '.join(choices[display])}; other displays: " + \
+        ", ".join(d for d in choices if d != display)
     parser.add_argument("stage", help="the stage to render")
     parser.add_argument("-o", "--output", action="append", metavar="OUT",
                         help="image to write (.exr, .png, .jpg), with a frame token for several frames; repeatable")
@@ -56,7 +58,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--resolution", type=resolution, metavar="WxH", help="image size in pixels")
     parser.add_argument("--device", default="cpu", help="Warp device: cpu or cuda (default cpu)")
     parser.add_argument("--display", help=f"OCIO display for PNG/JPEG (default {display!r})")
-    parser.add_argument("--view", help=f"OCIO view for PNG/JPEG (default {view!r}; views per display: {views})")
+    parser.add_argument("--view", help=f"OCIO view for PNG/JPEG (default {view!r}; {views})")
     parser.add_argument("--cutoff", type=float, default=1.0,
                         help="gather radius in scattering ranges (default 1: the whole profile; less is faster)")
     parser.add_argument("--dome-samples", type=int, default=128, help="directions per dome light (default 128)")
