@@ -9,6 +9,7 @@ import OpenImageIO as oiio
 import pytest
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
 from subedit import lights, render, scene
+from subedit.errors import InputError
 
 
 def _stage() -> Usd.Stage:
@@ -159,6 +160,16 @@ def test_dome_texture_orientation_and_rotation(tmp_path):
         plus, minus = e[:4].mean(), e[4:].mean()
         lit, dark = (plus, minus) if bright == 0 else (minus, plus)
         assert lit > 0 and dark < 1e-3 * lit
+
+
+def test_dome_texture_formats_other_than_latlong_are_refused(tmp_path):
+    stage = _stage()
+    scene.define_grid_mesh(stage, "/Plane", 1.0, 2)
+    dome = UsdLux.DomeLight.Define(stage, "/Dome")
+    dome.CreateTextureFileAttr(Sdf.AssetPath(_write_texture(tmp_path / "sky.exr", np.ones((2, 4, 3)))))
+    dome.CreateTextureFormatAttr(UsdLux.Tokens.mirroredBall)
+    with pytest.raises(InputError, match="/Dome: dome texture format 'mirroredBall' is not supported"):
+        scene.load_scene(stage, require_camera=False)
 
 
 def test_emitters_are_deterministic_and_sized():

@@ -317,7 +317,11 @@ def read_light(prim: Usd.Prim, time=DEFAULT_TIME, xform_cache: UsdGeom.XformCach
             if area > 0:
                 light.emission = emission / area
     else:
-        light.texture = _asset_path(UsdLux.DomeLight(prim).GetTextureFileAttr(), time)
+        dome = UsdLux.DomeLight(prim)
+        light.texture = _asset_path(dome.GetTextureFileAttr(), time)
+        layout = str(_get(dome.GetTextureFormatAttr(), time, UsdLux.Tokens.automatic))
+        if light.texture and layout not in (UsdLux.Tokens.automatic, UsdLux.Tokens.latlong):
+            raise InputError(f"{light.path}: dome texture format {layout!r} is not supported (use latlong)")
     return light
 
 
