@@ -298,3 +298,26 @@ def test_render_command_bad_input_exits_2_with_one_line(wax_shot, tmp_path):
     result = run_subedit("render", nocam, "-o", tmp_path / "x.exr")
     assert result.returncode == 2 and result.stderr.strip().endswith("nocam.usda: the stage has no camera")
     assert len(result.stderr.strip().splitlines()) == 1 and not (tmp_path / "x.exr").exists()
+
+
+def test_camera_window_is_conformed_to_the_image(wax_shot):
+    """The 4 x 4 mm plane fills the square camera exactly; a 2:1 image under expandAperture (the
+    fallback) widens the window, so the plane covers the middle half of the columns and every
+    row; cropAperture keeps the width and crops rows, so the plane fills the whole image."""
+    def coverage(policy):
+        def author(stage):
+            settings = UsdRender.Settings.Define(stage, "/Render/Settings")
+            settings.CreateResolutionAttr(Gf.Vec2i(32, 16))
+            if policy:
+                settings.CreateAspectRatioConformPolicyAttr(policy)
+            stage.SetMetadata("renderSettingsPrimPath", "/Render/Settings")
+
+        staged = _variant(wax_shot, wax_shot.parent / f"conform_{policy}.usda", author)
+        alpha = next(shot.render_frames(staged, [None])).image.alpha
+        return alpha.mean(axis=0), alpha.mean(axis=1)
+
+    columns, rows = coverage(None)
+    np.testing.assert_array_equal(columns, np.r_[np.zeros(8), np.ones(16), np.zeros(8)])
+    assert np.all(rows == 0.5)
+    columns, rows = coverage("cropAperture")
+    assert np.all(columns == 1) and np.all(rows == 1)

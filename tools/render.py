@@ -25,8 +25,9 @@ OUT then needs one frame token: a run of # (####: zero-padded to 4; ####.##: two
 its default time.
 
 Camera and image size: --camera, else the render settings' camera, else the first camera;
---resolution, else the settings' resolution, else 960 wide at the camera's aspect. The
-settings are --settings or the stage's renderSettingsPrimPath."""
+--resolution, else the settings' resolution, else 960 wide at the camera's aspect; the camera's
+window is fitted to it by the settings' aspectRatioConformPolicy (expandAperture without
+settings). The settings are --settings or the stage's renderSettingsPrimPath."""
 
 
 def resolution(text: str) -> tuple[int, int]:

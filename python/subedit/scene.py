@@ -23,8 +23,8 @@ Conventions
   (computed on the welded mesh, so shading stays smooth across seams).
 * Instance proxies are traversed (instanced meshes come out once per instance).
 * Not read: ``GeomSubset`` bindings, purpose-specific material bindings (``full``/``preview``),
-  the render settings' ``includedPurposes``/``materialBindingPurposes`` and aspect-ratio
-  conform policy, subdivision (meshes are used as their control cage), motion blur.
+  the render settings' ``includedPurposes``/``materialBindingPurposes``, subdivision (meshes are
+  used as their control cage), motion blur.
 * Lights: see :class:`Light` for the units of ``emission`` per kind.
 * Cameras: :class:`Camera` wraps ``Gf.Camera`` / ``Gf.Frustum``; rays run along
   ``Gf.Frustum.ComputePickRay``'s, from the eye (or the camera plane when orthographic).
@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, Vt
@@ -342,6 +342,30 @@ class Camera:
     clipping_range: tuple[float, float]
     frustum: Gf.Frustum = field(repr=False)
 
+    def conformed(self, aspect: float, policy: str = "expandAperture") -> Camera:
+        """This camera with its frustum window fitted to an image of ``aspect`` (width / height, times
+        the pixel aspect ratio) by a ``UsdRender.Settings`` ``aspectRatioConformPolicy``:
+        ``expandAperture`` grows the window in one direction, ``cropAperture`` shrinks it,
+        ``adjustApertureWidth``/``adjustApertureHeight`` change that side only,
+        ``adjustPixelAspectRatio`` keeps it (the image is then stretched)."""
+        win = self.frustum.GetWindow()
+        lo, hi = np.array(win.GetMin()), np.array(win.GetMax())
+        centre, (w, h) = (lo + hi) / 2, hi - lo
+        if policy == "expandAperture":
+            w, h = (h * aspect, h) if w / h < aspect else (w, w / aspect)
+        elif policy == "cropAperture":
+            w, h = (h * aspect, h) if w / h > aspect else (w, w / aspect)
+        elif policy == "adjustApertureWidth":
+            w = h * aspect
+        elif policy == "adjustApertureHeight":
+            h = w / aspect
+        elif policy != "adjustPixelAspectRatio":
+            raise InputError(f"{self.path}: unknown aspectRatioConformPolicy {policy!r}")
+        frustum = Gf.Frustum(self.frustum)
+        half = np.array([w, h]) / 2
+        frustum.SetWindow(Gf.Range2d(Gf.Vec2d(*(centre - half)), Gf.Vec2d(*(centre + half))))
+        return replace(self, frustum=frustum)
+
     def rays(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
         """World-space rays through the pixel centres of a ``width x height`` image, row-major
         from the top-left pixel (image y down): origins (H*W, 3) and unit directions (H*W, 3).
@@ -350,8 +374,7 @@ class Camera:
         line, but the origin is the eye (perspective) or the point on the camera's z = 0 plane
         (orthographic), not Gf's start point pushed ``near`` along the ray: the renderer clips
         with ``clipping_range`` itself (the view-space depth of a hit is ``t * -d_view.z``).
-        The frustum window is stretched to the image (no aspect-ratio conform: match the
-        apertures to the resolution)."""
+        The frustum window is stretched to the image: conform it first (:meth:`conformed`)."""
         fr = self.frustum
         win = fr.GetWindow()
         lo, hi = np.array(win.GetMin()), np.array(win.GetMax())
@@ -397,6 +420,7 @@ class RenderSettings:
     camera: str | None
     products: dict[str, str]
     pixel_aspect_ratio: float = 1.0
+    conform_policy: str = "expandAperture"
 
 
 def read_render_settings(stage: Usd.Stage, path: str | None = None, time=DEFAULT_TIME
@@ -422,7 +446,9 @@ def read_render_settings(stage: Usd.Stage, path: str | None = None, time=DEFAULT
             products[str(target)] = str(name)
     return RenderSettings(path=str(settings.GetPath()), resolution=(int(res[0]), int(res[1])),
                           camera=str(cams[0]) if cams else None, products=products,
-                          pixel_aspect_ratio=float(_get(settings.GetPixelAspectRatioAttr(), time, 1.0)))
+                          pixel_aspect_ratio=float(_get(settings.GetPixelAspectRatioAttr(), time, 1.0)),
+                          conform_policy=str(_get(settings.GetAspectRatioConformPolicyAttr(), time,
+                                                  "expandAperture")))
 
 
 # ---------------------------------------------------------------------------------------- scene

@@ -8,8 +8,9 @@ kept for later frames while its content key (:func:`subedit.bake.cache_key`) is 
 Nothing is written here but the images the caller asks for.
 
 Image size: ``RenderOptions.resolution``, else the render settings' resolution, else
-:data:`DEFAULT_WIDTH` wide at the camera's aperture aspect (as usdrecord). The frustum is
-stretched to the image (no aspect-ratio conform), so match the apertures to the resolution.
+:data:`DEFAULT_WIDTH` wide at the camera's aperture aspect (as usdrecord). The camera's window
+is conformed to the image by the settings' ``aspectRatioConformPolicy`` (``expandAperture``, the
+schema's fallback, without settings) and ``pixelAspectRatio``.
 """
 
 from __future__ import annotations
@@ -157,7 +158,10 @@ def render_scene(sc: scene.Scene, options: RenderOptions | None = None, cache: M
     b, pairs = ds.scatter(e)
     t = lap("scatter", t)
     width, height = image_size(sc, options)
-    rgb, alpha = ds.camera(b, sc.camera, width, height, targets, env, options.background)
+    settings = sc.settings
+    camera = sc.camera.conformed(width / height * (settings.pixel_aspect_ratio if settings else 1.0),
+                                 settings.conform_policy if settings else "expandAperture")
+    rgb, alpha = ds.camera(b, camera, width, height, targets, env, options.background)
     image = render.Image(rgb.numpy().reshape(height, width, 3), alpha.numpy().reshape(height, width))
     lap("camera", t)
     warnings = render.tessellation_warnings(points, materials, sc.meters_per_unit)
@@ -166,7 +170,7 @@ def render_scene(sc: scene.Scene, options: RenderOptions | None = None, cache: M
                         "and in reflections")
     if not sc.lights:
         warnings.append("the stage has no lights: the image is black")
-    return Frame(time=frame_time, image=image, camera=sc.camera, resolution=(width, height),
+    return Frame(time=frame_time, image=image, camera=camera, resolution=(width, height),
                  shading_points=len(points), pairs=int(pairs.numpy().astype(np.int64).sum()), seconds=seconds,
                  warnings=warnings)
 
