@@ -31,7 +31,9 @@ from .material import SubEditMaterial
 #: Image width when neither the options nor the render settings give a resolution (usdrecord's default).
 DEFAULT_WIDTH = 960
 
-#: Passes of a frame, in order, as reported to the progress callback.
+#: Passes of a frame, in order, as reported to the progress callback and timed in ``Frame.seconds``:
+#: the scene at the frame's time, the shading points and materials (edit stacks baked), the device
+#: set-up (BVH, hash grid, profile constants, emitters), then the three kernels' passes.
 PASSES = ("scene", "materials", "setup", "irradiance", "scatter", "camera")
 
 
