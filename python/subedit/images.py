@@ -130,27 +130,6 @@ def _check_rgb(path: Path, rgb: np.ndarray) -> np.ndarray:
     return rgb
 
 
-def _write_atomic(path: Path, spec: oiio.ImageSpec, pixels: np.ndarray, what: str) -> Path:
-    """Write ``pixels`` with ``spec`` to a temporary sibling of ``path``, then rename it into place."""
-    tmp = textures.temporary_sibling(path)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        out = oiio.ImageOutput.create(str(tmp))
-        if out is None:
-            raise InputError(f"{path}: cannot write {what} ({oiio.geterror()})")
-        try:
-            if not out.open(str(tmp), spec) or not out.write_image(pixels):
-                raise InputError(f"{path}: cannot write {what} ({out.geterror() or oiio.geterror()})")
-        finally:
-            out.close()
-        os.replace(tmp, path)
-    except OSError as exc:
-        raise InputError(f"{path}: cannot write {what} ({exc.strerror or exc})") from exc
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
-
-
 def _set_attribute(spec: oiio.ImageSpec, key: str, value, text_only: bool = False) -> None:
     """One metadata entry as a typed header attribute (str, int, float or a 4 x 4 matrix)."""
     if isinstance(value, str):
@@ -203,7 +182,7 @@ def write_render_exr(path: str | os.PathLike, rgb: np.ndarray, metadata: dict | 
     spec.attribute("chromaticities", oiio.TypeDesc("float[8]"), REC709_CHROMATICITIES)
     for key, value in (metadata or {}).items():
         _set_attribute(spec, key, value)
-    return _write_atomic(path, spec, pixels, "EXR")
+    return textures.write_image(path, spec, pixels, "EXR")
 
 
 def write_display_image(path: str | os.PathLike, rgb: np.ndarray, display: str | None = None,
@@ -228,7 +207,7 @@ def write_display_image(path: str | os.PathLike, rgb: np.ndarray, display: str |
         spec.attribute("jpeg:subsampling", "4:4:4")  # full-resolution chroma: renders have sharp colour edges
     for key, value in (metadata or {}).items():
         _set_attribute(spec, key, value, text_only=True)
-    return _write_atomic(path, spec, pixels, path.suffix.lstrip(".").upper() or "image")
+    return textures.write_image(path, spec, pixels, path.suffix.lstrip(".").upper() or "image")
 
 
 def write_frame(path: str | os.PathLike, rgb: np.ndarray, metadata: dict | None = None,

@@ -48,14 +48,27 @@ def write_exr(path: str | os.PathLike, pixels: np.ndarray, channel_names: list[s
     spec.attribute("compression", "zip")
     for key, value in (attributes or {}).items():
         spec.attribute(key, value)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    return write_image(path, spec, pixels, "EXR")
+
+
+def write_image(path: str | os.PathLike, spec: oiio.ImageSpec, pixels: np.ndarray, what: str = "image") -> Path:
+    """Write ``pixels`` with ``spec`` to a temporary sibling of ``path``, then rename it into place;
+    failures raise :class:`InputError` naming ``path`` and leave nothing behind."""
+    path = Path(path)
     tmp = temporary_sibling(path)
-    out = oiio.ImageOutput.create(str(tmp))
     try:
-        if out is None or not out.open(str(tmp), spec) or not out.write_image(pixels):
-            raise InputError(f"{path}: cannot write EXR ({oiio.geterror() or (out and out.geterror())})")
-        out.close()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        out = oiio.ImageOutput.create(str(tmp))
+        if out is None:
+            raise InputError(f"{path}: cannot write {what} ({oiio.geterror()})")
+        try:
+            if not out.open(str(tmp), spec) or not out.write_image(pixels):
+                raise InputError(f"{path}: cannot write {what} ({out.geterror() or oiio.geterror()})")
+        finally:
+            out.close()
         os.replace(tmp, path)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot write {what} ({exc.strerror or exc})") from exc
     finally:
         tmp.unlink(missing_ok=True)
     return path
