@@ -233,3 +233,16 @@ def test_demo_material_ranges_fit_inside_max_radius():
     material = analytic.demo_material(width=16, height=16)
     assert np.all(material.range < material.max_radius)
     assert np.all((material.albedo > 0.05) & (material.albedo < 1.0))
+
+
+def test_disc_energy_is_the_shapes_cumulative_energy():
+    """G(1) = 1 for a normalised shape, G(0) = 0, and G(u) matches a fine trapezoid quadrature of
+    2 pi S(v) v on [0, u] (log-linear S; 2e5 intervals: error far below 1e-8)."""
+    n = 16
+    shape = profile.normalize_shape(np.exp(-6.0 * profile.shape_knots(n) ** 0.7))
+    assert profile.disc_energy(shape, 1.0) == pytest.approx(1.0, abs=1e-12)
+    assert profile.disc_energy(shape, 0.0) == 0.0
+    for u in (0.01, 0.13, 0.5, 0.97):
+        v = np.linspace(0.0, u, 200_001)
+        ref = 2 * np.pi * np.trapezoid(np.exp(np.interp(v, profile.shape_knots(n), np.log(shape))) * v, v)
+        assert profile.disc_energy(shape, u) == pytest.approx(ref, rel=1e-8)

@@ -154,18 +154,15 @@ def shape_integral(shape: np.ndarray) -> np.ndarray:
 
 def disc_energy(shape: np.ndarray, u: np.ndarray) -> np.ndarray:
     """``G(u) = 2 pi int_0^u S(v) v dv``: the fraction of a normalised shape's energy within ``u``
-    ranges of the entry point (``u`` clipped to [0, 1]), in closed form per log-linear segment, the
-    part of a segment beyond ``u`` dropped (as :func:`segment_moments`; ``render.disc_energy``)."""
+    ranges of the entry point (``u`` clipped to [0, 1]): :func:`segment_moments` over the knots
+    clipped to ``u``, so the segment holding ``u`` is cut there (``render.disc_energy``)."""
     shape = np.asarray(shape, dtype=np.float64)
     n = shape.shape[-1] - 1
+    u = np.clip(np.asarray(u, dtype=np.float64), 0.0, 1.0)[..., None]
+    v = np.minimum(shape_knots(n), u)
     with np.errstate(divide="ignore"):
-        log_s = np.log(shape)
-    v0 = shape_knots(n)[:-1]
-    length = np.clip(np.asarray(u, dtype=np.float64)[..., None] - v0, 0.0, 1.0 / n)
-    a = log_s[..., :-1]
-    slope = np.where(np.isfinite(log_s[..., 1:] - a), log_s[..., 1:] - a, 0.0) * n  # per unit of v
-    s = slope * length
-    return 2.0 * np.pi * (np.exp(a) * length * (v0 * _expm1_over_x(s) + length * _moment1_factor(s))).sum(axis=-1)
+        log_s = _interp_last_axis(np.log(shape)[..., None, :], v * n)
+    return 2.0 * np.pi * segment_moments(log_s, v).sum(axis=-1)
 
 
 def normalize_shape(shape: np.ndarray) -> np.ndarray:
