@@ -57,7 +57,7 @@ import numpy as np
 from . import profile
 from .device import resolve_device, wp
 from .errors import InputError
-from .lights import Emitters, Environment, SpecularTargets, emitters
+from .lights import Emitters, Environment, SpecularTargets, emitters, specular_targets
 from .material import SubEditMaterial
 from .montecarlo import fresnel_reflectance
 
@@ -554,13 +554,14 @@ class DeviceScene:
     device, so a frame's passes launch kernels without host round trips (an interactive preview
     re-runs them for every light, camera or edit change on unchanged geometry).
 
-    ``materials[k]`` is the material of ``points.material_paths[k]`` (``None`` for none: only
-    irradiance is then available). ``cutoff`` scales every point's gather radius (1 gathers the
-    whole profile, which is zero beyond its range).
+    ``materials[k]`` is the material of ``points.material_paths[k]`` (``None``: index-matched, no
+    profiles). With ``profiles`` off only the materials' ``ior`` is uploaded, for the irradiance
+    and camera passes alone. ``cutoff`` scales every point's gather radius (1 gathers the whole
+    profile, which is zero beyond its range).
     """
 
     def __init__(self, points: ShadingPoints, materials: list[SubEditMaterial] | None, meters_per_unit: float,
-                 device: str = "cpu", cutoff: float = 1.0):
+                 device: str = "cpu", cutoff: float = 1.0, profiles: bool = True):
         self.points = points
         self.dev = dev = resolve_device(device)
         self.mm_per_unit = float(meters_per_unit) * 1000.0
@@ -571,7 +572,7 @@ class DeviceScene:
         self.ior = wp.array(_iors(points, materials), dtype=float, device=dev)
         self.area = wp.array(points.area, dtype=float, device=dev)
         self.grid = None
-        if materials is not None:
+        if materials is not None and profiles:
             self._upload(materials)
             self.radius = wp.zeros(len(points), dtype=float, device=dev)
             wp.launch(point_radius, dim=len(points), device=dev,
@@ -662,8 +663,6 @@ class DeviceScene:
                env: Environment | None = None, background: bool = True) -> tuple[wp.array, wp.array]:
         """Radiance (H*W vec3, row-major from the top-left pixel) and alpha of ``camera`` (a
         :class:`subedit.scene.Camera`) from the points' ``b`` (module notes, step 4)."""
-        from .lights import specular_targets
-
         dev = self.dev
         fr = camera.frustum
         win = fr.GetWindow()
@@ -697,9 +696,7 @@ def irradiance(points: ShadingPoints, lights, device: str = "cpu",
     :class:`subedit.lights.Emitters` or :class:`subedit.scene.Light` (turned into emitters with
     the default sample counts). The Fresnel factor uses each point's material ``ior``
     (index-matched when ``materials`` is None)."""
-    ds = DeviceScene(points, None, 1.0, device)
-    ds.ior = wp.array(_iors(points, materials), dtype=float, device=ds.dev)
-    return ds.irradiance(lights).numpy()
+    return DeviceScene(points, materials, 1.0, device, profiles=False).irradiance(lights).numpy()
 
 
 def scatter(points: ShadingPoints, e: np.ndarray, materials: list[SubEditMaterial], device: str = "cpu",
@@ -723,8 +720,7 @@ def camera_pass(points: ShadingPoints, b: np.ndarray, camera, width: int, height
     """The image of ``camera`` at ``width x height`` from the shading points' radiance ``b`` (N, 3)
     (module notes, step 4); ``targets`` and ``env`` are what mirror rays (``ior > 1``) and missed
     rays see; ``materials`` give the ``ior``."""
-    ds = DeviceScene(points, None, 1.0, device)
-    ds.ior = wp.array(_iors(points, materials), dtype=float, device=ds.dev)
+    ds = DeviceScene(points, materials, 1.0, device, profiles=False)
     rgb, alpha = ds.camera(b, camera, width, height, targets, env, background)
     return Image(rgb.numpy().reshape(height, width, 3), alpha.numpy().reshape(height, width))
 
