@@ -3,8 +3,8 @@ stacks baked, the lights' emitters and the renderer's passes (:mod:`subedit.rend
 
 A frame is rendered as DESIGN.md section 5 describes: shading points at the mesh vertices,
 irradiance, the scattering sum, then camera rays. Materials are read from the composed stage;
-a material with an edit stack is baked in memory (:func:`subedit.bake.evaluate_stack`) and
-kept for later frames while its content key (:func:`subedit.bake.cache_key`) is unchanged.
+a material with an edit stack is baked in memory (:func:`subedit.bake.evaluate_stack`) once
+and kept for later frames.
 Nothing is written here but the images the caller asks for.
 
 Image size: ``RenderOptions.resolution``, else the render settings' resolution, else
@@ -79,28 +79,25 @@ class Frame:
 
 
 class MaterialCache:
-    """SubEdit materials of a stage, baked when they have an edit stack, reused while unchanged."""
+    """SubEdit materials of a stage, baked when they have an edit stack, read once per render:
+    materials and ops are read at the default time, so they are the same for every frame."""
 
     def __init__(self) -> None:
-        self._entries: dict[str, tuple[str, SubEditMaterial]] = {}
+        self._materials: dict[str, SubEditMaterial] = {}
 
     def get(self, stage: Usd.Stage, path: str | None, mesh: str) -> SubEditMaterial:
         """The material at ``path`` (bound to ``mesh``), its composed edit stack applied."""
         if path is None:
             raise InputError(f"{mesh}: mesh has no bound material")
-        prim = stage.GetPrimAtPath(path)
-        if not prim or not usd_io.has_material_api(prim):
-            raise InputError(f"{path}: the material bound to {mesh} is not a SubEdit material "
-                             "(it lacks SubEditMaterialAPI)")
-        op_prims = edits.active_ops(prim)
-        key = bake.cache_key(prim, op_prims, False)
-        hit = self._entries.get(path)
-        if hit is None or hit[0] != key:
+        if path not in self._materials:
+            prim = stage.GetPrimAtPath(path)
+            if not prim or not usd_io.has_material_api(prim):
+                raise InputError(f"{path}: the material bound to {mesh} is not a SubEdit material "
+                                 "(it lacks SubEditMaterialAPI)")
             material = usd_io.read_material(prim)
-            if op_prims:
-                material = bake.evaluate_stack(material, op_prims)
-            self._entries[path] = hit = (key, material)
-        return hit[1]
+            op_prims = edits.active_ops(prim)
+            self._materials[path] = bake.evaluate_stack(material, op_prims) if op_prims else material
+        return self._materials[path]
 
 
 def image_size(sc: scene.Scene, options: RenderOptions) -> tuple[int, int]:
