@@ -72,23 +72,24 @@ def plane_stage(size_mm: float, count: int, aspect: float, dome: bool = False, c
     return stage
 
 
-def frame_passes(ds: render.DeviceScene, em, sc, width: int, height: int, env) -> dict[str, float]:
-    """One frame on resident data, timed per pass (device synchronised)."""
+def frame_passes(ds: render.DeviceScene, em, sc, width: int, height: int, env):
+    """One frame on resident data, timed per pass (device synchronised): the timings, the pair
+    counts and the image (device arrays)."""
     out = {}
     t = time.perf_counter()
     e = ds.irradiance(em)
     wp.synchronize_device(ds.dev)
     out["irradiance"] = time.perf_counter() - t
     t = time.perf_counter()
-    b, _ = ds.scatter(e)
+    b, pairs = ds.scatter(e)
     wp.synchronize_device(ds.dev)
     out["scatter"] = time.perf_counter() - t
     t = time.perf_counter()
-    rgb, _ = ds.camera(b, sc.camera, width, height, None, env)
+    rgb, alpha = ds.camera(b, sc.camera, width, height, None, env)
     wp.synchronize_device(ds.dev)
     out["camera"] = time.perf_counter() - t
     out["frame"] = sum(out.values())
-    return out
+    return out, pairs, rgb, alpha
 
 
 def setup(stage: Usd.Stage, device: str, cutoff: float = 1.0):
@@ -113,8 +114,8 @@ def speed(points: int, device: str, width: int, height: int, repeats: int) -> li
         env = lights.environment(sc.lights)
         frame_passes(ds, em, sc, width, height, env)  # warm-up: compilation, allocations
         runs = [frame_passes(ds, em, sc, width, height, env) for _ in range(repeats)]
-        best = {k: min(r[k] for r in runs) for k in runs[0]}
-        _, pairs = ds.scatter(ds.irradiance(em))
+        best = {k: min(r[0][k] for r in runs) for k in runs[0][0]}
+        pairs = runs[-1][1]
         n = len(pts)
         row = {"device": str(ds.dev), "gpu": wp.get_device(ds.dev).name if ds.dev.is_cuda else "cpu",
                "shading_points": n, "spacing_mm": spacing, "lights": "key + dome 128" if dome else "key",
@@ -133,10 +134,9 @@ def speed(points: int, device: str, width: int, height: int, repeats: int) -> li
 def render_image(stage: Usd.Stage, device: str, cutoff: float, width: int, height: int):
     sc, pts, ds, _ = setup(stage, device, cutoff)
     em = lights.emitters(sc.lights)
-    frame_passes(ds, em, sc, width, height, None)
-    timing = min((frame_passes(ds, em, sc, width, height, None) for _ in range(2)), key=lambda r: r["frame"])
-    b, _ = ds.scatter(ds.irradiance(em))
-    rgb, alpha = ds.camera(b, sc.camera, width, height)
+    frame_passes(ds, em, sc, width, height, None)  # warm-up
+    timing, _, rgb, alpha = min((frame_passes(ds, em, sc, width, height, None) for _ in range(2)),
+                                key=lambda r: r[0]["frame"])
     return rgb.numpy().reshape(height, width, 3), alpha.numpy().reshape(height, width), timing["frame"], len(pts)
 
 

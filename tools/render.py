@@ -95,13 +95,14 @@ class FrameBars:
 
 def _outputs(args: argparse.Namespace, stage_path: str, frames: list[float]) -> list[list[str]]:
     """Per frame, the files to write."""
+    from pxr import Usd
     from subedit import frames as frame_specs
-    from subedit import scene
+    from subedit import scene, usd_io
     from subedit.errors import InputError
 
     patterns = args.output
     if not patterns:
-        stage, _ = scene.open_render_stage(stage_path, args.prims, args.camera, args.settings)
+        stage = usd_io.open_stage(stage_path, Usd.Stage.LoadNone)  # settings and products only
         settings = scene.read_render_settings(stage, args.settings)
         patterns = [name for name in (settings.products.values() if settings else []) if name]
         if not patterns:
