@@ -19,7 +19,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 
-from subedit import analytic, capture, fit, volumes  # noqa: E402
+from subedit import capture, fit  # noqa: E402
+from subedit.model import analytic  # noqa: E402
+from subedit.simulate import volumes  # noqa: E402
 
 
 def main() -> int:

@@ -45,9 +45,16 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 
 from scipy.ndimage import distance_transform_edt  # noqa: E402
-from subedit import analytic, capture, fit, montecarlo, solver, textures, volumes  # noqa: E402
-from subedit import solver_reference as reference  # noqa: E402
-from subedit.material import SubEditMaterial  # noqa: E402
+from subedit import capture, fit  # noqa: E402
+from subedit.fit import reference as reference  # noqa: E402
+from subedit.fit import solver  # noqa: E402
+from subedit.io import textures  # noqa: E402
+from subedit.model import (
+    analytic,  # noqa: E402
+    stencil,
+)
+from subedit.model.material import SubEditMaterial  # noqa: E402
+from subedit.simulate import montecarlo, volumes  # noqa: E402
 
 MB = 1e6
 #: H100 SXM HBM3 peak memory bandwidth, bytes/s (the GPU the full-size runs are meant for).
@@ -235,7 +242,7 @@ def write_material(material: SubEditMaterial, error_map: np.ndarray, folder: Pat
     return time.perf_counter() - start
 
 
-def noise_floor(tensor: capture.StencilTensor, photons: int, chunk: int = 1024) -> float:
+def noise_floor(tensor: stencil.StencilTensor, photons: int, chunk: int = 1024) -> float:
     """Average over points of the analog Monte Carlo noise floor of the error metric.
 
     A pixel counting ``Rd h^2 N`` photons has variance ``Rd / (N h^2)``, so the expected error of
@@ -252,7 +259,7 @@ def noise_floor(tensor: capture.StencilTensor, photons: int, chunk: int = 1024) 
     return float(np.concatenate(floors).mean())
 
 
-def fit_tensor_timed(tensor: capture.StencilTensor, options: fit.FitOptions) -> tuple[fit.FitResult, float]:
+def fit_tensor_timed(tensor: stencil.StencilTensor, options: fit.FitOptions) -> tuple[fit.FitResult, float]:
     """:func:`subedit.fit.fit_tensor` and the seconds it spent after the solve (post-processing).
 
     ``fit_tensor`` times its host preparation (``prep_seconds``) and the solve (``seconds``: device
@@ -284,7 +291,7 @@ def fit_capture(ctx: Context, cap: Capture, segments: int = 24, lam: float = 0.0
 # --------------------------------------------------------------------------- solver-level helpers
 
 
-def normal_system(tensor: capture.StencilTensor, segments: int = 24, lam: float = 0.01,
+def normal_system(tensor: stencil.StencilTensor, segments: int = 24, lam: float = 0.01,
                   device: str = "cpu") -> solver.NormalSystem:
     """The fit's normal equations for ``tensor`` with uniform weights, set up as :func:`subedit.fit.fit_tensor` does."""
     valid = tensor.valid
@@ -534,7 +541,7 @@ class SweepPoint:
     residual: float
 
 
-def timed_system(tensor: capture.StencilTensor, segments: int, lam: float, device: str
+def timed_system(tensor: stencil.StencilTensor, segments: int, lam: float, device: str
                  ) -> tuple[solver.NormalSystem, float]:
     """:func:`normal_system` and the seconds it took to build (uploads and the preconditioner's factors)."""
     start = time.perf_counter()
@@ -543,7 +550,7 @@ def timed_system(tensor: capture.StencilTensor, segments: int, lam: float, devic
     return system, time.perf_counter() - start
 
 
-def sweep_warp(system: solver.NormalSystem, build_seconds: float, tensor: capture.StencilTensor,
+def sweep_warp(system: solver.NormalSystem, build_seconds: float, tensor: stencil.StencilTensor,
                caps: Sequence[int], precondition: bool) -> list[SweepPoint]:
     """CG (plain or block-Jacobi) from the local estimate, stopped at each cap.
 
@@ -564,7 +571,7 @@ def sweep_warp(system: solver.NormalSystem, build_seconds: float, tensor: captur
     return points
 
 
-def sweep_lsqr(system: solver.NormalSystem, tensor: capture.StencilTensor, caps: Sequence[int],
+def sweep_lsqr(system: solver.NormalSystem, tensor: stencil.StencilTensor, caps: Sequence[int],
                lam: float) -> list[SweepPoint]:
     """scipy lsqr (:func:`subedit.solver_reference.solve_reference`) from zero, stopped at each cap per channel.
 
@@ -628,7 +635,7 @@ def print_speedup(label: str, target: float, figures: dict) -> None:
     print(f"    {label} {target:.5g}: {times}" + (f"; PCG speed-up {', '.join(over)}" if over else ""))
 
 
-def segment_sweep(tensor: capture.StencilTensor, segments: Sequence[int], device: str) -> list[dict]:
+def segment_sweep(tensor: stencil.StencilTensor, segments: Sequence[int], device: str) -> list[dict]:
     """Fit time and error for each number of segments."""
     rows = []
     for n in segments:
@@ -714,7 +721,7 @@ def print_segment_table(cap: Capture, photons: int, rows: list[dict], device_nam
                   r["post_seconds"], r["converged"], r["error"], r["model_error"]] for r in rows])
 
 
-def solver_sweeps(tensor: capture.StencilTensor, caps: Sequence[int], lam: float, device: str
+def solver_sweeps(tensor: stencil.StencilTensor, caps: Sequence[int], lam: float, device: str
                   ) -> dict[str, list[SweepPoint]]:
     """Plain CG, block-Jacobi PCG and scipy lsqr on one tensor (n = 24), stopped at each iteration cap."""
     system, build_seconds = timed_system(tensor, 24, lam, device)
@@ -740,7 +747,7 @@ def print_sweep_table(sweeps: dict[str, list[SweepPoint]], lam: float, size: str
                  "max_c ||b - N x|| / ||b|| of the normal equations."])
 
 
-def marginal_bandwidth(points: Sequence[SweepPoint], tensor: capture.StencilTensor) -> dict | None:
+def marginal_bandwidth(points: Sequence[SweepPoint], tensor: stencil.StencilTensor) -> dict | None:
     """Bandwidth from the time between PCG's two largest caps (no solve start-up in it), or None."""
     if len(points) < 2 or points[-1].iterations <= points[-2].iterations:
         return None
@@ -795,14 +802,14 @@ def finite_material(material: SubEditMaterial) -> bool:
     return all(np.all(np.isfinite(a)) for a in (material.albedo, material.range, material.shape))
 
 
-def truth_errors(result: fit.FitResult, exact_system: solver.NormalSystem, exact: capture.StencilTensor
+def truth_errors(result: fit.FitResult, exact_system: solver.NormalSystem, exact: stencil.StencilTensor
                  ) -> tuple[float, float]:
     """Average error of the fitted profiles and of the stored material against the noise-free, complete truth."""
     return (average_error(exact_system, result.phat, exact.valid),
             average_error(exact_system, result.material.log_profiles(), exact.valid))
 
 
-def noisy_tensor(ctx: Context, truth: SubEditMaterial, sigma: float) -> capture.StencilTensor:
+def noisy_tensor(ctx: Context, truth: SubEditMaterial, sigma: float) -> stencil.StencilTensor:
     """The ingested in-model capture of ``truth`` with log-normal noise ``sigma`` (seeded by sigma)."""
     noise = capture.NoiseModel(lognormal_sigma=sigma) if sigma > 0 else None
     cap = generate(ctx, truth, f"noise-{sigma:g}", noise, ctx.seed + 100 + int(round(sigma * 1000)))
@@ -830,8 +837,8 @@ def noise_sweep(ctx: Context, truth: SubEditMaterial, exact_system, exact, sigma
     return rows
 
 
-def drop_pairs(tensor: capture.StencilTensor, fraction: float, seed: int, spare_self: bool = False
-               ) -> capture.StencilTensor:
+def drop_pairs(tensor: stencil.StencilTensor, fraction: float, seed: int, spare_self: bool = False
+               ) -> stencil.StencilTensor:
     """A copy of ``tensor`` with a seeded random ``fraction`` of its (point, offset) pairs invalid in every channel.
 
     ``spare_self`` keeps every point's zero-offset pair (same random draws otherwise).
@@ -840,7 +847,7 @@ def drop_pairs(tensor: capture.StencilTensor, fraction: float, seed: int, spare_
     keep = rng.random(tensor.valid.shape[:2]) >= fraction
     if spare_self:
         keep[:, np.flatnonzero((tensor.offsets == 0).all(axis=1))] = True
-    return capture.StencilTensor(tensor.width, tensor.height, tensor.pixel_pitch_mm, tensor.max_radius_mm,
+    return stencil.StencilTensor(tensor.width, tensor.height, tensor.pixel_pitch_mm, tensor.max_radius_mm,
                                  tensor.offsets, tensor.radii_mm, tensor.rd, tensor.valid & keep[..., None],
                                  tensor.captured, tensor.invalid_counts)
 
@@ -850,7 +857,7 @@ def variant_label(lam: float, spare_self: bool) -> str:
     return f"lambda {lam:g}" + (", r = 0 pair kept" if spare_self else "")
 
 
-def missing_sweep(ctx: Context, tensor: capture.StencilTensor, exact_system, exact, fractions: Sequence[float],
+def missing_sweep(ctx: Context, tensor: stencil.StencilTensor, exact_system, exact, fractions: Sequence[float],
                   variants: Sequence[tuple[float, bool]], segments: int) -> list[dict]:
     """Fit with a growing fraction of pairs invalidated, per variant (lambda, r = 0 pair spared or not)."""
     rows = []

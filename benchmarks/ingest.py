@@ -24,7 +24,8 @@ from pathlib import Path
 # Benchmark the working tree, not whatever copy of the package the virtualenv last installed.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 
-from subedit import analytic, capture  # noqa: E402
+from subedit import capture  # noqa: E402
+from subedit.model import analytic  # noqa: E402
 
 MIB = 1 << 20
 

@@ -1,7 +1,7 @@
 """The renderer: shading points and frames per second, and image error against cost.
 
 Speed (always): a flat plane of N shading points (a square grid) carrying the demo wax (ranges
-3.5-7 mm), tessellated as ``subedit mesh`` would (edges of ``render.EDGE_FRACTION`` times the
+3.5-7 mm), tessellated as ``subedit mesh`` would (edges of ``material.EDGE_FRACTION`` times the
 smallest range), under a distant key light (and, second row, the key plus a 128-sample dome),
 seen by a perspective camera that the plane fills at the given resolution. Geometry and
 materials are uploaded once (``setup``: BVH, hash grid, profile constants); a frame is the three
@@ -33,8 +33,13 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 
 from pxr import Gf, Usd, UsdGeom, UsdLux  # noqa: E402
-from subedit import analytic, lights, render, scene  # noqa: E402
-from subedit.device import resolve_device, wp  # noqa: E402
+from subedit.kernels.device import resolve_device, wp  # noqa: E402
+from subedit.model import (
+    analytic,  # noqa: E402
+    )
+from subedit.render import lights, render  # noqa: E402
+from subedit.testing import scenes
+from subedit.usd import scene  # noqa: E402
 
 MPU = 0.001  # millimetre scene units
 OUT = Path(__file__).resolve().parents[1] / "docs" / "benchmarks"
@@ -51,7 +56,7 @@ def plane_stage(size_mm: float, count: int, aspect: float, dome: bool = False, c
     stage = Usd.Stage.CreateInMemory()
     UsdGeom.SetStageMetersPerUnit(stage, MPU)
     UsdGeom.SetStageUpAxis(stage, "Z")
-    scene.define_grid_mesh(stage, "/Plane", size_mm, count, x0=-size_mm / 2, y0=-size_mm / 2)
+    scenes.define_grid_mesh(stage, "/Plane", size_mm, count, x0=-size_mm / 2, y0=-size_mm / 2)
     key = UsdLux.DistantLight.Define(stage, "/Key")
     key.CreateIntensityAttr(3.0)
     key.CreateNormalizeAttr(True)
@@ -60,7 +65,7 @@ def plane_stage(size_mm: float, count: int, aspect: float, dome: bool = False, c
     if dome:
         UsdLux.DomeLight.Define(stage, "/Dome").CreateIntensityAttr(0.3)
     if card:  # far above the plane (out of scattering range): a straight shadow edge across the middle
-        scene.define_grid_mesh(stage, "/Card", size_mm, 2, z=size_mm, x0=-1.5 * size_mm, y0=-size_mm)
+        scenes.define_grid_mesh(stage, "/Card", size_mm, 2, z=size_mm, x0=-1.5 * size_mm, y0=-size_mm)
     cam = UsdGeom.Camera.Define(stage, "/Cam")
     height = 1.2 * size_mm
     cam.AddTranslateOp().Set(Gf.Vec3d(0, 0, height))
@@ -104,7 +109,7 @@ def setup(stage: Usd.Stage, device: str, cutoff: float = 1.0):
 
 def speed(points: int, device: str, width: int, height: int, repeats: int) -> list[dict]:
     material = wax()
-    spacing = render.EDGE_FRACTION * float(material.range.min())
+    spacing = material.EDGE_FRACTION * float(material.range.min())
     count = int(round(math.sqrt(points)))
     rows = []
     for dome in (False, True):
@@ -158,7 +163,7 @@ def accuracy(device: str) -> dict:
 
     record = {"device": device, "reference": {"spacing_mm": ref_spacing, "points": ref_points, "frame_s": ref_time},
               "density": [], "cutoff": []}
-    for fraction in (1.5, 1.0, 0.75, render.EDGE_FRACTION, 0.35, 0.25, 0.15):
+    for fraction in (1.5, 1.0, 0.75, material.EDGE_FRACTION, 0.35, 0.25, 0.15):
         img, _, t, n = render_image(stage_at(fraction * smallest), device, 1.0, width, height)
         record["density"].append({"edge_over_range": fraction, "points": n, "frame_s": t, "error": error(img)})
         print(f"density: edge {fraction:5.2f} x smallest range  {n:>7,d} points  frame {t * 1e3:8.1f} ms  "

@@ -32,7 +32,8 @@ import numpy as np
 # Benchmark the working tree, not whatever copy of the package the virtualenv last installed.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 
-from subedit import analytic, selection  # noqa: E402
+from subedit.edit import selection  # noqa: E402
+from subedit.model import analytic  # noqa: E402
 
 MB = 1e6
 

@@ -22,7 +22,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 
-from subedit import capture, montecarlo, volumes  # noqa: E402
+from subedit import capture  # noqa: E402
+from subedit.simulate import montecarlo, volumes  # noqa: E402
 
 #: iadpython 0.5.3: total reflectance of a semi-infinite slab, albedo 0.990099, g = 0, index-matched.
 ADDING_DOUBLING_R = 0.7537473

@@ -28,7 +28,8 @@ from pathlib import Path
 
 import subedit  # noqa: F401  (registers the schema before any stage is opened)
 from pxr import Gf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade
-from subedit import textures, usd_io
+from subedit.io import atomic, colour
+from subedit.usd import material_io, stage_io
 
 LOOKS = {"wax": 1.0, "soft-wax": 2.0}
 
@@ -67,14 +68,11 @@ def build_shot(out: Path, model: Path, material: Path, resolution: tuple[int, in
 
 def _write(out: Path, author) -> Path:
     """Author a new layer beside ``out`` (so its relative references resolve meanwhile), then rename it."""
-    tmp = textures.temporary_sibling(out)
-    stage = Usd.Stage.CreateNew(str(tmp))
-    try:
+    with atomic.replace_file(out, "layer") as tmp:
+        stage = Usd.Stage.CreateNew(str(tmp))
         author(stage)
-        stage.GetRootLayer().Save()
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
+        if not stage.GetRootLayer().Save():
+            raise OSError(f"cannot save {tmp}")
     return out
 
 
@@ -85,7 +83,7 @@ def _author_shot(stage: Usd.Stage, out: Path, model: Path, material: Path, resol
     bounds = model_bounds(model)
     centre, size = bounds.GetMidpoint(), bounds.GetSize()
     shot = UsdGeom.Xform.Define(stage, "/Shot")
-    usd_io.set_stage_metadata(stage, "Shot", mpu, color_config=_relative(usd_io.write_color_config(out.parent), out),
+    stage_io.set_stage_metadata(stage, "Shot", mpu, color_config=_relative(colour.write_color_config(out.parent), out),
                               up_axis=UsdGeom.GetStageUpAxis(model_stage))
     stage.SetStartTimeCode(frames[0])
     stage.SetEndTimeCode(frames[1])
@@ -101,7 +99,7 @@ def _author_shot(stage: Usd.Stage, out: Path, model: Path, material: Path, resol
         variants.AddVariant(name)
         variants.SetVariantSelection(name)
         with variants.GetVariantEditContext():
-            look.GetPrim().GetAttribute(usd_io.SCALE).Set(scale)
+            look.GetPrim().GetAttribute(material_io.SCALE).Set(scale)
     variants.SetVariantSelection("wax")
 
     key = UsdLux.DistantLight.Define(stage, "/Shot/Lights/Key")

@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 import subedit  # noqa: F401  (registers the schema before any test opens a stage)
 from hypothesis import settings
-from subedit import analytic, usd_io
+from subedit.model import analytic
+from subedit.usd import material_io
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -28,7 +29,7 @@ def small_material():
 @pytest.fixture
 def material_stage(tmp_path, small_material) -> Path:
     """A clean material layer with its textures in a fresh folder."""
-    return usd_io.write_material(small_material, tmp_path / "wax.usda", name="Wax")
+    return material_io.write_material(small_material, tmp_path / "wax.usda", name="Wax")
 
 
 def run_subedit(*args: str, check: bool = False) -> subprocess.CompletedProcess:

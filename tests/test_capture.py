@@ -11,8 +11,10 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 import pytest
-from subedit import analytic, capture, profile, textures
+from subedit import capture
 from subedit.errors import InputError
+from subedit.io import textures
+from subedit.model import analytic, profile, stencil
 
 # --------------------------------------------------------------------------- helpers
 
@@ -308,25 +310,25 @@ def test_ingest_errors_name_the_image(tmp_path, name, damage, message):
 
 
 def test_stencil_offsets_order_symmetry_and_mirror():
-    offsets = capture.stencil_offsets(2.0, 0.5)
+    offsets = stencil.stencil_offsets(2.0, 0.5)
     assert offsets.dtype == np.int32 and len(offsets) == 49    # Gauss circle count N(4) = 49
     assert offsets[0].tolist() == [0, 0]
     r2 = (offsets.astype(int) ** 2).sum(axis=1)
     assert np.all(np.diff(r2) >= 0) and r2.max() == 16        # sorted by radius, (4, 0) is on the circle
     ties = np.lexsort((offsets[:, 0], offsets[:, 1], r2))
     assert np.array_equal(ties, np.arange(len(offsets)))       # then by dy, then dx
-    mirror = capture.mirror_index(offsets)
+    mirror = stencil.mirror_index(offsets)
     assert np.array_equal(offsets[mirror], -offsets) and np.array_equal(mirror[mirror], np.arange(49))
-    radii = capture.stencil_radii(offsets, 2.0, 0.5)
+    radii = stencil.stencil_radii(offsets, 2.0, 0.5)
     assert radii.max() == 2.0 and np.allclose(radii, np.sqrt(r2) * 0.5)
-    assert len(capture.stencil_offsets(4.9, 0.25)) == 1201     # the jade-sized benchmark stencil
+    assert len(stencil.stencil_offsets(4.9, 0.25)) == 1201     # the jade-sized benchmark stencil
     with pytest.raises(ValueError, match="not symmetric"):
-        capture.mirror_index(offsets[1:-1:2])
+        stencil.mirror_index(offsets[1:-1:2])
 
 
 def test_distances_on_the_circle_survive_rounding():
     # 3 x 0.1 mm is 0.30000000000000004 in floating point, but the offset lies on the circle.
-    assert [3, 0] in capture.stencil_offsets(0.3, 0.1).tolist()
+    assert [3, 0] in stencil.stencil_offsets(0.3, 0.1).tolist()
     assert capture.image_spacing(0.3, 0.1) == 7                 # 6 x 0.1 mm = 2 rs exactly: too close
     assert capture.image_spacing(2.0, 0.5) == 9 and capture.image_spacing(4.9, 0.25) == 40
 
@@ -463,7 +465,7 @@ def test_generated_capture_ingests_to_the_exact_stencil(generated, small_wax):
 def test_exact_stencil_is_symmetric(small_wax):
     tensor = capture.exact_stencil(small_wax)
     xy = tensor.point_xy()
-    mirror = capture.mirror_index(tensor.offsets)
+    mirror = stencil.mirror_index(tensor.offsets)
     exit_xy = xy[:, None, :] + tensor.offsets[None, :, :]
     inside = ((exit_xy >= 0) & (exit_xy < [tensor.width, tensor.height])).all(-1)
     i, k = np.nonzero(inside)
@@ -475,7 +477,7 @@ def test_exact_stencil_is_symmetric(small_wax):
 def test_material_window_matches_the_profile_formula(small_wax):
     beams = np.array([[4, 3], [0, 0]])
     window = capture.material_bssrdf_window(small_wax, beams)
-    offsets = capture.stencil_offsets(2.0, 0.5)
+    offsets = stencil.stencil_offsets(2.0, 0.5)
     phat = small_wax.log_profiles()
     k = offset_index(offsets, (1, 2))
     r = math.hypot(1, 2) * 0.5

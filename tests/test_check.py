@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 from pxr import Sdf
-from subedit import textures, usd_io, validation
+from subedit.io import textures
+from subedit.usd import stage_io, validation
 
 from .conftest import run_subedit
 
@@ -17,7 +18,7 @@ def names(findings) -> set[str]:
 
 
 def findings_of(layer) -> list:
-    stage = usd_io.open_stage(layer)
+    stage = stage_io.open_stage(layer)
     return validation.validate_stage(stage)
 
 

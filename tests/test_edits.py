@@ -7,7 +7,10 @@ import json
 import numpy as np
 import pytest
 from pxr import Sdf, Usd
-from subedit import analytic, bake, edits, ops, profile, textures, usd_io
+from subedit.edit import bake, ops, stack
+from subedit.io import textures
+from subedit.model import analytic, profile
+from subedit.usd import material_io, stage_io
 
 from .conftest import run_subedit
 
@@ -24,7 +27,7 @@ SHOT = """#usda 1.0
 @pytest.fixture
 def shot(tmp_path, small_material):
     """A material layer and a shot whose root sublayers two departments' layers and a review layer."""
-    usd_io.write_material(small_material, tmp_path / "wax.usda", name="Wax")
+    material_io.write_material(small_material, tmp_path / "wax.usda", name="Wax")
     for name in ("review", "lookdev_b", "lookdev_a"):
         Sdf.Layer.CreateNew(str(tmp_path / f"{name}.usda")).Save()
     (tmp_path / "shot.usda").write_text(SHOT)
@@ -32,10 +35,10 @@ def shot(tmp_path, small_material):
 
 
 def author(stage, layer_name, kind, values, name):
-    layer = edits.edit_layer(stage, stage.GetRootLayer().realPath.replace("shot.usda", f"{layer_name}.usda"),
+    layer = stack.edit_layer(stage, stage.GetRootLayer().realPath.replace("shot.usda", f"{layer_name}.usda"),
                              stage.GetPrimAtPath("/Wax"))
-    path = edits.add_op(stage, layer, stage.GetPrimAtPath("/Wax"), kind, values, name=name)
-    edits.save_layer(layer)
+    path = stack.add_op(stage, layer, stage.GetPrimAtPath("/Wax"), kind, values, name=name)
+    stage_io.save_layer(layer)
     return path
 
 
@@ -71,10 +74,10 @@ def test_stack_composes_by_list_op_rules(shot):
     """Local layers are stronger than variants (LIVRPS), and list ops apply weakest first: the variant's
     append comes first, then A's two appends, then B's; review's `active = false` keeps the target."""
     stage = build_look(shot)
-    stack = edits.composed_stack(stage.GetPrimAtPath("/Wax"))
-    assert [e.path for e in stack] == ["/Wax/blur", "/Wax/thinner", "/Wax/tint", "/Wax/blue"]
-    assert [e.applies for e in stack] == [True, False, True, True]
-    assert stack[1].layer.endswith("lookdev_a.usda") and stack[3].layer.endswith("lookdev_b.usda")
+    entries = stack.composed_stack(stage.GetPrimAtPath("/Wax"))
+    assert [e.path for e in entries] == ["/Wax/blur", "/Wax/thinner", "/Wax/tint", "/Wax/blue"]
+    assert [e.applies for e in entries] == [True, False, True, True]
+    assert entries[1].layer.endswith("lookdev_a.usda") and entries[3].layer.endswith("lookdev_b.usda")
     layers = [Sdf.Layer.FindOrOpen(str(shot / f"{n}.usda")) for n in ("lookdev_a", "lookdev_b")]
     for layer in layers:  # only list ops were authored, never an explicit list
         for spec_path in ("/Wax.subedit:edits",):
@@ -82,7 +85,7 @@ def test_stack_composes_by_list_op_rules(shot):
             if spec:
                 assert not spec.targetPathList.isExplicit
     stage.GetPrimAtPath("/Wax").GetVariantSet("look").SetVariantSelection("plain")
-    assert [e.path for e in edits.composed_stack(stage.GetPrimAtPath("/Wax"))] == [
+    assert [e.path for e in stack.composed_stack(stage.GetPrimAtPath("/Wax"))] == [
         "/Wax/thinner", "/Wax/tint", "/Wax/blue"]
 
 
@@ -99,7 +102,7 @@ def test_bake_equals_applying_the_ops_by_hand(shot, small_material):
     by_hand = ops.finish(by_hand)
     for name in ("albedo", "range", "shape"):
         assert np.array_equal(getattr(result.material, name), getattr(by_hand, name)), name
-    assert np.array_equal(textures.read_rgb(result.files[usd_io.ALBEDO]), by_hand.albedo)
+    assert np.array_equal(textures.read_rgb(result.files[material_io.ALBEDO]), by_hand.albedo)
     assert result.ops == ["/Wax/blur", "/Wax/tint", "/Wax/blue"] and not result.cached
 
 
@@ -202,7 +205,7 @@ def test_bake_reports_a_bad_op_by_prim(shot):
 
 def test_op_schemas_are_registered():
     registry = Usd.SchemaRegistry()
-    for name in edits.OP_TYPES.values():
+    for name in stack.OP_TYPES.values():
         definition = registry.FindConcretePrimDefinition(name)
         assert definition is not None, name
         assert "subedit:strength" in definition.GetPropertyNames()

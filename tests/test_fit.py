@@ -6,8 +6,12 @@ import json
 
 import numpy as np
 import pytest
-from subedit import analytic, capture, fit, montecarlo, profile, solver, usd_io, volumes
-from subedit import solver_reference as reference
+from subedit import capture, fit
+from subedit.fit import reference as reference
+from subedit.fit import solver
+from subedit.model import analytic, profile
+from subedit.simulate import montecarlo, volumes
+from subedit.usd import material_io, stage_io
 
 from .conftest import run_subedit
 
@@ -173,12 +177,12 @@ def test_written_layer_holds_the_error_map(tmp_path, exact, truth):
     summary = json.loads(result.stdout)
     assert {"error", "iterations", "residual", "seconds", "device", "points", "stencil"} <= set(summary)
     assert set(summary["error"]) == {"min", "avg", "max"} and summary["points"] == truth.width * truth.height
-    stage = usd_io.open_stage(tmp_path / "fit.usda")
+    stage = stage_io.open_stage(tmp_path / "fit.usda")
     prim = stage.GetPrimAtPath("/Wax")
-    material = usd_io.read_material(prim)
+    material = material_io.read_material(prim)
     assert material.fit_error == pytest.approx((summary["error"]["min"], summary["error"]["avg"],
                                                 summary["error"]["max"]), rel=1e-6)
-    error_map = usd_io.read_error_map(prim)
+    error_map = material_io.read_error_map(prim)
     assert error_map.shape == (truth.height, truth.width) and np.all(error_map >= 0)
     assert run_subedit("check", tmp_path / "fit.usda").returncode == 0
 

@@ -6,8 +6,8 @@ import math
 
 import pytest
 from pxr import Usd
-from subedit import frames
 from subedit.errors import InputError
+from subedit.usd import frames
 
 
 @pytest.mark.parametrize("spec, expected", [

@@ -6,8 +6,8 @@ import numpy as np
 import OpenImageIO as oiio
 import PyOpenColorIO as ocio
 import pytest
-from subedit import images, usd_io
 from subedit.errors import InputError
+from subedit.io import colour, images
 
 
 def _ramp(height: int = 5, width: int = 7) -> np.ndarray:
@@ -108,7 +108,7 @@ def test_render_exr_rejects_bad_shape(tmp_path):
 
 def test_default_display_and_view_are_documented():
     display, view = images.default_display_view()
-    config = ocio.Config.CreateFromBuiltinConfig(usd_io.BUILTIN_COLOR_CONFIG)
+    config = ocio.Config.CreateFromBuiltinConfig(colour.BUILTIN_COLOR_CONFIG)
     assert (display, view) == (config.getDefaultDisplay(), config.getDefaultView(config.getDefaultDisplay()))
     # The module docstring names these; a newer studio config should update it.
     assert display == "sRGB - Display"
@@ -132,7 +132,7 @@ def test_display_default_matches_ocio_processor():
     np.testing.assert_array_equal(rgb, before)  # the transform works on a copy
 
     # The same transform built independently from the config.
-    config = ocio.Config.CreateFromBuiltinConfig(usd_io.BUILTIN_COLOR_CONFIG)
+    config = ocio.Config.CreateFromBuiltinConfig(colour.BUILTIN_COLOR_CONFIG)
     display = config.getDefaultDisplay()
     transform = ocio.DisplayViewTransform(src="lin_rec709_scene", display=display,
                                           view=config.getDefaultView(display))

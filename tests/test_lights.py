@@ -8,8 +8,10 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
-from subedit import lights, render, scene
 from subedit.errors import InputError
+from subedit.render import lights, render
+from subedit.testing import scenes
+from subedit.usd import scene
 
 
 def _stage() -> Usd.Stage:
@@ -46,7 +48,7 @@ def test_rect_light_matches_the_parallel_rectangle_closed_form():
     rectangle; its error falls as the cell size squared, (cell / height)^2 / 12 ~ 1e-3 at
     16 x 16 cells here (measured 0.07 %), so 0.5 % is a safe bound."""
     stage = _stage()
-    scene.define_grid_mesh(stage, "/Plane", 0.2, 3, x0=-0.1, y0=-0.1)
+    scenes.define_grid_mesh(stage, "/Plane", 0.2, 3, x0=-0.1, y0=-0.1)
     rect = UsdLux.RectLight.Define(stage, "/Rect")
     rect.CreateWidthAttr(2.0)
     rect.CreateHeightAttr(1.0)
@@ -70,8 +72,8 @@ def test_rect_light_texture_lights_its_half(tmp_path):
     tex[:, :4] = 1.0
     path = _write_texture(tmp_path / "half.exr", tex)
     stage = _stage()
-    scene.define_grid_mesh(stage, "/Plane", 0.2, 2, x0=-1.1, y0=-0.1)
-    scene.define_grid_mesh(stage, "/Plane2", 0.2, 2, x0=0.9, y0=-0.1)
+    scenes.define_grid_mesh(stage, "/Plane", 0.2, 2, x0=-1.1, y0=-0.1)
+    scenes.define_grid_mesh(stage, "/Plane2", 0.2, 2, x0=0.9, y0=-0.1)
     rect = UsdLux.RectLight.Define(stage, "/Rect")
     rect.CreateWidthAttr(4.0)
     rect.CreateHeightAttr(2.0)
@@ -97,7 +99,7 @@ def test_sphere_light_irradiance_is_pi_l_sin2():
     whose error falls about as 1/count (measured 0.5 %, 0.13 %, 0.02 % at 64, 256, 1024), so
     1 % holds at 256."""
     stage = _stage()
-    scene.define_grid_mesh(stage, "/Plane", 0.02, 2, x0=-0.01, y0=-0.01)
+    scenes.define_grid_mesh(stage, "/Plane", 0.02, 2, x0=-0.01, y0=-0.01)
     sphere = UsdLux.SphereLight.Define(stage, "/Ball")
     sphere.CreateRadiusAttr(0.5)
     sphere.CreateIntensityAttr(3.0)
@@ -126,7 +128,7 @@ def test_constant_dome_gives_pi_l(count):
     of the kinked integrand max(0, n . w) carry an error of order 1/count from the samples
     straddling the horizon (under 0.8 % at 128; measured 0.03 % and 0.005 %), bounded by 1 %."""
     stage = _stage()
-    scene.define_grid_mesh(stage, "/Plane", 0.2, 2)
+    scenes.define_grid_mesh(stage, "/Plane", 0.2, 2)
     UsdLux.DomeLight.Define(stage, "/Dome").CreateIntensityAttr(0.5)
     sc, pts = _points(stage)
     e = render.irradiance(pts, lights.emitters(sc.lights, dome_samples=count), "cpu")
@@ -141,7 +143,7 @@ def test_dome_texture_orientation_and_rotation(tmp_path):
     path = _write_texture(tmp_path / "sky.exr", tex)
 
     def facing(stage, path_, sign):
-        scene.define_grid_mesh(stage, path_, 0.1, 2)
+        scenes.define_grid_mesh(stage, path_, 0.1, 2)
         xf = UsdGeom.Xformable(stage.GetPrimAtPath(path_))
         xf.AddTranslateOp().Set(Gf.Vec3d(3 * sign, 0, 0))
         xf.AddRotateYOp().Set(90.0 * sign)  # the grid's +Z normal turned to sign * X
@@ -164,7 +166,7 @@ def test_dome_texture_orientation_and_rotation(tmp_path):
 
 def test_dome_texture_formats_other_than_latlong_are_refused(tmp_path):
     stage = _stage()
-    scene.define_grid_mesh(stage, "/Plane", 1.0, 2)
+    scenes.define_grid_mesh(stage, "/Plane", 1.0, 2)
     dome = UsdLux.DomeLight.Define(stage, "/Dome")
     dome.CreateTextureFileAttr(Sdf.AssetPath(_write_texture(tmp_path / "sky.exr", np.ones((2, 4, 3)))))
     dome.CreateTextureFormatAttr(UsdLux.Tokens.mirroredBall)
@@ -178,7 +180,7 @@ def test_emitters_are_deterministic_and_sized():
     UsdLux.RectLight.Define(stage, "/Rect")
     UsdLux.SphereLight.Define(stage, "/Ball")
     UsdLux.DistantLight.Define(stage, "/Sun")
-    scene.define_grid_mesh(stage, "/Plane", 1.0, 2)
+    scenes.define_grid_mesh(stage, "/Plane", 1.0, 2)
     sc = scene.load_scene(stage, require_camera=False)
     a = lights.emitters(sc.lights, dome_samples=32, area_samples=9)
     b = lights.emitters(sc.lights, dome_samples=32, area_samples=9)

@@ -5,13 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from pxr import Sdf, Usd, UsdGeom, UsdShade
-from subedit import SubEditMaterial, textures, usd_io
+from subedit import SubEditMaterial
 from subedit.errors import InputError
+from subedit.io import textures
+from subedit.usd import material_io, stage_io
 
 
 def test_float_round_trip_is_bit_exact(material_stage, small_material):
-    stage = usd_io.open_stage(material_stage)
-    back = usd_io.read_material(stage.GetPrimAtPath("/Wax"))
+    stage = stage_io.open_stage(material_stage)
+    back = material_io.read_material(stage.GetPrimAtPath("/Wax"))
     for name in ("albedo", "range", "shape"):
         assert getattr(back, name).dtype == np.float32
         assert np.array_equal(getattr(back, name), getattr(small_material, name)), name
@@ -21,18 +23,18 @@ def test_float_round_trip_is_bit_exact(material_stage, small_material):
 
 
 def test_half_textures_hold_the_float16_values(tmp_path, small_material):
-    layer = usd_io.write_material(small_material, tmp_path / "half.usda", name="Wax", half=True)
-    stage = usd_io.open_stage(layer)
-    back = usd_io.read_material(stage.GetPrimAtPath("/Wax"))
+    layer = material_io.write_material(small_material, tmp_path / "half.usda", name="Wax", half=True)
+    stage = stage_io.open_stage(layer)
+    back = material_io.read_material(stage.GetPrimAtPath("/Wax"))
     assert np.array_equal(back.shape, small_material.shape.astype(np.float16).astype(np.float32))
     assert np.array_equal(back.albedo, small_material.albedo.astype(np.float16).astype(np.float32))
 
 
 def test_scalars_and_fit_error_round_trip(tmp_path, small_material):
     material = small_material.with_arrays(scale=2.5, ior=1.4, fit_error=(0.004, 0.023, 0.075))
-    layer = usd_io.write_material(material, tmp_path / "m.usda", name="Wax")
-    stage = usd_io.open_stage(layer)
-    back = usd_io.read_material(stage.GetPrimAtPath("/Wax"))
+    layer = material_io.write_material(material, tmp_path / "m.usda", name="Wax")
+    stage = stage_io.open_stage(layer)
+    back = material_io.read_material(stage.GetPrimAtPath("/Wax"))
     assert back.scale == 2.5 and back.ior == pytest.approx(1.4, rel=1e-7)
     assert back.fit_error == pytest.approx((0.004, 0.023, 0.075), rel=1e-7)  # float3 is single precision
 
@@ -61,7 +63,7 @@ def test_channels_are_looked_up_by_name(tmp_path, small_material):
 
 
 def test_layer_conventions(material_stage):
-    stage = usd_io.open_stage(material_stage)
+    stage = stage_io.open_stage(material_stage)
     prim = stage.GetPrimAtPath("/Wax")
     assert stage.GetDefaultPrim() == prim and prim.IsA(UsdShade.Material)
     assert UsdGeom.GetStageMetersPerUnit(stage) == pytest.approx(0.001)
@@ -78,7 +80,7 @@ def test_layer_conventions(material_stage):
 
 
 def test_preview_surface_shows_the_albedo(material_stage):
-    stage = usd_io.open_stage(material_stage)
+    stage = stage_io.open_stage(material_stage)
     material = UsdShade.Material(stage.GetPrimAtPath("/Wax"))
     surface = material.ComputeSurfaceSource()[0]
     assert surface.GetShaderId() == "UsdPreviewSurface"
@@ -91,12 +93,12 @@ def test_preview_surface_shows_the_albedo(material_stage):
 
 
 def test_writes_are_atomic_and_leave_no_temporaries(tmp_path, small_material):
-    layer = usd_io.write_material(small_material, tmp_path / "m.usda", name="Wax")
+    layer = material_io.write_material(small_material, tmp_path / "m.usda", name="Wax")
     before = layer.read_bytes()
     with pytest.raises(InputError):
-        usd_io.write_material(small_material, tmp_path / "m.usda", name="not a name")
+        material_io.write_material(small_material, tmp_path / "m.usda", name="not a name")
     assert layer.read_bytes() == before
-    usd_io.write_material(small_material, tmp_path / "m.usda", name="Wax")
+    material_io.write_material(small_material, tmp_path / "m.usda", name="Wax")
     leftovers = [p.name for p in tmp_path.rglob("*") if ".tmp" in p.name]
     assert leftovers == []
 
@@ -118,32 +120,32 @@ def test_failed_texture_write_keeps_the_old_file(tmp_path, small_material, monke
 
 def test_texel_st_convention():
     """Texel (x, y), y down, sits at st = ((x + 0.5) / W, 1 - (y + 0.5) / H)."""
-    from subedit.material import texel_st
+    from subedit.model.material import texel_st
     st = texel_st(np.array([0, 3]), np.array([0, 1]), width=4, height=2)
     assert np.allclose(st, [[0.125, 0.75], [0.875, 0.25]])
 
 
 def test_read_errors_name_the_prim_or_file(tmp_path, material_stage):
-    stage = usd_io.open_stage(material_stage)
+    stage = stage_io.open_stage(material_stage)
     prim = stage.GetPrimAtPath("/Wax")
     prim.GetAttribute("subedit:range").Set(Sdf.AssetPath("./textures/missing.exr"))
     with pytest.raises(InputError, match="/Wax: subedit:range @./textures/missing.exr@ does not resolve"):
-        usd_io.read_material(prim)
+        material_io.read_material(prim)
     (tmp_path / "textures" / "Wax_albedo.exr").write_bytes(b"not an exr")
     prim.GetAttribute("subedit:range").Set(Sdf.AssetPath("./textures/Wax_range.exr"))
     with pytest.raises(InputError, match="Wax_albedo.exr: cannot read image"):
-        usd_io.read_material(prim)
+        material_io.read_material(prim)
     with pytest.raises(InputError, match="no SubEditMaterialAPI"):
-        usd_io.read_material(stage.GetPrimAtPath("/Wax/PreviewSurface"))
+        material_io.read_material(stage.GetPrimAtPath("/Wax/PreviewSurface"))
 
 
 def test_open_stage_errors(tmp_path):
     with pytest.raises(InputError, match="missing.usda: stage file not found"):
-        usd_io.open_stage(tmp_path / "missing.usda")
+        stage_io.open_stage(tmp_path / "missing.usda")
     bad = tmp_path / "bad.usda"
     bad.write_text("#usda 1.0\ndef Xform \"A\" {\n  float x = \n}\n")
     with pytest.raises(InputError, match="bad.usda: cannot open stage"):
-        usd_io.open_stage(bad)
+        stage_io.open_stage(bad)
 
 
 def test_material_rejects_inconsistent_arrays(small_material):
@@ -156,6 +158,6 @@ def test_material_rejects_inconsistent_arrays(small_material):
 
 
 def test_material_prims_finds_api_prims(material_stage):
-    stage = usd_io.open_stage(material_stage)
-    assert [p.GetPath() for p in usd_io.material_prims(stage)] == [Sdf.Path("/Wax")]
+    stage = stage_io.open_stage(material_stage)
+    assert [p.GetPath() for p in material_io.material_prims(stage)] == [Sdf.Path("/Wax")]
     assert isinstance(stage, Usd.Stage)

@@ -16,9 +16,10 @@ import numpy as np
 import pymeshlab
 import pytest
 from pxr import Usd, UsdGeom
-from subedit import meshprep, scene, usd_io
 from subedit.errors import InputError
-from subedit.render import EDGE_FRACTION
+from subedit.mesh import prep
+from subedit.model.material import EDGE_FRACTION
+from subedit.usd import material_io, scene, stage_io
 from subedit_tools.main import main
 
 from .conftest import run_subedit
@@ -66,7 +67,7 @@ def save(path: Path, v: np.ndarray, f: np.ndarray) -> Path:
 
 
 def read_layer(path: Path) -> tuple[Usd.Stage, UsdGeom.Mesh]:
-    stage = usd_io.open_stage(path)
+    stage = stage_io.open_stage(path)
     return stage, UsdGeom.Mesh(stage.GetDefaultPrim())
 
 
@@ -82,7 +83,7 @@ def corner_st(mesh: UsdGeom.Mesh) -> np.ndarray:
 def coverage(st: np.ndarray, res: int = 256) -> np.ndarray:
     """How many triangles cover each pixel centre of a ``res x res`` raster of the unit square
     (strictly inside, so pixel centres on an edge shared by two triangles count once at most); a
-    plain loop, independent of meshprep.uv_coverage."""
+    plain loop, independent of prep.uv_coverage."""
     count = np.zeros((res, res), np.int32)
     for t in st * res:
         lo = np.clip(np.floor(t.min(axis=0)).astype(int), 0, res - 1)
@@ -102,7 +103,7 @@ def assert_atlas(st: np.ndarray) -> None:
     """``st`` in [0, 1], no flipped triangle, no pixel covered twice, and the covered pixels about
     the triangles' total area (so the check saw the charts)."""
     assert st.min() >= 0.0 and st.max() <= 1.0
-    areas = meshprep.uv_signed_areas(st)
+    areas = prep.uv_signed_areas(st)
     assert np.all(areas > 0.0)
     count = coverage(st)
     assert count.max() == 1
@@ -117,17 +118,17 @@ def sphere_obj(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def box_sphere(sphere_obj) -> tuple[meshprep.MeshResult, Path]:
+def box_sphere(sphere_obj) -> tuple[prep.MeshResult, Path]:
     """The sphere prepared at 2 mm with box UVs, and the layer."""
     out = sphere_obj.parent / "sphere_box.usda"
-    return meshprep.prepare_mesh(sphere_obj, out, edge_length_mm=2.0, uv="box"), out
+    return prep.prepare_mesh(sphere_obj, out, edge_length_mm=2.0, uv="box"), out
 
 
 @pytest.mark.parametrize("ext", ["obj", "ply", "stl"])
 def test_cleaning_removes_injected_defects(tmp_path, ext):
     path = save(tmp_path / f"defects.{ext}", *with_defects(*sphere()))
-    ms = meshprep.load_mesh(path)
-    counts = meshprep.clean(ms)
+    ms = prep.load_mesh(path)
+    counts = prep.clean(ms)
     assert (ms.current_mesh().vertex_number(), ms.current_mesh().face_number()) == (SPHERE_VERTICES, SPHERE_FACES)
     topology = ms.get_topological_measures()
     assert topology["is_mesh_two_manifold"] and topology["boundary_edges"] == 0
@@ -141,22 +142,22 @@ def test_non_manifold_edge_is_repaired(tmp_path):
     v, f = sphere()
     fin = np.concatenate([f, [[f[0, 0], f[0, 1], len(v)]]])  # a third face on an edge
     path = save(tmp_path / "fin.ply", np.concatenate([v, [[0.0, 0.0, 30.0]]]), fin)
-    ms = meshprep.load_mesh(path)
-    counts = meshprep.clean(ms)
+    ms = prep.load_mesh(path)
+    counts = prep.clean(ms)
     assert counts["non_manifold_edge_faces"] >= 1
     assert ms.get_topological_measures()["non_two_manifold_edges"] == 0
 
 
 @pytest.mark.parametrize("target", [1.0, 3.0])  # finer and coarser than the input's 1.5
 def test_remesh_reaches_target_from_either_side(tmp_path, sphere_obj, target):
-    result = meshprep.prepare_mesh(sphere_obj, tmp_path / "s.usda", edge_length_mm=target)
+    result = prep.prepare_mesh(sphere_obj, tmp_path / "s.usda", edge_length_mm=target)
     assert EDGE_LOW * target <= result.mean_edge_mm <= EDGE_HIGH * target
     _, mesh = read_layer(tmp_path / "s.usda")
     points = np.array(mesh.GetPointsAttr().Get())
     faces = np.array(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3)
-    assert meshprep.mean_edge_length(points, faces) == pytest.approx(result.mean_edge_mm, rel=1e-5)
+    assert prep.mean_edge_length(points, faces) == pytest.approx(result.mean_edge_mm, rel=1e-5)
     # Vertex count as the equilateral estimate predicts for the sphere's area.
-    assert result.vertices_after == pytest.approx(meshprep.estimated_vertices(4 * np.pi * 100, target), rel=0.3)
+    assert result.vertices_after == pytest.approx(prep.estimated_vertices(4 * np.pi * 100, target), rel=0.3)
     assert (result.vertices_before, result.faces_before) == (SPHERE_VERTICES + 10, SPHERE_FACES + 2)
 
 
@@ -184,7 +185,7 @@ def test_box_layer_contents(box_sphere):
 def test_charts_lie_in_the_unit_square_without_overlap(tmp_path, sphere_obj, box_sphere, uv):
     out = box_sphere[1] if uv == "box" else tmp_path / "atlas.usda"
     if uv == "atlas":
-        result = meshprep.prepare_mesh(sphere_obj, out, edge_length_mm=2.0, uv="atlas")
+        result = prep.prepare_mesh(sphere_obj, out, edge_length_mm=2.0, uv="atlas")
         assert result.uv_detail.startswith("voronoi atlas")
     _, mesh = read_layer(out)
     assert UsdGeom.PrimvarsAPI(mesh).GetPrimvar("st").GetInterpolation() == UsdGeom.Tokens.faceVarying
@@ -194,7 +195,7 @@ def test_charts_lie_in_the_unit_square_without_overlap(tmp_path, sphere_obj, box
 def test_planar_st_is_an_unstretched_projection(tmp_path):
     v, f = sphere()
     v = v * [2.0, 1.0, 0.5]  # thinnest along z: projected onto x, y
-    result = meshprep.prepare_mesh(save(tmp_path / "ellipsoid.ply", v, f), tmp_path / "e.usda", edge_length_mm=2.0,
+    result = prep.prepare_mesh(save(tmp_path / "ellipsoid.ply", v, f), tmp_path / "e.usda", edge_length_mm=2.0,
                                    uv="planar")
     _, mesh = read_layer(tmp_path / "e.usda")
     pv = UsdGeom.PrimvarsAPI(mesh).GetPrimvar("st")
@@ -209,9 +210,9 @@ def test_planar_st_is_an_unstretched_projection(tmp_path):
 @pytest.mark.parametrize("units,radius", [("mm", 10.0), ("cm", 1.0), ("m", 0.01)])
 def test_units_set_meters_per_unit_and_scale_the_target(tmp_path, units, radius):
     path = save(tmp_path / "s.obj", *sphere(radius))
-    result = meshprep.prepare_mesh(path, tmp_path / "s.usda", edge_length_mm=2.0, units=units)
+    result = prep.prepare_mesh(path, tmp_path / "s.usda", edge_length_mm=2.0, units=units)
     stage, mesh = read_layer(tmp_path / "s.usda")
-    assert UsdGeom.GetStageMetersPerUnit(stage) == pytest.approx(meshprep.UNITS[units])
+    assert UsdGeom.GetStageMetersPerUnit(stage) == pytest.approx(prep.UNITS[units])
     assert EDGE_LOW * 2.0 <= result.mean_edge_mm <= EDGE_HIGH * 2.0
     extent = np.array(mesh.GetExtentAttr().Get())
     assert extent[1] == pytest.approx([radius] * 3, rel=0.02)  # points kept in the input's units
@@ -221,30 +222,30 @@ def test_scale_resizes_the_input_before_remeshing(tmp_path):
     """--scale 0.25 on a sphere of radius 40: the layer holds a sphere of radius 10 remeshed to the
     asked edge, so the vertex count is that of the small sphere, not of the large one."""
     path = save(tmp_path / "big.obj", *sphere(40.0))
-    small = meshprep.prepare_mesh(save(tmp_path / "small.obj", *sphere(10.0)), tmp_path / "a.usda", edge_length_mm=2.0)
-    scaled = meshprep.prepare_mesh(path, tmp_path / "b.usda", edge_length_mm=2.0, scale=0.25)
+    small = prep.prepare_mesh(save(tmp_path / "small.obj", *sphere(10.0)), tmp_path / "a.usda", edge_length_mm=2.0)
+    scaled = prep.prepare_mesh(path, tmp_path / "b.usda", edge_length_mm=2.0, scale=0.25)
     _, mesh = read_layer(tmp_path / "b.usda")
     assert np.array(mesh.GetExtentAttr().Get())[1] == pytest.approx([10.0] * 3, rel=0.02)
     assert scaled.vertices_after == pytest.approx(small.vertices_after, rel=0.1)
     with pytest.raises(InputError, match="scale must be a positive number"):
-        meshprep.prepare_mesh(path, tmp_path / "c.usda", edge_length_mm=2.0, scale=0.0)
+        prep.prepare_mesh(path, tmp_path / "c.usda", edge_length_mm=2.0, scale=0.0)
 
 
 @pytest.mark.parametrize("scale", [1.0, 0.5])
 def test_for_material_takes_edge_fraction_of_the_smallest_range(tmp_path, small_material, scale):
     material = dataclasses.replace(small_material, scale=scale)
-    layer = usd_io.write_material(material, tmp_path / "wax.usda", name="Wax")
+    layer = material_io.write_material(material, tmp_path / "wax.usda", name="Wax")
     expected = EDGE_FRACTION * float(small_material.range.min()) * scale
-    assert meshprep.material_edge_length(layer) == (pytest.approx(expected), "/Wax")
+    assert prep.material_edge_length(layer) == (pytest.approx(expected), "/Wax")
     path = save(tmp_path / "s.stl", *sphere(5.0 * expected))
-    result = meshprep.prepare_mesh(path, tmp_path / "s.usda", material=layer)
+    result = prep.prepare_mesh(path, tmp_path / "s.usda", material=layer)
     assert result.target_edge_mm == pytest.approx(expected) and result.target_from.endswith(":/Wax")
     assert EDGE_LOW * expected <= result.mean_edge_mm <= expected  # meets the renderer's rule
 
 
 def test_written_mesh_reads_in_the_renderer(box_sphere):
     result, out = box_sphere
-    stage = usd_io.open_stage(out)
+    stage = stage_io.open_stage(out)
     mesh = scene.read_mesh(stage.GetDefaultPrim())
     assert mesh.st is not None and len(mesh.st) == len(mesh.points) >= result.vertices_after
     assert len(mesh.triangles) == result.faces_after
@@ -253,14 +254,14 @@ def test_written_mesh_reads_in_the_renderer(box_sphere):
 
 def test_input_is_not_modified(sphere_obj, box_sphere):
     digest = hashlib.sha256(sphere_obj.read_bytes()).hexdigest()
-    meshprep.prepare_mesh(sphere_obj, box_sphere[1].with_name("again.usda"), edge_length_mm=2.0)
+    prep.prepare_mesh(sphere_obj, box_sphere[1].with_name("again.usda"), edge_length_mm=2.0)
     assert hashlib.sha256(sphere_obj.read_bytes()).hexdigest() == digest
 
 
 @pytest.mark.parametrize("edge,words", [(1e-3, "vertices"), (1e3, "finer edge length")])
 def test_absurd_targets_are_refused(tmp_path, sphere_obj, edge, words):
     with pytest.raises(InputError, match=words):
-        meshprep.prepare_mesh(sphere_obj, tmp_path / "s.usda", edge_length_mm=edge)
+        prep.prepare_mesh(sphere_obj, tmp_path / "s.usda", edge_length_mm=edge)
     assert not (tmp_path / "s.usda").exists()
 
 
@@ -295,7 +296,7 @@ def test_bad_input_raises_input_error(tmp_path, sphere_obj, case):
     kwargs = {"edge_length_mm": float(value)} if option == "--edge-length" else {"material": value}
     cwd = os.getcwd()
     with pytest.raises(InputError, match=words) as info:
-        meshprep.prepare_mesh(source, output, **kwargs)
+        prep.prepare_mesh(source, output, **kwargs)
     assert "\n" not in str(info.value)
     assert not (tmp_path / "out.usda").exists()
     assert os.getcwd() == cwd  # MeshLab changes directory on a failed load; prepare_mesh changes it back
@@ -325,8 +326,8 @@ def test_cli_json(tmp_path, sphere_obj, capfd):
     assert summary["meters_per_unit"] == 0.01 and summary["uv"] == "atlas" and summary["target_edge_mm"] == 20.0
     assert summary["vertices_before"] == SPHERE_VERTICES + 10 and summary["vertices_after"] < SPHERE_VERTICES
     assert EDGE_LOW * 20.0 <= summary["mean_edge_mm"] <= 20.0
-    assert set(summary["seconds"]) == set(meshprep.STEPS)
-    assert scene.read_mesh(usd_io.open_stage(tmp_path / "s.usda").GetDefaultPrim()).st is not None
+    assert set(summary["seconds"]) == set(prep.STEPS)
+    assert scene.read_mesh(stage_io.open_stage(tmp_path / "s.usda").GetDefaultPrim()).st is not None
 
 
 def test_cli_prints_counts_before_and_after(tmp_path, sphere_obj, capfd):
@@ -347,7 +348,7 @@ def test_bunny_at_a_coarse_edge_length(tmp_path):
     # The shipped bunny is the Stanford bunny scaled by 4 (0.624 x 0.615 x 0.482 units, y up, mean
     # edge 0.0062): as metres, a 62 cm bunny. At 40 mm it keeps about 700 of its 28088 vertices.
     out = tmp_path / "bunny.usda"
-    result = meshprep.prepare_mesh(shipped_bunny(), out, edge_length_mm=40.0, units="m", uv="box")
+    result = prep.prepare_mesh(shipped_bunny(), out, edge_length_mm=40.0, units="m", uv="box")
     assert (result.vertices_before, result.faces_before) == (28088, 56172)
     assert result.mean_edge_before_mm == pytest.approx(6.22, abs=0.01)
     assert EDGE_LOW * 40.0 <= result.mean_edge_mm <= 40.0 and 400 < result.vertices_after < 1200
@@ -358,6 +359,6 @@ def test_bunny_at_a_coarse_edge_length(tmp_path):
     assert scene.read_mesh(stage.GetDefaultPrim()).st is not None
     points = np.array(mesh.GetPointsAttr().Get(), np.float64)
     faces = np.array(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3)
-    atlas, _, _ = meshprep.voronoi_atlas(points, faces)
+    atlas, _, _ = prep.voronoi_atlas(points, faces)
     assert atlas is not None, "no Voronoi atlas passed in any attempt"
     assert_atlas(np.array(atlas.current_mesh().wedge_tex_coord_matrix()).reshape(-1, 3, 2))

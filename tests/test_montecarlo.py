@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from subedit import analytic
-from subedit import montecarlo as mc
-from subedit.volumes import Volume
+from subedit.model import analytic
+from subedit.simulate import montecarlo as mc
+from subedit.simulate.volumes import Volume
 
 iad = pytest.importorskip("iadpython")
 

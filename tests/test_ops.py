@@ -20,9 +20,10 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy import ndimage
-from subedit import analytic, ops, profile
+from subedit.edit import ops
 from subedit.errors import InputError
-from subedit.material import SubEditMaterial
+from subedit.model import analytic, profile
+from subedit.model.material import SubEditMaterial
 
 F32 = 1e-6  # float32 storage, see the module docstring
 

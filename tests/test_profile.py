@@ -18,7 +18,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy.integrate import quad
-from subedit import analytic, profile
+from subedit.model import analytic, profile
 
 FLOAT_TOL = 1e-12
 

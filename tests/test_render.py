@@ -8,8 +8,11 @@ import math
 import numpy as np
 import pytest
 from pxr import Gf, Usd, UsdGeom, UsdLux, UsdShade
-from subedit import analytic, lights, profile, render, scene
-from subedit.material import SubEditMaterial, texel_st
+from subedit.model import analytic, profile
+from subedit.model.material import SubEditMaterial, texel_st
+from subedit.render import lights, render
+from subedit.testing import scenes
+from subedit.usd import scene
 
 MPU = 0.01  # scene units are centimetres: exercises the scene-unit -> mm conversion
 
@@ -52,8 +55,8 @@ def _dipole(**kw):
 # --------------------------------------------------------------------------- shading points
 def test_shading_points_areas_materials_and_mesh():
     stage = _stage()
-    scene.define_grid_mesh(stage, "/A", 2.0, 5)
-    scene.define_grid_mesh(stage, "/B", 1.0, 3, z=1.0)
+    scenes.define_grid_mesh(stage, "/A", 2.0, 5)
+    scenes.define_grid_mesh(stage, "/B", 1.0, 3, z=1.0)
     sc = scene.load_scene(stage, require_camera=False)
     pts = render.shading_points(sc)
     assert len(pts) == 25 + 9 and pts.triangles.shape == (2 * (16 + 4), 3)
@@ -69,8 +72,8 @@ def test_shading_points_areas_materials_and_mesh():
 # --------------------------------------------------------------------------- irradiance
 def test_irradiance_distant_point_fresnel_and_visibility():
     stage = _stage()
-    scene.define_grid_mesh(stage, "/Plane", 4.0, 9, x0=-2.0, y0=-2.0)
-    scene.define_grid_mesh(stage, "/Blocker", 2.0, 2, z=1.0, x0=-2.5, y0=-2.5)  # covers x, y < -0.5
+    scenes.define_grid_mesh(stage, "/Plane", 4.0, 9, x0=-2.0, y0=-2.0)
+    scenes.define_grid_mesh(stage, "/Blocker", 2.0, 2, z=1.0, x0=-2.5, y0=-2.5)  # covers x, y < -0.5
     _distant(stage, "/Sun", 3.0)
     sc = scene.load_scene(stage, require_camera=False)
     pts = render.shading_points(sc)
@@ -84,7 +87,7 @@ def test_irradiance_distant_point_fresnel_and_visibility():
 
     # A point light and an oblique sun on an unblocked plane, against Light.irradiance_at, with Fresnel.
     stage = _stage()
-    scene.define_grid_mesh(stage, "/Plane", 4.0, 9, x0=-2.0, y0=-2.0)
+    scenes.define_grid_mesh(stage, "/Plane", 4.0, 9, x0=-2.0, y0=-2.0)
     _distant(stage, "/Sun", 2.0, rotate_x=50.0)
     sphere = UsdLux.SphereLight.Define(stage, "/Bulb")
     sphere.CreateRadiusAttr(0.0)
@@ -147,7 +150,7 @@ def test_kernel_profile_matches_eval_params_profile(small_material):
 def plane():
     """A 4 x 4 cm (40 x 40 mm) plane at 0.5 mm spacing (81 x 81 = 6561 points), lit from straight above."""
     stage = _stage()
-    scene.define_grid_mesh(stage, "/Plane", 4.0, 81)
+    scenes.define_grid_mesh(stage, "/Plane", 4.0, 81)
     _distant(stage, "/Sun", 2.5)
     sc = scene.load_scene(stage, require_camera=False)
     pts = render.shading_points(sc)
@@ -180,7 +183,7 @@ def test_transport_is_symmetric(small_material):
     """Light a, observe b == light b, observe a, summed over a heterogeneous material:
     sum_{o in b} A_o B_o[E = 1_a] = 1/pi sum_{o in b, j in a} A_o A_j sqrt(P_j P_o)."""
     stage = _stage()
-    scene.define_grid_mesh(stage, "/Plane", 1.2, 25)  # 12 mm, 0.5 mm spacing; the demo wax's ranges are several mm
+    scenes.define_grid_mesh(stage, "/Plane", 1.2, 25)  # 12 mm, 0.5 mm spacing; the demo wax's ranges are several mm
     pts = render.shading_points(scene.load_scene(stage, require_camera=False))
     x = pts.position[:, 0]
     a = (x < 0.5).astype(np.float32)
@@ -196,7 +199,7 @@ def test_transport_is_symmetric(small_material):
 
 def test_tessellation_warning():
     stage = _stage()
-    scene.define_grid_mesh(stage, "/Plane", 4.0, 21)  # 2 mm edges
+    scenes.define_grid_mesh(stage, "/Plane", 4.0, 21)  # 2 mm edges
     sc = scene.load_scene(stage, require_camera=False)
     pts = render.shading_points(sc)
     msgs = render.tessellation_warnings(pts, [_gaussian(alpha=2.0)], MPU)
@@ -220,7 +223,7 @@ def test_quadrature_converges_on_peaked_profiles():
     errors = []
     for count in (21, 41):  # 1 mm and 0.5 mm spacing over a 20 mm plane
         stage = _stage()
-        scene.define_grid_mesh(stage, "/Plane", 2.0, count)
+        scenes.define_grid_mesh(stage, "/Plane", 2.0, count)
         pts = render.shading_points(scene.load_scene(stage, require_camera=False))
         b = render.scatter(pts, np.ones((len(pts), 3)), [exp], "cpu", MPU)
         centre = np.argmin(np.linalg.norm(pts.position[:, :2] - 1.0, axis=1))
@@ -233,7 +236,7 @@ def test_quadrature_converges_on_peaked_profiles():
 
 def _fine_stage():
     stage = _stage()
-    scene.define_grid_mesh(stage, "/Plane", 1.0, 21)  # 0.5 mm spacing
+    scenes.define_grid_mesh(stage, "/Plane", 1.0, 21)  # 0.5 mm spacing
     return stage
 
 
@@ -241,8 +244,8 @@ def test_two_materials_render_as_each_alone(small_material):
     """Texture offsets of a second material: two separate planes with their own materials give
     what each gives alone."""
     stage = _stage()
-    scene.define_grid_mesh(stage, "/A", 1.0, 21, x0=0.0)
-    scene.define_grid_mesh(stage, "/B", 1.0, 21, x0=5.0)
+    scenes.define_grid_mesh(stage, "/A", 1.0, 21, x0=0.0)
+    scenes.define_grid_mesh(stage, "/B", 1.0, 21, x0=5.0)
     for path, mat in (("/A", "/Mat/Gauss"), ("/B", "/Mat/Wax")):
         UsdShade.MaterialBindingAPI.Apply(stage.GetPrimAtPath(path)).Bind(UsdShade.Material.Define(stage, mat))
     sc = scene.load_scene(stage, require_camera=False)
@@ -289,7 +292,7 @@ def test_camera_rays_and_interpolation(ortho):
     linearly: with B = x + 2 y on the vertices, an index-matched surface shows x + 2 y of the
     hit point (exact for a linear function on planar triangles, float32 rounding aside)."""
     stage = _stage()
-    scene.define_grid_mesh(stage, "/Plane", 4.0, 9, x0=-2.0, y0=-2.0)
+    scenes.define_grid_mesh(stage, "/Plane", 4.0, 9, x0=-2.0, y0=-2.0)
     _camera(stage, "/Cam", (0.0, -6.0, 6.0), rotate_x=45.0, ortho=ortho, aperture=60.0 if ortho else 20.0)
     sc = scene.load_scene(stage)
     pts = render.shading_points(sc)
@@ -309,7 +312,7 @@ def test_camera_rays_and_interpolation(ortho):
 def test_camera_clipping_range():
     """Geometry outside [near, far] along the view axis is not seen; inside it is."""
     stage = _stage()
-    scene.define_grid_mesh(stage, "/Plane", 4.0, 3, x0=-2.0, y0=-2.0)
+    scenes.define_grid_mesh(stage, "/Plane", 4.0, 3, x0=-2.0, y0=-2.0)
     for clip, seen in (((1.0, 4.0), False), ((6.0, 9.0), False), ((4.0, 6.0), True)):
         _camera(stage, "/Cam", (0.0, 0.0, 5.0), clip=clip)
         sc = scene.load_scene(stage)
@@ -331,7 +334,7 @@ def test_camera_fresnel_and_mirror_reflection_of_the_dome():
     degrees from the normal: pixel = Ft(60) / Ft(0) + Fr(60) L; with ior 1 the pixel is B; rays
     that miss see the dome (background) or black (background off)."""
     stage = _stage()
-    scene.define_grid_mesh(stage, "/Plane", 40.0, 3, x0=-20.0, y0=-20.0)
+    scenes.define_grid_mesh(stage, "/Plane", 40.0, 3, x0=-20.0, y0=-20.0)
     UsdLux.DomeLight.Define(stage, "/Dome").CreateIntensityAttr(0.75)
     _camera(stage, "/Cam", (0.0, -5.0 * math.sqrt(3), 5.0), rotate_x=60.0, ortho=True)
     sc = scene.load_scene(stage)
@@ -359,7 +362,7 @@ def test_mirror_reflection_sees_sun_disc_and_blocker():
     a card out of the camera's view but across the reflected rays of the far left quarter
     (x < 0, y > 0.5 on the plane) removes it there."""
     stage = _stage()
-    scene.define_grid_mesh(stage, "/Plane", 4.0, 5, x0=-2.0, y0=-2.0)
+    scenes.define_grid_mesh(stage, "/Plane", 4.0, 5, x0=-2.0, y0=-2.0)
     sun = _distant(stage, "/Sun", 2.0, rotate_x=-45.0)
     sun.CreateAngleAttr(10.0)
     _camera(stage, "/Cam", (0.0, -5.0, 5.0), rotate_x=45.0, ortho=True)
@@ -369,7 +372,7 @@ def test_mirror_reflection_sees_sun_disc_and_blocker():
     expected = _fresnel(np.array(math.cos(math.radians(45.0))), eta) * 2.0 / omega
     for blocked in (False, True):
         if blocked:
-            scene.define_grid_mesh(stage, "/Card", 3.0, 2, z=1.0, x0=-3.0, y0=1.5)
+            scenes.define_grid_mesh(stage, "/Card", 3.0, 2, z=1.0, x0=-3.0, y0=1.5)
         sc = scene.load_scene(stage)
         pts = render.shading_points(sc)
         img = render.camera_pass(pts, np.zeros((len(pts), 3)), sc.camera, w, h, [_gaussian(ior=eta)],

@@ -10,7 +10,7 @@ import textwrap
 import pytest
 import subedit
 from pxr import Sdf, Tf, Usd, UsdShade
-from subedit import schema
+from subedit.usd import schema
 
 from .conftest import REPO
 

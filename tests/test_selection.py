@@ -7,8 +7,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy import ndimage
-from subedit import analytic, capture, fit, montecarlo, profile, selection, volumes
+from subedit import capture, fit
+from subedit.edit import selection
 from subedit.errors import InputError
+from subedit.model import analytic, profile
+from subedit.simulate import montecarlo, volumes
 
 # --------------------------------------------------------------------------- helpers
 

@@ -6,8 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, Vt
-from subedit import analytic, capture, edits, fit, render, scene, shot, usd_io, volumes
+from subedit import capture, fit
+from subedit.edit import stack
 from subedit.errors import InputError
+from subedit.model import analytic, stencil
+from subedit.render import render, shot
+from subedit.simulate import volumes
+from subedit.testing import scenes
+from subedit.usd import material_io, scene, stage_io
 
 from .conftest import run_subedit
 
@@ -74,7 +80,7 @@ def sun(stage: Usd.Stage, illuminance: float, path: str = "/Sun") -> UsdLux.Dist
 
 
 # ----------------------------------------------------------------------------- against a capture
-def _direct_sum(tensor: capture.StencilTensor, weight: np.ndarray, power: int = 1) -> np.ndarray:
+def _direct_sum(tensor: stencil.StencilTensor, weight: np.ndarray, power: int = 1) -> np.ndarray:
     """sum_j (Rd_meas(j, o) w_j / pi)^power over the capture's stencil, at every exit pixel o (m, 3)."""
     xy = tensor.point_xy()
     out = np.zeros((tensor.num_points, 3))
@@ -106,13 +112,13 @@ def test_render_matches_the_captures_measured_transport(tmp_path):
                              seed=3)
     tensor = capture.ingest(tmp_path / "cap")
     result = fit.fit_tensor(tensor, fit.FitOptions(segments=SEGMENTS))
-    usd_io.write_material(result.material, tmp_path / "fitted.usda", "Fitted")
+    material_io.write_material(result.material, tmp_path / "fitted.usda", "Fitted")
 
     stage = new_stage(tmp_path / "quad.usda")
     pts = texel_quad(stage, "/Quad", W, H, PITCH)
     bind(stage, "/Quad", "./fitted.usda")
     cut = 12.5 * PITCH
-    scene.define_grid_mesh(stage, "/Card", 20.0, 2, z=50.0, x0=cut - 20.0, y0=-5.0)  # shadows x < cut
+    scenes.define_grid_mesh(stage, "/Card", 20.0, 2, z=50.0, x0=cut - 20.0, y0=-5.0)  # shadows x < cut
     bind(stage, "/Card", "./fitted.usda")
     sun(stage, 2.0)
     nudge = 1e-4 * PITCH  # pixel centres just off the vertices, so every ray meets a triangle inside
@@ -142,9 +148,9 @@ def test_render_matches_the_captures_measured_transport(tmp_path):
 @pytest.fixture
 def wax_shot(tmp_path, small_material):
     """A lit, framed plane carrying the small wax material (8 x 6 texels of 0.5 mm over 4 x 3 mm)."""
-    usd_io.write_material(small_material, tmp_path / "wax.usda", "Wax")
+    material_io.write_material(small_material, tmp_path / "wax.usda", "Wax")
     stage = new_stage(tmp_path / "shot.usda")
-    scene.define_grid_mesh(stage, "/Plane", 4.0, 17)
+    scenes.define_grid_mesh(stage, "/Plane", 4.0, 17)
     bind(stage, "/Plane", "./wax.usda")
     sun(stage, 1.0)
     top_camera(stage, (2.0, 2.0), (4.0, 4.0))
@@ -157,21 +163,21 @@ def test_edit_stack_is_baked_for_the_render(wax_shot, small_material):
     the albedo); disabling it restores the original, and the cache notices both."""
     options = shot.RenderOptions(resolution=(16, 16))
     before = next(shot.render_frames(wax_shot, [None], options=options)).image.rgb
-    layer_path = wax_shot.parent / "edits.usda"
+    layer_path = wax_shot.parent / "stack.usda"
     Sdf.Layer.CreateNew(str(layer_path)).Save()
     stage = Usd.Stage.Open(str(wax_shot))
-    stage.GetRootLayer().subLayerPaths.insert(0, "./edits.usda")
+    stage.GetRootLayer().subLayerPaths.insert(0, "./stack.usda")
     stage.GetRootLayer().Save()
     stage = Usd.Stage.Open(str(wax_shot))
-    layer = edits.edit_layer(stage, layer_path, stage.GetPrimAtPath("/Looks/Mat"))
-    op = edits.add_op(stage, layer, stage.GetPrimAtPath("/Looks/Mat"), "adjust",
+    layer = stack.edit_layer(stage, layer_path, stage.GetPrimAtPath("/Looks/Mat"))
+    op = stack.add_op(stage, layer, stage.GetPrimAtPath("/Looks/Mat"), "adjust",
                       {"subedit:target": "albedo", "subedit:scale": Gf.Vec3f(0.5, 0.5, 0.5)})
-    edits.save_layer(layer)
+    stage_io.save_layer(layer)
     after = next(shot.render_frames(wax_shot, [None], options=options)).image.rgb
     lit = before > 1e-3 * before.max()
     np.testing.assert_allclose(after[lit], 0.5 * before[lit], rtol=1e-4)
-    edits.disable_op(stage, layer, str(op))
-    edits.save_layer(layer)
+    stack.disable_op(stage, layer, str(op))
+    stage_io.save_layer(layer)
     again = next(shot.render_frames(wax_shot, [None], options=options)).image.rgb
     np.testing.assert_allclose(again, before, rtol=1e-5, atol=1e-7)
 

@@ -6,8 +6,9 @@ import json
 
 import numpy as np
 import pytest
-from subedit import capture, montecarlo, volumes
+from subedit import capture
 from subedit.errors import InputError
+from subedit.simulate import montecarlo, volumes
 
 from .conftest import run_subedit
 

@@ -23,15 +23,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from subedit import bake, usd_io
+    from subedit.edit import bake
+    from subedit.usd import material_io, stage_io
 
-    stage = usd_io.open_stage(args.stage)
+    stage = stage_io.open_stage(args.stage)
     results = bake.bake_stage(stage, args.output, args.material, conserve_energy=args.conserve_energy)
     if args.json:
-        print_json({r.prim: {"albedo": str(r.files[usd_io.ALBEDO]), "range": str(r.files[usd_io.RANGE]),
-                             "shape": str(r.files[usd_io.SHAPE]), "cached": r.cached, "ops": r.ops}
+        print_json({r.prim: {"albedo": str(r.files[material_io.ALBEDO]), "range": str(r.files[material_io.RANGE]),
+                             "shape": str(r.files[material_io.SHAPE]), "cached": r.cached, "ops": r.ops}
                     for r in results})
     else:
         for r in results:
-            print(f"{r.prim}: {len(r.ops)} ops{' (cached)' if r.cached else ''} -> {r.files[usd_io.ALBEDO].parent}")
+            cached = " (cached)" if r.cached else ""
+            print(f"{r.prim}: {len(r.ops)} ops{cached} -> {r.files[material_io.ALBEDO].parent}")
     return EXIT_OK

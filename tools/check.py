@@ -22,14 +22,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from subedit import usd_io, validation
+    from subedit.usd import material_io, stage_io, validation
 
-    stage = usd_io.open_stage(args.stage)
+    stage = stage_io.open_stage(args.stage)
     findings = validation.validate_stage(stage, include_builtin=not args.subedit_only)
     if args.json:
         print_json([f.as_dict() for f in findings])
     elif not findings:
-        count = len(usd_io.material_prims(stage))
+        count = len(material_io.material_prims(stage))
         print(f"{args.stage}: clean ({count} SubEdit material{'s' if count != 1 else ''})")
     else:
         for f in findings:

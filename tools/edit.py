@@ -133,30 +133,31 @@ def op_values(args: argparse.Namespace) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    from subedit import bake, edits, usd_io
+    from subedit.edit import bake, stack
     from subedit.errors import InputError
+    from subedit.usd import material_io, stage_io
 
     actions = sum(x is not None for x in (args.op, args.disable, args.remove))
     if actions != 1:
         raise InputError("give exactly one of: an OP (adjust, paint, paste, filter), --disable OP_PRIM, "
                          "--remove OP_PRIM")
-    stage = usd_io.open_stage(args.stage)
-    material = edits.material_prim(stage, args.material)
+    stage = stage_io.open_stage(args.stage)
+    material = stack.material_prim(stage, args.material)
     root_before = stage.GetRootLayer().subLayerPaths[:]
-    layer = edits.edit_layer(stage, args.layer, material, add_sublayer=args.add_sublayer)
+    layer = stack.edit_layer(stage, args.layer, material, add_sublayer=args.add_sublayer)
     if args.op:
-        path = edits.add_op(stage, layer, material, args.op, op_values(args), name=args.name, prepend=args.prepend)
-        bake.apply_op(stage.GetPrimAtPath(path), usd_io.read_material(material))  # check before writing
-        record = {"authored": str(path), "type": edits.OP_TYPES[args.op]}
+        path = stack.add_op(stage, layer, material, args.op, op_values(args), name=args.name, prepend=args.prepend)
+        bake.apply_op(stage.GetPrimAtPath(path), material_io.read_material(material))  # check before writing
+        record = {"authored": str(path), "type": stack.OP_TYPES[args.op]}
     elif args.disable:
-        edits.disable_op(stage, layer, args.disable)
+        stack.disable_op(stage, layer, args.disable)
         record = {"disabled": args.disable}
     else:
-        edits.remove_op(stage, layer, material, args.remove)
+        stack.remove_op(stage, layer, material, args.remove)
         record = {"removed": args.remove}
-    edits.save_layer(layer)
+    stage_io.save_layer(layer)
     if stage.GetRootLayer().subLayerPaths[:] != root_before:
-        edits.save_layer(stage.GetRootLayer())
+        stage_io.save_layer(stage.GetRootLayer())
     record["layer"] = layer.realPath
     if args.json:
         print_json(record)

@@ -19,11 +19,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from subedit import edits, usd_io
+    from subedit.edit import stack
+    from subedit.usd import material_io, stage_io
 
-    stage = usd_io.open_stage(args.stage)
-    prims = [edits.material_prim(stage, args.material)] if args.material else usd_io.material_prims(stage)
-    stacks = {str(p.GetPath()): [e.as_dict() for e in edits.composed_stack(p)] for p in prims}
+    stage = stage_io.open_stage(args.stage)
+    prims = [stack.material_prim(stage, args.material)] if args.material else material_io.material_prims(stage)
+    stacks = {str(p.GetPath()): [e.as_dict() for e in stack.composed_stack(p)] for p in prims}
     if args.json:
         print_json(stacks)
         return EXIT_OK

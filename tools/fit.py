@@ -37,7 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from subedit import fit, usd_io
+    from subedit import fit
+    from subedit.usd import material_io
 
     options = fit.FitOptions(segments=args.segments, lam=args.lam, max_radius=args.max_radius, weights=args.weights,
                              tol=args.tol, max_iters=args.max_iters, device=args.device)
@@ -47,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
             bar(done, args.max_iters)
         result, ingest_seconds = fit.fit_capture(args.capture, options, ingest_progress, iteration)
     start = time.perf_counter()
-    usd_io.write_material(result.material, args.output, name=args.material_name, half=args.half,
+    material_io.write_material(result.material, args.output, name=args.material_name, half=args.half,
                           error_map=result.error_map)
     output_seconds = time.perf_counter() - start
     for note in result.warnings:

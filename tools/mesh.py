@@ -42,10 +42,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from subedit import meshprep
+    from subedit.mesh import prep
 
     with progress_bar("mesh", "step", enabled=not args.json) as progress:
-        result = meshprep.prepare_mesh(args.input, args.output, edge_length_mm=args.edge_length,
+        result = prep.prepare_mesh(args.input, args.output, edge_length_mm=args.edge_length,
                                        material=args.for_material, uv=args.uv, units=args.units, progress=progress,
                                        scale=args.scale)
     for note in result.warnings:

@@ -42,7 +42,7 @@ def resolution(text: str) -> tuple[int, int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from subedit import images
+    from subedit.io import images
 
     display, view = images.default_display_view()
     choices = images.displays_and_views()
@@ -96,13 +96,13 @@ class FrameBars:
 def _outputs(args: argparse.Namespace, stage_path: str, frames: list[float]) -> list[list[str]]:
     """Per frame, the files to write."""
     from pxr import Usd
-    from subedit import frames as frame_specs
-    from subedit import scene, usd_io
     from subedit.errors import InputError
+    from subedit.usd import frames as frame_specs
+    from subedit.usd import scene, stage_io
 
     patterns = args.output
     if not patterns:
-        stage = usd_io.open_stage(stage_path, Usd.Stage.LoadNone)  # settings and products only
+        stage = stage_io.open_stage(stage_path, Usd.Stage.LoadNone)  # settings and products only
         settings = scene.read_render_settings(stage, args.settings)
         patterns = [name for name in (settings.products.values() if settings else []) if name]
         if not patterns:
@@ -112,8 +112,8 @@ def _outputs(args: argparse.Namespace, stage_path: str, frames: list[float]) -> 
 
 
 def _check_options(args: argparse.Namespace) -> None:
-    from subedit import images
     from subedit.errors import InputError
+    from subedit.io import images
 
     if not args.cutoff > 0:
         raise InputError(f"--cutoff must be positive, not {args.cutoff}")
@@ -123,8 +123,9 @@ def _check_options(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from subedit import frames as frame_specs
-    from subedit import images, shot
+    from subedit.io import images
+    from subedit.render import shot
+    from subedit.usd import frames as frame_specs
 
     _check_options(args)
     span = shot.stage_frame_range(args.stage) if args.frames is None else None

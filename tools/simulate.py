@@ -48,8 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from subedit import montecarlo, volumes
     from subedit.errors import InputError
+    from subedit.simulate import montecarlo, volumes
 
     if args.list:
         return list_library(args.json)
@@ -78,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def list_library(as_json: bool) -> int:
-    from subedit import volumes
+    from subedit.simulate import volumes
 
     rows = [{"name": e.name, "size": list(e.size), "pitch_mm": e.pitch, "max_radius_mm": e.max_radius,
              "depth_mm": e.depth, "summary": e.summary} for e in volumes.LIBRARY.values()]

@@ -20,12 +20,12 @@ try:
 except ImportError:  # no USD here: nothing to register, and the USD modules will not import
     PLUGIN_PATH = None
 else:
-    from .schema import register as _register_schema
+    from .usd.schema import register as _register_schema
 
     PLUGIN_PATH = _register_schema()
 
 from .errors import InputError, SchemaError, SubEditError  # noqa: E402
-from .material import SubEditMaterial  # noqa: E402
+from .model.material import SubEditMaterial  # noqa: E402
 
 __version__ = "0.1.0"
 __all__ = ["InputError", "PLUGIN_PATH", "SchemaError", "SubEditError", "SubEditMaterial", "__version__"]

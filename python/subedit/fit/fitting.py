@@ -1,0 +1,264 @@
+"""Fitting captures into SubEdit materials (DESIGN.md sections 2-3, paper section 4.3).
+
+:func:`fit_tensor` takes a stencil tensor (from :func:`subedit.capture.ingest`), sets up the
+weighted regularised least squares of the log profiles, solves it with the Warp PCG solver
+(:mod:`subedit.solver`), makes profile tails beyond the last measured radius decay, fills
+points the data does not reach from their nearest supported neighbour, re-parameterises to
+albedo, range and shape, and measures the relative error of what is stored, per point (the
+error map) and over the sample (min / avg / max).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.ndimage import distance_transform_edt
+
+from .. import capture
+from ..errors import InputError
+from ..model import profile
+from ..model.material import SubEditMaterial
+from ..model.stencil import StencilTensor
+from . import solver
+
+#: Pair weighting schemes: ``uniform`` is the paper's omega = 1; ``signal`` weights each pair by
+#: its measured Rd (normalised to mean 1), the inverse variance of ln Rd under shot noise.
+WEIGHTS = ("uniform", "signal")
+
+
+@dataclass
+class FitOptions:
+    """Settings of a fit; the defaults are the paper's (n = 24, lambda = 0.01, omega = 1)."""
+
+    segments: int = 24
+    lam: float = 0.01
+    max_radius: float | None = None   # mm; default: the capture's
+    weights: str = "uniform"
+    tol: float = 1e-4
+    max_iters: int = 200
+    device: str = "cpu"
+    precondition: bool = True
+    min_pairs: int | None = None      # per point and channel; default: segments + 1
+
+    def check(self) -> None:
+        """Reject settings that cannot work, naming the option."""
+        if self.segments < 2:
+            raise InputError(f"--segments {self.segments}: need at least 2")
+        if self.lam < 0:
+            raise InputError(f"--lambda {self.lam}: must be >= 0")
+        if self.max_radius is not None and self.max_radius <= 0:
+            raise InputError(f"--max-radius {self.max_radius}: must be positive")
+        if self.weights not in WEIGHTS:
+            raise InputError(f"--weights {self.weights!r}: expected one of {', '.join(WEIGHTS)}")
+        if not (0 < self.tol < 1) or self.max_iters < 0:
+            raise InputError("--tol must lie in (0, 1) and --max-iters be >= 0")
+
+
+@dataclass
+class FitResult:
+    """The fitted material, its error map, and how the fit went."""
+
+    material: SubEditMaterial
+    error_map: np.ndarray            # (H, W) relative error per entry point; -1 where unmeasured
+    error: tuple[float, float, float]        # of the stored material (what renders)
+    model_error: tuple[float, float, float]  # of the fitted log profiles (the paper's Table 1 metric)
+    iterations: int
+    residual: float
+    converged: bool
+    seconds: float                   # solve on the device: set-up (upload, factor, initial estimate) + PCG
+    setup_seconds: float
+    prep_seconds: float              # host: logs, weights, stencil tables (like ingest, not solve)
+    filled: int                      # points without enough pairs, filled from neighbours
+    points: int
+    stencil: int
+    device: str
+    phat: np.ndarray | None = None   # (H, W, 3, n + 1) fitted log profiles, before re-parameterisation
+    history: list[float] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+    def summary(self) -> dict:
+        """The ``subedit fit --json`` record."""
+        lo, avg, hi = self.error
+        m_lo, m_avg, m_hi = self.model_error
+        return {"error": {"min": lo, "avg": avg, "max": hi},
+                "model_error": {"min": m_lo, "avg": m_avg, "max": m_hi}, "iterations": self.iterations,
+                "residual": self.residual, "converged": self.converged, "seconds": self.seconds,
+                "setup_seconds": self.setup_seconds, "prep_seconds": self.prep_seconds, "device": self.device,
+                "points": self.points, "stencil": self.stencil, "filled": self.filled}
+
+
+def restrict_radius(tensor: StencilTensor, max_radius: float) -> StencilTensor:
+    """The tensor with only the stencil entries within ``max_radius`` mm (a smaller fit radius)."""
+    if max_radius > tensor.max_radius_mm * (1 + 1e-9):
+        raise InputError(f"--max-radius {max_radius} mm exceeds the capture's {tensor.max_radius_mm} mm")
+    keep = tensor.radii_mm <= max_radius * (1 + 1e-9)
+    return StencilTensor(tensor.width, tensor.height, tensor.pixel_pitch_mm, max_radius,
+                                 tensor.offsets[keep], tensor.radii_mm[keep], tensor.rd[:, keep],
+                                 tensor.valid[:, keep], tensor.captured, tensor.invalid_counts)
+
+
+def pair_weights(tensor: StencilTensor, scheme: str) -> np.ndarray:
+    """Weights ``omega`` ``(m, K, 3)``: 0 for invalid pairs, else per ``scheme`` (see :data:`WEIGHTS`)."""
+    valid = tensor.valid
+    if scheme == "uniform":
+        return valid.astype(np.float32)
+    weights = np.where(valid, tensor.rd, 0.0).astype(np.float32)
+    for c in range(3):
+        mean = weights[..., c][valid[..., c]].mean() if valid[..., c].any() else 1.0
+        weights[..., c] /= mean
+    return weights
+
+
+def pair_support(tensor: StencilTensor) -> np.ndarray:
+    """Valid pairs each point takes part in, as entry or as exit, per channel: ``(m, 3)``."""
+    w, h = tensor.width, tensor.height
+    valid = tensor.valid.reshape(h, w, -1, 3)
+    count = valid.sum(axis=2).astype(np.int64)
+    for k, (dx, dy) in enumerate(tensor.offsets):
+        # Pair (p, k) has exit p + d_k: shift the validity of entry rows by d_k.
+        y0, y1, x0, x1 = max(0, -dy), min(h, h - dy), max(0, -dx), min(w, w - dx)
+        if (dx == 0 and dy == 0) or y1 <= y0 or x1 <= x0:
+            continue  # the self pair is already counted once as entry
+        count[y0 + dy:y1 + dy, x0 + dx:x1 + dx] += valid[y0:y1, x0:x1, k]
+    return count.reshape(-1, 3)
+
+
+def knot_support(system: solver.NormalSystem) -> np.ndarray:
+    """Data weight on each knot ``(m, n + 1, 3)``: sum of interpolation coefficient times pair weight."""
+    support = system.zeros()
+    system.gather(system.omega, support, 0.0, 0.0, support)
+    return support.numpy()
+
+
+def extrapolate_tails(x: np.ndarray, support: np.ndarray, min_support: float = 2.0) -> np.ndarray:
+    """Replace knots beyond each profile's last supported knot by a decaying extrapolation.
+
+    Far from the beam the measurement runs out (zero or negative pixels, the sample's edge) and
+    only the regulariser shapes the profile there, extrapolating whatever slope the noisy last
+    measurements had, rising tails included. Beyond the last knot ``q*`` with at least
+    ``min_support`` pairs' weight, ``ln P`` continues with the steepest of: the last segment's
+    slope, the profile's mean slope up to ``q*``, and the slope that loses another factor
+    ``1 / RANGE_EPS`` by ``rs``; so tails always decay and cannot inflate the albedo.
+    """
+    n1 = x.shape[1]
+    supported = support >= min_support
+    # The last supported knot: interior gaps (e.g. a lost self pixel at r = 0) are left to the fit.
+    last = np.where(supported.any(axis=1), n1 - 1 - np.argmax(supported[:, ::-1], axis=1), 1)  # (m, 3)
+    last = np.clip(last, 1, n1 - 1)
+    rows = np.arange(x.shape[0])[:, None]
+    chans = np.arange(3)[None, :]
+    x_last, x_prev, x_zero = x[rows, last, chans], x[rows, last - 1, chans], x[:, 0, :]
+    floor_slope = -np.log(1.0 / profile.RANGE_EPS) / np.maximum(n1 - 1 - last, 1)
+    slope = np.minimum.reduce([x_last - x_prev, (x_last - x_zero) / last, floor_slope])
+    q = np.arange(n1)[None, :, None]
+    tail = x_last[:, None, :] + slope[:, None, :] * (q - last[:, None, :])
+    return np.where(q > last[:, None, :], tail, x).astype(x.dtype)
+
+
+def fill_unsupported(x: np.ndarray, supported: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Copy each unsupported point's profiles from its nearest supported point (Euclidean, in pixels)."""
+    mask = supported.reshape(height, width)
+    if mask.all() or not mask.any():
+        return x
+    _, (iy, ix) = distance_transform_edt(~mask, return_indices=True)
+    source = (iy * width + ix).reshape(-1)
+    return x[source]
+
+
+def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
+               progress: Callable[[int, float], None] | None = None) -> FitResult:
+    """Fit the SubEdit representation to a stencil tensor; see the module docstring."""
+    options = options or FitOptions()
+    options.check()
+    if options.max_radius is not None:
+        tensor = restrict_radius(tensor, options.max_radius)
+    rs, n = tensor.max_radius_mm, options.segments
+    start = time.perf_counter()
+    valid = tensor.valid
+    y = np.where(valid, 2.0 * np.log(np.where(valid, tensor.rd, 1.0)), 0.0).astype(np.float32)
+    omega = pair_weights(tensor, options.weights)
+    stencil = solver.build_stencil(tensor.offsets, tensor.radii_mm, rs, n)
+    prep = time.perf_counter() - start
+    start = time.perf_counter()
+    # Both weighting schemes have mean 1 over the valid pairs (see pair_weights).
+    system = solver.NormalSystem(y, omega, stencil, tensor.width, tensor.height, options.lam, options.device,
+                                 mean_weight=1.0)
+    x0 = system.local_estimate()
+    solver.wp.synchronize_device(system.device)
+    setup = time.perf_counter() - start
+    result = solver.solve(system, x0=x0, tol=options.tol, max_iters=options.max_iters,
+                          precondition=options.precondition, progress=progress)
+    seconds = setup + result.seconds
+
+    min_pairs = options.min_pairs if options.min_pairs is not None else n + 1
+    supported = (pair_support(tensor) >= min_pairs).all(axis=1)
+    x = extrapolate_tails(result.x, knot_support(system))
+    x = fill_unsupported(x, supported, tensor.width, tensor.height)
+    phat = x.reshape(tensor.height, tensor.width, n + 1, 3).transpose(0, 1, 3, 2)
+    material = stored_material(phat, rs, tensor.pixel_pitch_mm)
+    _, model_error = fit_errors(system, phat, valid)
+    error_map, error = fit_errors(system, material.log_profiles(), valid)
+    material.fit_error = error
+    notes = []
+    span = 2 * rs / tensor.pixel_pitch_mm
+    if min(tensor.width, tensor.height) < span:
+        notes.append(f"the sample ({tensor.width}x{tensor.height} px) is narrower than 2 rs = {span:.0f} px: "
+                     "profiles at the largest radii rest on few pairs; consider --max-radius")
+    return FitResult(material, error_map.reshape(tensor.height, tensor.width), error, model_error,
+                     result.iterations, result.residual, result.converged, seconds, setup, prep,
+                     int((~supported).sum()), tensor.num_points, tensor.num_offsets, str(system.device), phat,
+                     result.history, notes)
+
+
+def stored_material(phat: np.ndarray, max_radius: float, pixel_pitch: float) -> SubEditMaterial:
+    """The material as stored: re-parameterised, with shapes made non-increasing and normalised.
+
+    Re-parameterising moves the profile from radial knots ``k rs / n`` to shape knots
+    ``k alpha / n``; log-linear interpolation between the two grids costs up to about 1-3 % of
+    relative Rd error where alpha is just below rs, which the stored material's error includes.
+    """
+    material = SubEditMaterial.from_log_profiles(monotone_log_profiles(phat), max_radius=max_radius,
+                                                 pixel_pitch=pixel_pitch)
+    return material.with_arrays(shape=profile.consistent_shape(material.shape))
+
+
+def monotone_log_profiles(phat: np.ndarray) -> np.ndarray:
+    """Fitted log profiles made non-increasing in r before re-parameterising.
+
+    Noise can leave a spike or a dip along r; taking the albedo from the raw profile and then
+    flattening only the shape would move the spike's energy into the core. A dip at r = 0 (a
+    lost or saturated self pixel) is lifted to the next knot, then a running minimum runs outward,
+    so albedo, range and shape all describe the same decaying profile.
+    """
+    mono = np.array(phat, dtype=np.float64, copy=True)
+    mono[..., 0] = np.maximum(mono[..., 0], mono[..., 1])
+    return np.minimum.accumulate(mono, axis=-1)
+
+
+def fit_errors(system: solver.NormalSystem, phat: np.ndarray, valid: np.ndarray
+               ) -> tuple[np.ndarray, tuple[float, float, float]]:
+    """Relative Rd error per point of log profiles ``(H, W, 3, n + 1)``, and its (min, avg, max) over measured points.
+
+    Applied to the fitted profiles it is the paper's metric; applied to the stored material's it
+    adds the re-parameterisation's resampling between radial and shape knots (DESIGN.md section 3).
+    """
+    phat = phat.transpose(0, 1, 3, 2).reshape(-1, phat.shape[-1], 3)
+    errors = system.errors(solver.wp.array(np.ascontiguousarray(phat, np.float32), dtype=solver.wp.vec3,
+                                           device=system.device), valid)
+    measured = errors[errors >= 0]
+    if measured.size == 0:
+        raise InputError("the capture has no valid measurements to fit")
+    return errors.astype(np.float32), (float(measured.min()), float(measured.mean()), float(measured.max()))
+
+
+def fit_capture(folder, options: FitOptions | None = None,
+                ingest_progress: Callable[[int, int], None] | None = None,
+                progress: Callable[[int, float], None] | None = None) -> tuple[FitResult, float]:
+    """Ingest a capture folder and fit it; returns the result and the ingest time in seconds."""
+    start = time.perf_counter()
+    tensor = capture.ingest(folder, progress=ingest_progress)
+    ingest_seconds = time.perf_counter() - start
+    return fit_tensor(tensor, options, progress), ingest_seconds

@@ -1,0 +1,506 @@
+"""Matrix-free block-Jacobi preconditioned conjugate gradients for the SubEdit fit, in Warp kernels.
+
+The unknowns are the log-profile knots ``x_i[q] = Phat_i^q`` of every point ``i`` and knot
+``q = 0..n``, for the three colour channels at once (``wp.vec3`` lanes, three independent
+systems). For stencil entry ``k`` (offset ``d_k``, radius ``r_k``, segment ``s_k``, weight ``w_k``)
+the pair ``(i, j = i + d_k)`` models ``2 ln Rd(i, j)`` as (DESIGN.md section 2, paper eq. 8)
+
+    (A x)_ik = (1 - w_k) x_i[s_k] + w_k x_i[s_k + 1] + (1 - w_k) x_j[s_k] + w_k x_j[s_k + 1],
+
+and the fit solves the normal equations of the weighted, regularised least squares (eqs. 7, 9)
+
+    (A^T W A + lambda^2 L^T L + mu I) x = A^T W y,
+
+with ``W`` the pair weights (0 for invalid pairs), ``L`` the second difference along ``r`` per
+point, and a tiny ridge ``mu`` that only pins directions no data reaches. Products with ``A`` are
+a per-pair kernel; products with ``A^T`` are a per-knot *gather* (a point collects from the pairs
+where it is the entry, ``(i, k)``, and where it is the exit, ``(i - d_k, k)``), so no atomics are
+needed and results are deterministic. The preconditioner is the exact pentadiagonal diagonal
+block of every point (its data part is tridiagonal, ``L^T L`` pentadiagonal), factored by a banded
+Cholesky per point. Dot products accumulate in float64 in fixed chunks, so CPU and CUDA sums
+differ only by float32 rounding of the vectors themselves.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..kernels.device import resolve_device, wp
+from ..model import profile
+
+#: Elements each thread of a dot-product reduction sums, sequentially, in float64.
+REDUCE_CHUNK = 256
+
+
+@dataclass
+class Stencil:
+    """Stencil entries on the knot grid: offsets, interpolation segment and weight, and per-knot lists."""
+
+    offsets: np.ndarray      # (K, 2) int32 (dx, dy)
+    segment: np.ndarray      # (K,) int32 s_k
+    weight: np.ndarray       # (K,) float32 w_k
+    zero: int                # index of the zero offset (the pair of a point with itself)
+    knot_start: np.ndarray   # (n + 2,) int32: entries touching knot q are knot_entry[knot_start[q]:...]
+    knot_entry: np.ndarray   # (nnz,) int32 stencil index
+    knot_coef: np.ndarray    # (nnz,) float32 interpolation coefficient of that entry on knot q
+    segments: int
+
+
+def build_stencil(offsets: np.ndarray, radii_mm: np.ndarray, max_radius: float, segments: int) -> Stencil:
+    """Segments ``s_k = floor(r_k n / rs)`` (clamped to ``n - 1``), weights ``w_k``, and knot lists."""
+    seg, w = profile.segment_weights(radii_mm, max_radius, segments)  # the same rule as Phat(r)
+    seg, w = seg.astype(np.int32), w.astype(np.float32)
+    entries: list[list[tuple[int, float]]] = [[] for _ in range(segments + 1)]
+    for k, (s, wk) in enumerate(zip(seg, w, strict=True)):
+        if 1.0 - wk > 0.0:
+            entries[s].append((k, 1.0 - float(wk)))
+        if wk > 0.0:
+            entries[s + 1].append((k, float(wk)))
+    start = np.cumsum([0] + [len(e) for e in entries]).astype(np.int32)
+    flat = [pair for e in entries for pair in e]
+    zero = np.flatnonzero((offsets[:, 0] == 0) & (offsets[:, 1] == 0))
+    if len(zero) != 1:
+        raise ValueError("the stencil must contain the zero offset exactly once")
+    return Stencil(np.ascontiguousarray(offsets, np.int32), seg, w, int(zero[0]), start,
+                   np.array([k for k, _ in flat], np.int32), np.array([c for _, c in flat], np.float32), segments)
+
+
+# --------------------------------------------------------------------------- kernels
+
+
+@wp.func
+def neighbour(px: int, py: int, dx: int, dy: int, width: int, height: int) -> int:
+    """Point index of pixel ``(px + dx, py + dy)``, or -1 outside the sample."""
+    x = px + dx
+    y = py + dy
+    if x < 0 or x >= width or y < 0 or y >= height:
+        return -1
+    return y * width + x
+
+
+@wp.kernel
+def apply_pairs(x: wp.array2d(dtype=wp.vec3), omega: wp.array2d(dtype=wp.vec3),
+                offsets: wp.array2d(dtype=wp.int32), segment: wp.array(dtype=wp.int32),
+                weight: wp.array(dtype=float), width: int, height: int, z: wp.array2d(dtype=wp.vec3)):
+    """z_ik = w_ik (A x)_ik: the modelled 2 ln Rd of every pair, weighted (paper eq. 8)."""
+    i, k = wp.tid()
+    j = neighbour(i % width, i // width, offsets[k, 0], offsets[k, 1], width, height)
+    om = omega[i, k]
+    if j < 0 or (om[0] == 0.0 and om[1] == 0.0 and om[2] == 0.0):
+        z[i, k] = wp.vec3(0.0)
+        return
+    s = segment[k]
+    w = weight[k]
+    v = (1.0 - w) * (x[i, s] + x[j, s]) + w * (x[i, s + 1] + x[j, s + 1])
+    z[i, k] = wp.cw_mul(om, v)
+
+
+@wp.func
+def second_difference(x: wp.array2d(dtype=wp.vec3), i: int, t: int) -> wp.vec3:
+    """(L x_i)_t = x_i[t] - 2 x_i[t + 1] + x_i[t + 2] (paper eq. 9)."""
+    return x[i, t] - 2.0 * x[i, t + 1] + x[i, t + 2]
+
+
+@wp.kernel
+def gather_normal(z: wp.array2d(dtype=wp.vec3), x: wp.array2d(dtype=wp.vec3),
+                  offsets: wp.array2d(dtype=wp.int32), knot_start: wp.array(dtype=wp.int32),
+                  knot_entry: wp.array(dtype=wp.int32), knot_coef: wp.array(dtype=float),
+                  width: int, height: int, reg: float, ridge: float, out: wp.array2d(dtype=wp.vec3)):
+    """out_iq = (A^T z)_iq + lambda^2 (L^T L x_i)_q + mu x_iq, gathering entry and exit pairs of point i."""
+    i, q = wp.tid()
+    n = x.shape[1] - 1
+    px = i % width
+    py = i // width
+    acc = wp.vec3(0.0)
+    for e in range(knot_start[q], knot_start[q + 1]):
+        k = knot_entry[e]
+        total = z[i, k]  # i as the entry of pair (i, k)
+        p = neighbour(px, py, -offsets[k, 0], -offsets[k, 1], width, height)
+        if p >= 0:
+            total = total + z[p, k]  # i as the exit of pair (p, k), p = i - d_k
+        acc = acc + knot_coef[e] * total
+    # L^T L x: knot q appears in second differences t = q - 2 (coef 1), q - 1 (-2), q (1).
+    if reg > 0.0:
+        if q >= 2:
+            acc = acc + reg * second_difference(x, i, q - 2)
+        if q >= 1 and q - 1 <= n - 2:
+            acc = acc - 2.0 * reg * second_difference(x, i, q - 1)
+        if q <= n - 2:
+            acc = acc + reg * second_difference(x, i, q)
+    out[i, q] = acc + ridge * x[i, q]
+
+
+@wp.kernel
+def assemble_bands(omega: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int32),
+                   segment: wp.array(dtype=wp.int32), weight: wp.array(dtype=float),
+                   knot_start: wp.array(dtype=wp.int32), knot_entry: wp.array(dtype=wp.int32),
+                   knot_coef: wp.array(dtype=float), zero: int, self_factor: float, width: int, height: int,
+                   reg: float, ridge: float, band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.vec3),
+                   band2: wp.array2d(dtype=wp.vec3)):
+    """Point i's diagonal block of the normal matrix as bands B[q, q], B[q, q+1], B[q, q+2].
+
+    Data: sum over entry and exit pairs of w a_k a_k^T (a_k has 1 - w_k, w_k on s_k, s_k + 1);
+    the pair of a point with itself has coefficient 2 on x_i[0], hence ``self_factor`` = 4 (1 + 1 from
+    the generic sum plus 2 for the cross term); the local-homogeneous estimate uses 2.
+    """
+    i, q = wp.tid()
+    n = band0.shape[1] - 1
+    px = i % width
+    py = i // width
+    d0 = wp.vec3(0.0)
+    d1 = wp.vec3(0.0)
+    for e in range(knot_start[q], knot_start[q + 1]):
+        k = knot_entry[e]
+        om = omega[i, k]
+        p = neighbour(px, py, -offsets[k, 0], -offsets[k, 1], width, height)
+        if k == zero:
+            om = self_factor * om
+        elif p >= 0:
+            om = om + omega[p, k]
+        c = knot_coef[e]
+        d0 = d0 + c * c * om
+        if segment[k] == q:
+            d1 = d1 + (1.0 - weight[k]) * weight[k] * om
+    # lambda^2 L^T L: rows t of L are (1, -2, 1) at t, t+1, t+2.
+    count0 = float(0)
+    if q >= 2:
+        count0 += 1.0
+    if q >= 1 and q - 1 <= n - 2:
+        count0 += 4.0
+    if q <= n - 2:
+        count0 += 1.0
+    count1 = float(0)
+    if q <= n - 2:
+        count1 -= 2.0
+    if q >= 1 and q <= n - 1:
+        count1 -= 2.0
+    band0[i, q] = d0 + wp.vec3(reg * count0 + ridge)
+    band1[i, q] = d1 + wp.vec3(reg * count1)
+    band2[i, q] = wp.vec3(wp.where(q <= n - 2, reg, 0.0))
+
+
+@wp.func
+def cw_sqrt(v: wp.vec3) -> wp.vec3:
+    return wp.vec3(wp.sqrt(v[0]), wp.sqrt(v[1]), wp.sqrt(v[2]))
+
+
+@wp.kernel
+def factor_bands(band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.vec3),
+                 band2: wp.array2d(dtype=wp.vec3), l0: wp.array2d(dtype=wp.vec3), l1: wp.array2d(dtype=wp.vec3),
+                 l2: wp.array2d(dtype=wp.vec3)):
+    """Banded Cholesky B = L L^T of every point's pentadiagonal block (l1, l2: first and second sub-diagonals)."""
+    i = wp.tid()
+    n1 = band0.shape[1]
+    for q in range(n1):
+        a2 = wp.vec3(0.0)
+        a1 = wp.vec3(0.0)
+        if q >= 2:
+            a2 = wp.cw_div(band2[i, q - 2], l0[i, q - 2])
+        if q >= 1:
+            a1 = band1[i, q - 1]
+            if q >= 2:
+                a1 = a1 - wp.cw_mul(a2, l1[i, q - 1])
+            a1 = wp.cw_div(a1, l0[i, q - 1])
+        l2[i, q] = a2
+        l1[i, q] = a1
+        l0[i, q] = cw_sqrt(band0[i, q] - wp.cw_mul(a1, a1) - wp.cw_mul(a2, a2))
+
+
+@wp.kernel
+def solve_bands(l0: wp.array2d(dtype=wp.vec3), l1: wp.array2d(dtype=wp.vec3), l2: wp.array2d(dtype=wp.vec3),
+                rhs: wp.array2d(dtype=wp.vec3), out: wp.array2d(dtype=wp.vec3)):
+    """out_i = B_i^-1 rhs_i by forward and back substitution with the banded factor."""
+    i = wp.tid()
+    n1 = l0.shape[1]
+    for q in range(n1):
+        v = rhs[i, q]
+        if q >= 1:
+            v = v - wp.cw_mul(l1[i, q], out[i, q - 1])
+        if q >= 2:
+            v = v - wp.cw_mul(l2[i, q], out[i, q - 2])
+        out[i, q] = wp.cw_div(v, l0[i, q])
+    for step in range(n1):
+        q = n1 - 1 - step
+        v = out[i, q]
+        if q + 1 < n1:
+            v = v - wp.cw_mul(l1[i, q + 1], out[i, q + 1])
+        if q + 2 < n1:
+            v = v - wp.cw_mul(l2[i, q + 2], out[i, q + 2])
+        out[i, q] = wp.cw_div(v, l0[i, q])
+
+
+@wp.kernel
+def dot_partials(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), chunk: int,
+                 partial: wp.array(dtype=wp.vec3d)):
+    """Per-channel sums of a * b over fixed chunks, in float64 (deterministic, no atomics)."""
+    t = wp.tid()
+    acc = wp.vec3d(0.0)
+    end = wp.min((t + 1) * chunk, a.shape[0])
+    for e in range(t * chunk, end):
+        acc = acc + wp.vec3d(wp.cw_mul(a[e], b[e]))
+    partial[t] = acc
+
+
+@wp.kernel
+def dot_total(partial: wp.array(dtype=wp.vec3d), out: wp.array(dtype=wp.vec3d), slot: int):
+    """Sum the partials in order into ``out[slot]`` (one thread)."""
+    acc = wp.vec3d(0.0)
+    for t in range(partial.shape[0]):
+        acc = acc + partial[t]
+    out[slot] = acc
+
+
+@wp.func
+def channel_ratio(num: wp.vec3d, den: wp.vec3d) -> wp.vec3:
+    """num / den per channel, 0 where den <= 0 (a converged or empty channel stays put)."""
+    out = wp.vec3(0.0)
+    for c in range(3):
+        if den[c] > 0.0:
+            out[c] = float(num[c] / den[c])
+    return out
+
+
+@wp.kernel
+def cg_step(x: wp.array(dtype=wp.vec3), r: wp.array(dtype=wp.vec3), p: wp.array(dtype=wp.vec3),
+            q: wp.array(dtype=wp.vec3), dots: wp.array(dtype=wp.vec3d)):
+    """x += alpha p, r -= alpha q with alpha = <r, z> / <p, q> per channel (dots[0], dots[1])."""
+    e = wp.tid()
+    alpha = channel_ratio(dots[0], dots[1])
+    x[e] = x[e] + wp.cw_mul(alpha, p[e])
+    r[e] = r[e] - wp.cw_mul(alpha, q[e])
+
+
+@wp.kernel
+def cg_direction(p: wp.array(dtype=wp.vec3), z: wp.array(dtype=wp.vec3), dots: wp.array(dtype=wp.vec3d)):
+    """p = z + beta p with beta = <r, z>_new / <r, z>_old per channel (dots[2], dots[0])."""
+    e = wp.tid()
+    p[e] = z[e] + wp.cw_mul(channel_ratio(dots[2], dots[0]), p[e])
+
+
+@wp.kernel
+def copy_dot(dots: wp.array(dtype=wp.vec3d), src: int, dst: int):
+    dots[dst] = dots[src]
+
+
+@wp.kernel
+def relative_error(y: wp.array2d(dtype=wp.vec3), valid: wp.array2d(dtype=wp.vec3), x: wp.array2d(dtype=wp.vec3),
+                   offsets: wp.array2d(dtype=wp.int32), segment: wp.array(dtype=wp.int32),
+                   weight: wp.array(dtype=float), width: int, height: int, err: wp.array(dtype=float)):
+    """e_i = ||Rd_meas(i, .) - Rd_fit(i, .)|| / ||Rd_meas(i, .)|| over i's valid stencil, channels summed.
+
+    ``y`` holds 2 ln Rd_meas; the fit is Rd = exp((A x) / 2) (DESIGN.md section 2, error metric).
+    """
+    i = wp.tid()
+    px = i % width
+    py = i // width
+    num = float(0.0)
+    den = float(0.0)
+    for k in range(offsets.shape[0]):
+        j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
+        if j < 0:
+            continue
+        s = segment[k]
+        w = weight[k]
+        v = (1.0 - w) * (x[i, s] + x[j, s]) + w * (x[i, s + 1] + x[j, s + 1])
+        for c in range(3):
+            if valid[i, k][c] > 0.0:
+                meas = wp.exp(0.5 * y[i, k][c])
+                diff = meas - wp.exp(0.5 * v[c])
+                num += diff * diff
+                den += meas * meas
+    err[i] = wp.where(den > 0.0, wp.sqrt(num / wp.max(den, 1.0e-30)), -1.0)
+
+
+# --------------------------------------------------------------------------- driver
+
+
+@dataclass
+class SolveResult:
+    """Solution ``x`` (m, n + 1, 3) and how the solve went."""
+
+    x: np.ndarray
+    iterations: int
+    residual: float          # final max over channels of ||r|| / ||b||
+    history: list[float]
+    seconds: float
+    converged: bool
+
+
+class NormalSystem:
+    """The fit's normal equations on one Warp device: operator, preconditioner, right-hand side."""
+
+    def __init__(self, y: np.ndarray, omega: np.ndarray, stencil: Stencil, width: int, height: int,
+                 lam: float, device: str = "cpu", ridge_scale: float = 1e-6, mean_weight: float | None = None):
+        self.device = resolve_device(device)
+        dev = self.device
+        m, k = y.shape[:2]
+        self.shape = (m, stencil.segments + 1)
+        self.width, self.height, self.stencil = width, height, stencil
+        self.reg = float(lam) ** 2
+        arr = lambda a, dtype: wp.array(np.ascontiguousarray(a), dtype=dtype, device=dev)  # noqa: E731
+        # float32 inputs upload without a host copy (these are the largest arrays of the fit).
+        self.y = arr(np.asarray(y, dtype=np.float32), wp.vec3)
+        self.omega = arr(np.asarray(omega, dtype=np.float32), wp.vec3)
+        self.offsets = arr(stencil.offsets, wp.int32)
+        self.segment = arr(stencil.segment, wp.int32)
+        self.weight = arr(stencil.weight, float)
+        self.knot_start = arr(stencil.knot_start, wp.int32)
+        self.knot_entry = arr(stencil.knot_entry, wp.int32)
+        self.knot_coef = arr(stencil.knot_coef, float)
+        self.pairs = wp.zeros((m, k), dtype=wp.vec3, device=dev)
+        # The ridge is relative to the data's typical diagonal, so it only pins unreached directions.
+        if mean_weight is None:
+            count = np.count_nonzero(omega)
+            mean_weight = float(omega.sum(dtype=np.float64) / count) if count else 1.0
+        self.ridge = ridge_scale * mean_weight * 2.0 * k / (stencil.segments + 1)
+        self.factor = self._factor(self_factor=4.0)
+        self._valid, self._valid_source = None, None  # the validity mask, uploaded once by errors()
+
+    def zeros(self) -> wp.array:
+        return wp.zeros(self.shape, dtype=wp.vec3, device=self.device)
+
+    def _factor(self, self_factor: float) -> tuple[wp.array, wp.array, wp.array]:
+        bands = [self.zeros() for _ in range(3)]
+        factor = [self.zeros() for _ in range(3)]
+        s = self.stencil
+        wp.launch(assemble_bands, dim=self.shape, device=self.device, inputs=[
+            self.omega, self.offsets, self.segment, self.weight, self.knot_start, self.knot_entry,
+            self.knot_coef, s.zero, self_factor, self.width, self.height, self.reg, self.ridge, *bands])
+        wp.launch(factor_bands, dim=self.shape[0], device=self.device, inputs=[*bands, *factor])
+        return tuple(factor)
+
+    def forward(self, x: wp.array, out: wp.array) -> None:
+        """``out = W A x`` over all pairs."""
+        wp.launch(apply_pairs, dim=self.pairs.shape, device=self.device, inputs=[
+            x, self.omega, self.offsets, self.segment, self.weight, self.width, self.height, out])
+
+    def gather(self, z: wp.array, x: wp.array, reg: float, ridge: float, out: wp.array) -> None:
+        """``out = A^T z + reg L^T L x + ridge x``."""
+        wp.launch(gather_normal, dim=self.shape, device=self.device, inputs=[
+            z, x, self.offsets, self.knot_start, self.knot_entry, self.knot_coef, self.width, self.height,
+            reg, ridge, out])
+
+    def apply(self, x: wp.array, out: wp.array) -> None:
+        """``out = (A^T W A + lambda^2 L^T L + mu I) x``."""
+        self.forward(x, self.pairs)
+        self.gather(self.pairs, x, self.reg, self.ridge, out)
+
+    def rhs(self, out: wp.array) -> None:
+        """``out = A^T W y``."""
+        wp.launch(scale_pairs, dim=self.pairs.shape, device=self.device, inputs=[self.y, self.omega, 1.0, self.pairs])
+        self.gather(self.pairs, out, 0.0, 0.0, out)
+
+    def precondition(self, r: wp.array, out: wp.array, factor=None) -> None:
+        """``out = M^-1 r`` with the per-point diagonal blocks."""
+        wp.launch(solve_bands, dim=self.shape[0], device=self.device, inputs=[*(factor or self.factor), r, out])
+
+    def local_estimate(self) -> wp.array:
+        """Local-homogeneous start: each point's profile fitted as if its neighbours shared it.
+
+        With ``x_j = x_i`` every pair gives ``ln Rd = a_k . x_i``; the least-squares solution is the
+        block system assembled like the preconditioner but without the self-pair's cross term.
+        """
+        rhs, x = self.zeros(), self.zeros()
+        wp.launch(scale_pairs, dim=self.pairs.shape, device=self.device, inputs=[self.y, self.omega, 0.5, self.pairs])
+        self.gather(self.pairs, rhs, 0.0, 0.0, rhs)
+        self.precondition(rhs, x, factor=self._factor(self_factor=2.0))
+        return x
+
+    def errors(self, x: wp.array, valid: np.ndarray) -> np.ndarray:
+        """Per-point relative error of the fitted Rd (-1 where a point has no valid pair)."""
+        if self._valid_source is not valid:
+            self._valid = wp.array(valid.astype(np.float32), dtype=wp.vec3, device=self.device)
+            self._valid_source = valid
+        err = wp.zeros(self.shape[0], dtype=float, device=self.device)
+        wp.launch(relative_error, dim=self.shape[0], device=self.device, inputs=[
+            self.y, self._valid, x, self.offsets, self.segment, self.weight, self.width, self.height, err])
+        return err.numpy()
+
+
+@wp.kernel
+def scale_pairs(y: wp.array2d(dtype=wp.vec3), omega: wp.array2d(dtype=wp.vec3), factor: float,
+                out: wp.array2d(dtype=wp.vec3)):
+    """out = factor * W y."""
+    i, k = wp.tid()
+    out[i, k] = factor * wp.cw_mul(omega[i, k], y[i, k])
+
+
+class _Dots:
+    """Deterministic per-channel dot products into a small device array of slots."""
+
+    def __init__(self, size: int, device):
+        self.device = device
+        self.parts = wp.zeros((size + REDUCE_CHUNK - 1) // REDUCE_CHUNK, dtype=wp.vec3d, device=device)
+        self.slots = wp.zeros(4, dtype=wp.vec3d, device=device)
+
+    def __call__(self, a: wp.array, b: wp.array, slot: int) -> None:
+        wp.launch(dot_partials, dim=self.parts.shape[0], device=self.device,
+                  inputs=[a.flatten(), b.flatten(), REDUCE_CHUNK, self.parts])
+        wp.launch(dot_total, dim=1, device=self.device, inputs=[self.parts, self.slots, slot])
+
+
+def solve(system: NormalSystem, x0: wp.array | None = None, tol: float = 1e-4, max_iters: int = 200,
+          precondition: bool = True, progress: Callable[[int, float], None] | None = None) -> SolveResult:
+    """Preconditioned CG on the normal equations, three channels at once.
+
+    Stops when ``||r|| / ||b|| <= tol`` in every channel or after ``max_iters`` iterations.
+    ``precondition=False`` runs plain CG (for comparison).
+    """
+    dev = system.device
+    start = time.perf_counter()
+    b, x = system.zeros(), system.zeros()
+    system.rhs(b)
+    if x0 is not None:
+        wp.copy(x, x0)
+    r, z, p, q = system.zeros(), system.zeros(), system.zeros(), system.zeros()
+    system.apply(x, q)
+    wp.launch(subtract, dim=b.size, device=dev, inputs=[b.flatten(), q.flatten(), r.flatten()])
+    dots = _Dots(b.size, dev)
+    dots(b, b, 3)
+    b_norm = np.sqrt(np.maximum(dots.slots.numpy()[3], 1e-300))
+
+    def apply_m(src, dst):
+        if precondition:
+            system.precondition(src, dst)
+        else:
+            wp.copy(dst, src)
+
+    apply_m(r, z)
+    wp.copy(p, z)
+    dots(r, z, 0)
+    history, iterations, converged = [], 0, False
+    rel = float(np.max(np.sqrt(np.abs(_dot_host(r, r, dots))) / b_norm))
+    history.append(rel)
+    while iterations < max_iters and rel > tol:
+        system.apply(p, q)
+        dots(p, q, 1)
+        wp.launch(cg_step, dim=x.size, device=dev, inputs=[x.flatten(), r.flatten(), p.flatten(), q.flatten(),
+                                                            dots.slots])
+        apply_m(r, z)
+        dots(r, z, 2)
+        wp.launch(cg_direction, dim=x.size, device=dev, inputs=[p.flatten(), z.flatten(), dots.slots])
+        wp.launch(copy_dot, dim=1, device=dev, inputs=[dots.slots, 2, 0])
+        iterations += 1
+        rel = float(np.max(np.sqrt(np.abs(_dot_host(r, r, dots))) / b_norm))
+        history.append(rel)
+        if progress:
+            progress(iterations, rel)
+    converged = rel <= tol
+    result = x.numpy()
+    return SolveResult(result, iterations, rel, history, time.perf_counter() - start, converged)
+
+
+def _dot_host(a: wp.array, b: wp.array, dots: _Dots) -> np.ndarray:
+    """<a, b> per channel, read back to the host (the convergence test)."""
+    dots(a, b, 3)
+    return dots.slots.numpy()[3]
+
+
+@wp.kernel
+def subtract(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.vec3)):
+    e = wp.tid()
+    out[e] = a[e] - b[e]

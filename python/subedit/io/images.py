@@ -1,0 +1,219 @@
+"""Rendered frames on disk: linear EXRs for compositing, display-referred PNG/JPEG previews.
+
+A frame from ``subedit render`` is scene-referred linear Rec.709 (the OCIO studio config's
+``lin_rec709_scene``, the colour space of the albedo textures). EXRs keep it as it is, tagged
+with that colour space and the Rec.709 chromaticities, with the render's camera, frame and stage
+as header attributes. PNG and JPEG previews go through an OCIO display/view transform of the
+built-in studio config (:data:`subedit.io.colour.BUILTIN_COLOR_CONFIG`) and are quantised to 8 bits.
+
+With OCIO 2.6 the built-in ``studio-config-latest`` is ``studio-config-v5.0.0_aces-v2.1_ocio-v2.6``;
+its default display is ``sRGB - Display`` and that display's default view is
+``ACES 2.0 - SDR 100 nits (Rec.709)`` (the ACES 2 tone scale). ``Un-tone-mapped`` on the same display
+is the plain sRGB encoding (linear 0.18 gives 0.4614) and ``Raw`` passes values through.
+
+Every write goes to a temporary file beside the target and is renamed into place, so a reader
+never sees a half-written frame and a failed write leaves no debris.
+"""
+
+from __future__ import annotations
+
+import functools
+import numbers
+import os
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+import PyOpenColorIO as ocio
+
+from ..errors import InputError
+from . import colour, textures
+
+#: Colour space of rendered pixels: linear Rec.709 primaries, D65, scene-referred.
+RENDER_COLOR_SPACE = "lin_rec709_scene"
+#: EXR ``chromaticities`` of Rec.709 / sRGB: red, green, blue and white (D65) as CIE xy.
+REC709_CHROMATICITIES = (0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.3290)
+
+EXR_SUFFIXES = (".exr",)
+DISPLAY_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+#: Metadata keys that are EXR standard attributes of type rational: a float passed for one is
+#: written as a fraction under OIIO's name for it, so OpenEXR's typed accessors can read it.
+_RATIONAL_ATTRIBUTES = {"framesPerSecond": "FramesPerSecond"}
+_INT32 = (-(2**31), 2**31 - 1)
+
+
+# --- OCIO display transforms ---------------------------------------------------------------------
+
+def displays_and_views() -> dict[str, list[str]]:
+    """The config's displays, each with its views, in the config's order (for ``--help`` text)."""
+    config = colour.builtin_config()
+    return {display: list(config.getViews(display)) for display in config.getDisplays()}
+
+
+def default_display_view() -> tuple[str, str]:
+    """The config's default display and that display's default view."""
+    config = colour.builtin_config()
+    display = config.getDefaultDisplay()
+    return display, config.getDefaultView(display)
+
+
+def resolve_display_view(display: str | None = None, view: str | None = None) -> tuple[str, str]:
+    """Fill in defaults and check names; an unknown display or view raises :class:`InputError`."""
+    choices = displays_and_views()
+    if display is None:
+        display = default_display_view()[0]
+    if display not in choices:
+        raise InputError(f"unknown display {display!r} (choose from: {', '.join(choices)})")
+    if view is None:
+        view = colour.builtin_config().getDefaultView(display)
+    if view not in choices[display]:
+        raise InputError(f"display {display!r} has no view {view!r} (choose from: {', '.join(choices[display])})")
+    return display, view
+
+
+@functools.lru_cache(maxsize=32)
+def _cpu_processor(source: str, display: str, view: str) -> ocio.CPUProcessor:
+    # Building a processor compiles the ACES 2 output transform (tens of milliseconds): once per
+    # combination, not once per frame. CPU processors are safe to share between threads.
+    config = colour.builtin_config()
+    if config.getColorSpace(source) is None:
+        raise InputError(f"unknown colour space {source!r} in OCIO config {config.getName()}")
+    transform = ocio.DisplayViewTransform(src=source, display=display, view=view)
+    return config.getProcessor(transform).getDefaultCPUProcessor()
+
+
+def display_image(rgb: np.ndarray, display: str | None = None, view: str | None = None,
+                  source: str = RENDER_COLOR_SPACE) -> np.ndarray:
+    """Apply the OCIO display/view transform to ``rgb`` ``(..., 3)``; return a new float32 array."""
+    display, view = resolve_display_view(display, view)
+    processor = _cpu_processor(source, display, view)
+    # applyRGB works in place on a packed buffer: take a contiguous float32 copy of the input.
+    pixels = np.array(rgb, dtype=np.float32, order="C", copy=True)
+    if pixels.ndim == 0 or pixels.shape[-1] != 3:
+        raise ValueError(f"display_image needs (..., 3) RGB pixels, got shape {pixels.shape}")
+    if pixels.size:  # OCIO rejects an empty image
+        processor.applyRGB(pixels)
+    return pixels
+
+
+def _display_interop_id(display: str, view: str) -> str | None:
+    """Colour Interop ID of the colour space a display/view produces, or None (e.g. ``Raw``)."""
+    config = colour.builtin_config()
+    name = config.getDisplayViewColorSpaceName(display, view)
+    if name == "<USE_DISPLAY_NAME>":  # OCIO's placeholder: the display colour space shares the display's name
+        name = display
+    space = config.getColorSpace(name)
+    interop = space.getInteropID() if space is not None else ""
+    return interop if interop and interop != "data" else None
+
+
+def quantize8(pixels: np.ndarray) -> np.ndarray:
+    """Display values to uint8: NaN to 0, clamped to [0, 1], rounded to the nearest code value."""
+    pixels = np.nan_to_num(np.asarray(pixels, dtype=np.float32), nan=0.0, posinf=1.0, neginf=0.0)
+    return np.rint(np.clip(pixels, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+# --- writing -------------------------------------------------------------------------------------
+
+def _check_rgb(path: Path, rgb: np.ndarray) -> np.ndarray:
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[0] == 0 or rgb.shape[1] == 0:
+        raise ValueError(f"{path}: need (H, W, 3) RGB pixels, got shape {rgb.shape}")
+    return rgb
+
+
+def _set_attribute(spec: oiio.ImageSpec, key: str, value, text_only: bool = False) -> None:
+    """One metadata entry as a typed header attribute (str, int, float or a 4 x 4 matrix)."""
+    if isinstance(value, str):
+        spec.attribute(key, value)
+    elif isinstance(value, numbers.Integral):  # bool included: EXR has no boolean attribute
+        if not _INT32[0] <= int(value) <= _INT32[1]:
+            raise ValueError(f"metadata {key!r}: integer {value} does not fit a 32-bit attribute")
+        spec.attribute(key, str(int(value)) if text_only else int(value))
+    elif isinstance(value, numbers.Real):
+        if text_only:
+            spec.attribute(key, repr(float(value)))
+        elif key in _RATIONAL_ATTRIBUTES:
+            # 24000/1001 and 23.976 both come back as themselves at a denominator of at most 1001.
+            rational = Fraction(float(value)).limit_denominator(1001)
+            spec.attribute(_RATIONAL_ATTRIBUTES[key], oiio.TypeRational, (rational.numerator, rational.denominator))
+        else:
+            # EXR attributes are 32-bit floats (OIIO drops double attributes from EXR headers).
+            spec.attribute(key, float(value))
+    else:
+        try:
+            matrix = np.asarray(value, dtype=np.float64)  # numpy arrays, nested lists, Gf.Matrix4d
+        except (TypeError, ValueError):
+            matrix = None
+        if matrix is None or matrix.shape != (4, 4):
+            raise TypeError(f"metadata {key!r}: unsupported value {type(value).__name__} "
+                            "(use str, int, float or a 4x4 matrix)")
+        if not text_only:
+            # Row-major as given: Imath (EXR) and Gf (USD) share the row-vector convention p' = p M.
+            spec.attribute(key, oiio.TypeMatrix44, tuple(float(x) for x in matrix.ravel()))
+
+
+def write_render_exr(path: str | os.PathLike, rgb: np.ndarray, metadata: dict | None = None,
+                     half: bool = False) -> Path:
+    """Write linear ``rgb`` ``(H, W, 3)`` as an R, G, B EXR tagged ``lin_rec709_scene``, atomically.
+
+    ``metadata`` maps attribute names to str, int, float or 4 x 4 matrix values (``worldToCamera``
+    and ``worldToNDC`` are EXR's standard camera attributes; a float ``framesPerSecond`` is
+    written as EXR's standard rational). Entries override the defaults set here.
+    """
+    path = Path(path)
+    rgb = _check_rgb(path, rgb)
+    pixels = np.ascontiguousarray(rgb, dtype=np.float32)
+    height, width, _ = pixels.shape
+    spec = oiio.ImageSpec(width, height, 3, oiio.HALF if half else oiio.FLOAT)
+    spec.channelnames = ("R", "G", "B")
+    spec.attribute("compression", "zip")
+    # OIIO also writes this as the EXR ``colorInteropID`` attribute; chromaticities serve readers
+    # that predate colour interop IDs.
+    spec.attribute("oiio:ColorSpace", RENDER_COLOR_SPACE)
+    spec.attribute("chromaticities", oiio.TypeDesc("float[8]"), REC709_CHROMATICITIES)
+    for key, value in (metadata or {}).items():
+        _set_attribute(spec, key, value)
+    return textures.write_image(path, spec, pixels, "EXR")
+
+
+def write_display_image(path: str | os.PathLike, rgb: np.ndarray, display: str | None = None,
+                        view: str | None = None, metadata: dict | None = None) -> Path:
+    """Write ``rgb`` through the display/view transform as an 8-bit PNG or JPEG, atomically.
+
+    The file is tagged with the display colour space (OIIO writes PNG's sRGB/gAMA/cICP chunks
+    from it). Scalar ``metadata`` goes in as text where the format keeps it (PNG); matrices are
+    left to the EXR.
+    """
+    path = Path(path)
+    rgb = _check_rgb(path, rgb)
+    display, view = resolve_display_view(display, view)
+    pixels = quantize8(display_image(rgb, display, view))
+    height, width, _ = pixels.shape
+    spec = oiio.ImageSpec(width, height, 3, oiio.UINT8)
+    interop = _display_interop_id(display, view)
+    if interop is not None:
+        spec.attribute("oiio:ColorSpace", interop)
+    if path.suffix.lower() in (".jpg", ".jpeg"):
+        spec.attribute("Compression", "jpeg:95")
+        spec.attribute("jpeg:subsampling", "4:4:4")  # full-resolution chroma: renders have sharp colour edges
+    for key, value in (metadata or {}).items():
+        _set_attribute(spec, key, value, text_only=True)
+    return textures.write_image(path, spec, pixels, path.suffix.lstrip(".").upper() or "image")
+
+
+def write_frame(path: str | os.PathLike, rgb: np.ndarray, metadata: dict | None = None,
+                display: str | None = None, view: str | None = None, half: bool = False) -> Path:
+    """Write a rendered frame by extension: ``.exr`` linear, ``.png``/``.jpg``/``.jpeg`` for display."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix in EXR_SUFFIXES:
+        if display is not None or view is not None:
+            resolve_display_view(display, view)  # an EXR is not display-referred, but a typo is still an error
+        return write_render_exr(path, rgb, metadata, half=half)
+    if suffix in DISPLAY_SUFFIXES:
+        return write_display_image(path, rgb, display, view, metadata=metadata)
+    found = f"'{path.suffix}'" if path.suffix else "(no extension)"
+    raise InputError(f"{path}: unsupported image format {found} (use .exr, .png or .jpg)")

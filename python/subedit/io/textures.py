@@ -1,0 +1,134 @@
+"""EXR texture I/O through OpenImageIO: the albedo, range and shape textures of DESIGN.md section 6.
+
+Writes are atomic (a temporary file beside the target, renamed into place), and channels are
+always looked up by name on read, since EXR stores them in its own order.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+import OpenImageIO as oiio
+
+from ..errors import InputError
+from ..model.material import CHANNELS
+from . import atomic
+
+#: EXR header attributes that repeat the material's scalars inside the shape texture.
+SEGMENTS_ATTR = "subedit:segments"
+MAX_RADIUS_ATTR = "subedit:maxRadius"
+
+_SHAPE_CHANNEL = re.compile(r"^s(\d+)\.([RGB])$")
+
+
+def shape_channel_names(segments: int) -> list[str]:
+    """Channel names ``s00.R, s00.G, s00.B, s01.R, ...`` of a shape texture, knot index zero-padded."""
+    width = max(2, len(str(segments)))
+    return [f"s{k:0{width}d}.{c}" for k in range(segments + 1) for c in CHANNELS]
+
+
+def write_exr(path: str | os.PathLike, pixels: np.ndarray, channel_names: list[str], half: bool = False,
+              attributes: dict | None = None) -> Path:
+    """Write ``pixels`` ``(H, W, C)`` as a zip-compressed EXR, atomically; return the path."""
+    path = Path(path)
+    pixels = np.ascontiguousarray(pixels, dtype=np.float32)
+    if pixels.ndim != 3 or pixels.shape[2] != len(channel_names):
+        raise ValueError(f"{path}: {pixels.shape} pixels for {len(channel_names)} channel names")
+    height, width, nchannels = pixels.shape
+    spec = oiio.ImageSpec(width, height, nchannels, oiio.HALF if half else oiio.FLOAT)
+    spec.channelnames = tuple(channel_names)
+    spec.attribute("compression", "zip")
+    for key, value in (attributes or {}).items():
+        spec.attribute(key, value)
+    return write_image(path, spec, pixels, "EXR")
+
+
+def write_image(path: str | os.PathLike, spec: oiio.ImageSpec, pixels: np.ndarray, what: str = "image") -> Path:
+    """Write ``pixels`` with ``spec`` to a temporary sibling of ``path``, then rename it into place;
+    failures raise :class:`InputError` naming ``path`` and leave nothing behind."""
+    path = Path(path)
+    with atomic.replace_file(path, what) as tmp:
+        out = oiio.ImageOutput.create(str(tmp))
+        if out is None:
+            raise InputError(f"{path}: cannot write {what} ({oiio.geterror()})")
+        try:
+            if not out.open(str(tmp), spec) or not out.write_image(pixels):
+                raise InputError(f"{path}: cannot write {what} ({out.geterror() or oiio.geterror()})")
+        finally:
+            out.close()
+    return path
+
+
+def read_exr(path: str | os.PathLike) -> tuple[np.ndarray, list[str], oiio.ImageSpec]:
+    """Read an image as float32 ``(H, W, C)`` with its channel names and spec; errors name the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: texture file not found")
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise InputError(f"{path}: cannot read image ({oiio.geterror()})")
+    try:
+        spec = inp.spec()
+        pixels = inp.read_image(0, 0, 0, spec.nchannels, oiio.FLOAT)
+        if pixels is None:
+            raise InputError(f"{path}: cannot read pixels ({inp.geterror()})")
+    finally:
+        inp.close()
+    pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
+    return pixels, list(spec.channelnames), spec
+
+
+def select_channels(path: Path, pixels: np.ndarray, names: list[str], wanted: list[str]) -> np.ndarray:
+    """Columns of ``pixels`` for the ``wanted`` channel names, in that order."""
+    index = {name: i for i, name in enumerate(names)}
+    missing = [name for name in wanted if name not in index]
+    if missing:
+        raise InputError(f"{path}: missing channel(s) {', '.join(missing[:6])}"
+                         f"{' ...' if len(missing) > 6 else ''} (has {', '.join(names[:6])}"
+                         f"{' ...' if len(names) > 6 else ''})")
+    return pixels[..., [index[name] for name in wanted]]
+
+
+def write_rgb(path: str | os.PathLike, rgb: np.ndarray, half: bool = False) -> Path:
+    """Write an ``(H, W, 3)`` texture with channels R, G, B."""
+    return write_exr(path, rgb, list(CHANNELS), half=half)
+
+
+def read_rgb(path: str | os.PathLike) -> np.ndarray:
+    """Read the R, G, B channels of a texture as ``(H, W, 3)`` float32."""
+    pixels, names, _ = read_exr(path)
+    return select_channels(Path(path), pixels, names, list(CHANNELS))
+
+
+def write_shape(path: str | os.PathLike, shape: np.ndarray, max_radius: float, half: bool = False) -> Path:
+    """Write an ``(H, W, 3, n + 1)`` shape texture as ``3 (n + 1)`` named channels, knot-major."""
+    shape = np.asarray(shape, dtype=np.float32)
+    h, w, _, knots = shape.shape
+    pixels = shape.transpose(0, 1, 3, 2).reshape(h, w, 3 * knots)
+    return write_exr(path, pixels, shape_channel_names(knots - 1), half=half,
+                     attributes={SEGMENTS_ATTR: knots - 1, MAX_RADIUS_ATTR: float(max_radius)})
+
+
+def shape_segments(names: list[str]) -> int | None:
+    """Segments implied by a shape texture's channel names, or None if they are not ``sNN.C`` names."""
+    knots = {int(m.group(1)) for m in map(_SHAPE_CHANNEL.match, names) if m}
+    return max(knots) if knots else None
+
+
+def read_shape(path: str | os.PathLike, segments: int | None = None) -> np.ndarray:
+    """Read a shape texture as ``(H, W, 3, n + 1)``; ``segments`` defaults to the file's header."""
+    path = Path(path)
+    pixels, names, spec = read_exr(path)
+    header = spec.getattribute(SEGMENTS_ATTR)
+    if segments is None:
+        segments = int(header) if header is not None else shape_segments(names)
+        if segments is None:
+            raise InputError(f"{path}: not a shape texture (no sNN.R/G/B channels)")
+    wanted = shape_channel_names(segments)
+    if len(names) != len(wanted):
+        raise InputError(f"{path}: {len(names)} channels, but {segments} segments need {len(wanted)}")
+    data = select_channels(path, pixels, names, wanted)
+    return data.reshape(spec.height, spec.width, segments + 1, 3).transpose(0, 1, 3, 2).copy()

@@ -1,0 +1,206 @@
+"""Rendering a USD shot: per frame, the scene at that time, its SubEdit materials with their edit
+stacks baked, the lights' emitters and the renderer's passes (:mod:`subedit.render`).
+
+A frame is rendered as DESIGN.md section 5 describes: shading points at the mesh vertices,
+irradiance, the scattering sum, then camera rays. Materials are read from the composed stage;
+a material with an edit stack is baked in memory (:func:`subedit.bake.evaluate_stack`) once
+and kept for later frames.
+Nothing is written here but the images the caller asks for.
+
+Image size: ``RenderOptions.resolution``, else the render settings' resolution, else
+:data:`DEFAULT_WIDTH` wide at the camera's aperture aspect (as usdrecord). The camera's window
+is conformed to the image by the settings' ``aspectRatioConformPolicy`` (``expandAperture``, the
+schema's fallback, without settings) and ``pixelAspectRatio``.
+"""
+
+from __future__ import annotations
+
+import os
+import time as _time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from pxr import Usd
+
+from ..edit import bake, stack
+from ..errors import InputError
+from ..kernels.device import resolve_device, wp
+from ..model.material import SubEditMaterial
+from ..usd import material_io, scene
+from ..usd.stage_io import open_stage
+from . import lights, render
+
+#: Image width when neither the options nor the render settings give a resolution (usdrecord's default).
+DEFAULT_WIDTH = 960
+
+#: Passes of a frame, in order, as reported to the progress callback and timed in ``Frame.seconds``:
+#: the scene at the frame's time, the shading points and materials (edit stacks baked), the device
+#: set-up (BVH, hash grid, profile constants, emitters), then the three kernels' passes.
+PASSES = ("scene", "materials", "setup", "irradiance", "scatter", "camera")
+
+
+@dataclass
+class RenderOptions:
+    """How to render: ``resolution`` (w, h) overrides the settings; ``device`` a Warp device;
+    ``dome_samples``/``area_samples`` the emitters per dome and per sphere or rect light
+    (:mod:`subedit.lights`); ``cutoff`` the gather radius in ranges (:class:`render.DeviceScene`);
+    ``background`` whether rays that miss show the dome."""
+
+    resolution: tuple[int, int] | None = None
+    device: str = "cpu"
+    dome_samples: int = 128
+    area_samples: int = 16
+    cutoff: float = 1.0
+    background: bool = True
+
+
+@dataclass
+class Frame:
+    """One rendered frame: the image, what it was rendered from, and what it cost."""
+
+    time: float | None
+    image: render.Image
+    camera: scene.Camera
+    resolution: tuple[int, int]
+    shading_points: int
+    pairs: int
+    seconds: dict[str, float]
+    warnings: list[str] = field(default_factory=list)
+
+    def metadata(self, stage_path: str | None = None) -> dict:
+        """Header attributes for the image file: camera, frame, stage and the camera matrices."""
+        fr = self.camera.frustum
+        view = np.array(fr.ComputeViewMatrix(), dtype=np.float64).reshape(4, 4)
+        proj = np.array(fr.ComputeProjectionMatrix(), dtype=np.float64).reshape(4, 4)
+        meta = {"subedit:camera": self.camera.path, "worldToCamera": view, "worldToNDC": view @ proj}
+        if self.time is not None:
+            meta["subedit:frame"] = float(self.time)
+        if stage_path:
+            meta["subedit:stage"] = os.fspath(stage_path)
+        return meta
+
+
+class MaterialCache:
+    """SubEdit materials of a stage, baked when they have an edit stack, read once per render:
+    materials and ops are read at the default time, so they are the same for every frame."""
+
+    def __init__(self) -> None:
+        self._materials: dict[str, SubEditMaterial] = {}
+
+    def get(self, stage: Usd.Stage, path: str | None, mesh: str) -> SubEditMaterial:
+        """The material at ``path`` (bound to ``mesh``), its composed edit stack applied."""
+        if path is None:
+            raise InputError(f"{mesh}: mesh has no bound material")
+        if path not in self._materials:
+            prim = stage.GetPrimAtPath(path)
+            if not prim or not material_io.has_material_api(prim):
+                raise InputError(f"{path}: the material bound to {mesh} is not a SubEdit material "
+                                 "(it lacks SubEditMaterialAPI)")
+            material = material_io.read_material(prim)
+            op_prims = stack.active_ops(prim)
+            self._materials[path] = bake.evaluate_stack(material, op_prims) if op_prims else material
+        return self._materials[path]
+
+
+def image_size(sc: scene.Scene, options: RenderOptions) -> tuple[int, int]:
+    """Width and height of the image (module notes)."""
+    if options.resolution is not None:
+        w, h = options.resolution
+    elif sc.settings is not None:
+        w, h = sc.settings.resolution
+    else:
+        w = DEFAULT_WIDTH
+        h = max(1, round(DEFAULT_WIDTH * sc.camera.vertical_aperture / sc.camera.horizontal_aperture))
+    if w < 1 or h < 1:
+        raise InputError(f"image size {w}x{h} must be positive")
+    return int(w), int(h)
+
+
+def _materials(sc: scene.Scene, points: render.ShadingPoints, cache: MaterialCache) -> list[SubEditMaterial]:
+    first_mesh = {}
+    for m in sc.meshes:
+        first_mesh.setdefault(m.material, m.path)
+    return [cache.get(sc.stage, path, first_mesh[path]) for path in points.material_paths]
+
+
+def render_scene(sc: scene.Scene, options: RenderOptions | None = None, cache: MaterialCache | None = None,
+                 progress: Callable[[int, int], None] | None = None, frame_time: float | None = None) -> Frame:
+    """Render a loaded scene (its camera must be set) into a :class:`Frame`."""
+    options = options or RenderOptions()
+    cache = cache or MaterialCache()
+    if sc.camera is None:
+        raise InputError(f"{sc.stage.GetRootLayer().identifier if sc.stage else 'scene'}: no camera to render")
+    dev = resolve_device(options.device)
+    seconds: dict[str, float] = {}
+    step = [1]
+
+    def lap(name: str, start: float) -> float:
+        wp.synchronize_device(dev)
+        now = _time.perf_counter()
+        seconds[name] = now - start
+        step[0] += 1
+        if progress:
+            progress(step[0], len(PASSES))
+        return now
+
+    t = _time.perf_counter()
+    if progress:
+        progress(1, len(PASSES))  # the scene is loaded by the caller
+    points = render.shading_points(sc, options.device)
+    materials = _materials(sc, points, cache)
+    t = lap("materials", t)
+    ds = render.DeviceScene(points, materials, sc.meters_per_unit, options.device, options.cutoff)
+    emitters = lights.emitters(sc.lights, options.dome_samples, options.area_samples)
+    targets = lights.specular_targets(sc.lights)
+    env = lights.environment(sc.lights)
+    t = lap("setup", t)
+    e = ds.irradiance(emitters)
+    t = lap("irradiance", t)
+    b, pairs = ds.scatter(e)
+    t = lap("scatter", t)
+    width, height = image_size(sc, options)
+    settings = sc.settings
+    camera = sc.camera.conformed(width / height * (settings.pixel_aspect_ratio if settings else 1.0),
+                                 settings.conform_policy if settings else "expandAperture")
+    rgb, alpha = ds.camera(b, camera, width, height, targets, env, options.background)
+    image = render.Image(rgb.numpy().reshape(height, width, 3), alpha.numpy().reshape(height, width))
+    lap("camera", t)
+    warnings = render.tessellation_warnings(points, materials, sc.meters_per_unit)
+    if sum(1 for lt in sc.lights if lt.kind == "dome") > 1:
+        warnings.append("more than one dome light: all light the scene, only the first is seen in the background "
+                        "and in reflections")
+    if not sc.lights:
+        warnings.append("the stage has no lights: the image is black")
+    return Frame(time=frame_time, image=image, camera=camera, resolution=(width, height),
+                 shading_points=len(points), pairs=int(pairs.numpy().astype(np.int64).sum()), seconds=seconds,
+                 warnings=warnings)
+
+
+def render_frames(path: str | os.PathLike, frames: list[float | None], prims: list[str] | None = None,
+                  camera_path: str | None = None, settings_path: str | None = None,
+                  options: RenderOptions | None = None,
+                  progress: Callable[[float | None, int, int], None] | None = None):
+    """Render the stage at ``path`` at each of ``frames`` (None: the default time code), yielding
+    a :class:`Frame` per frame as it completes. ``progress(frame, done, total)`` reports passes."""
+    stage, cam = scene.open_render_stage(path, prims, camera_path, settings_path)
+    cache = MaterialCache()
+    for f in frames:
+        t0 = _time.perf_counter()
+        code = Usd.TimeCode.Default() if f is None else Usd.TimeCode(f)
+        sc = scene.load_scene(stage, code, cam, settings_path, require_materials=True, require_camera=True)
+        load = _time.perf_counter() - t0
+        report = (lambda done, total, f=f: progress(f, done, total)) if progress else None
+        frame = render_scene(sc, options, cache, report, f)
+        frame.seconds = {"scene": load, **frame.seconds}
+        frame.seconds["total"] = sum(frame.seconds.values())
+        yield frame
+
+
+def stage_frame_range(path: str | os.PathLike) -> tuple[float, float] | None:
+    """The stage's authored ``startTimeCode``/``endTimeCode``, if any."""
+    stage = open_stage(path, Usd.Stage.LoadNone)
+    if stage is None or not stage.HasAuthoredTimeCodeRange():
+        return None
+    return stage.GetStartTimeCode(), stage.GetEndTimeCode()
+

@@ -1,0 +1,195 @@
+"""SubEdit materials in USD: authoring and reading ``SubEditMaterialAPI`` Material prims (DESIGN.md section 7).
+
+A material layer holds one ``UsdShade.Material`` (the default prim) with the API applied, its
+three textures referenced by paths relative to the layer, and a ``UsdPreviewSurface`` fallback
+showing the albedo in any USD viewer. Layers and textures are written to temporary files and
+renamed into place, textures first, so a layer never points at a half-written texture.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+from pxr import Sdf, Usd, UsdShade
+
+from ..errors import InputError
+from ..io import textures
+from ..io.colour import write_color_config
+from ..model.material import SubEditMaterial
+from .schema import MATERIAL_API
+from .stage_io import save_stage, set_stage_metadata
+
+# Property names of SubEditMaterialAPI (schemas/subedit/schema.usda).
+ALBEDO = "subedit:albedo"
+RANGE = "subedit:range"
+SHAPE = "subedit:shape"
+SEGMENTS = "subedit:segments"
+MAX_RADIUS = "subedit:maxRadius"
+PIXEL_PITCH = "subedit:pixelPitch"
+SCALE = "subedit:scale"
+IOR = "subedit:ior"
+FIT_ERROR = "subedit:fitError"
+FIT_ERROR_MAP = "subedit:fitErrorMap"
+EDITS = "subedit:edits"
+
+TEXTURES = (ALBEDO, RANGE, SHAPE)
+
+#: OCIO colour spaces of the textures (Color Interop Forum names, known to the built-in configs).
+COLOR_SPACES = {ALBEDO: "lin_rec709_scene", RANGE: "data", SHAPE: "data", FIT_ERROR_MAP: "data"}
+
+#: Material layers are authored in millimetres, the unit of every SubEdit distance.
+MATERIAL_METERS_PER_UNIT = 0.001
+
+
+def _preview_surface(material: UsdShade.Material, albedo_asset: str, ior: float) -> None:
+    """A UsdPreviewSurface network showing the albedo texture, for viewers without SubEdit."""
+    stage, root = material.GetPrim().GetStage(), material.GetPath()
+    reader = UsdShade.Shader.Define(stage, root.AppendChild("stReader"))
+    reader.CreateIdAttr("UsdPrimvarReader_float2")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("st")
+    st = reader.CreateOutput("result", Sdf.ValueTypeNames.Float2)
+
+    texture = UsdShade.Shader.Define(stage, root.AppendChild("AlbedoTexture"))
+    texture.CreateIdAttr("UsdUVTexture")
+    file_input = texture.CreateInput("file", Sdf.ValueTypeNames.Asset)
+    file_input.Set(Sdf.AssetPath(albedo_asset))
+    file_input.GetAttr().SetColorSpace(COLOR_SPACES[ALBEDO])
+    texture.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("raw")
+    texture.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(st)
+    rgb = texture.CreateOutput("rgb", Sdf.ValueTypeNames.Float3)
+
+    surface = UsdShade.Shader.Define(stage, root.AppendChild("PreviewSurface"))
+    surface.CreateIdAttr("UsdPreviewSurface")
+    surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(rgb)
+    surface.CreateInput("ior", Sdf.ValueTypeNames.Float).Set(float(ior))
+    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
+
+
+def author_material(stage: Usd.Stage, path: str | Sdf.Path, material: SubEditMaterial,
+                    assets: dict[str, str]) -> UsdShade.Material:
+    """Define a Material at ``path`` carrying ``material``'s scalars and the texture ``assets``.
+
+    ``assets`` maps :data:`ALBEDO`, :data:`RANGE` and :data:`SHAPE` (and optionally
+    :data:`FIT_ERROR_MAP`) to asset paths as they should be authored (relative to the layer
+    that will hold them).
+    """
+    shade = UsdShade.Material.Define(stage, Sdf.Path(str(path)))
+    prim = shade.GetPrim()
+    prim.ApplyAPI(MATERIAL_API)
+    for name in (*TEXTURES, FIT_ERROR_MAP):
+        if name in assets:
+            attr = prim.GetAttribute(name)
+            attr.Set(Sdf.AssetPath(assets[name]))
+            attr.SetColorSpace(COLOR_SPACES[name])
+    prim.GetAttribute(SEGMENTS).Set(material.segments)
+    prim.GetAttribute(MAX_RADIUS).Set(float(material.max_radius))
+    prim.GetAttribute(PIXEL_PITCH).Set(float(material.pixel_pitch))
+    prim.GetAttribute(SCALE).Set(float(material.scale))
+    prim.GetAttribute(IOR).Set(float(material.ior))
+    if material.fit_error is not None:
+        prim.GetAttribute(FIT_ERROR).Set(tuple(float(e) for e in material.fit_error))
+    _preview_surface(shade, assets[ALBEDO], material.ior)
+    return shade
+
+
+def write_textures(material: SubEditMaterial, folder: str | os.PathLike, name: str, half: bool = False,
+                   error_map: np.ndarray | None = None) -> dict[str, Path]:
+    """Write ``NAME_albedo.exr``, ``NAME_range.exr``, ``NAME_shape.exr`` (and ``NAME_fitError.exr``) into ``folder``."""
+    folder = Path(folder)
+    files = {
+        ALBEDO: textures.write_rgb(folder / f"{name}_albedo.exr", material.albedo, half=half),
+        RANGE: textures.write_rgb(folder / f"{name}_range.exr", material.range, half=half),
+        SHAPE: textures.write_shape(folder / f"{name}_shape.exr", material.shape, material.max_radius, half=half),
+    }
+    if error_map is not None:
+        files[FIT_ERROR_MAP] = textures.write_exr(folder / f"{name}_fitError.exr",
+                                                  np.asarray(error_map, np.float32)[..., None], ["Y"])
+    return files
+
+
+def relative_asset(target: Path, layer_path: Path) -> str:
+    """Asset path of ``target`` relative to the folder of the layer at ``layer_path`` (``./...``)."""
+    rel = os.path.relpath(Path(target).resolve(), Path(layer_path).resolve().parent)
+    rel = Path(rel).as_posix()
+    return rel if rel.startswith("../") else "./" + rel
+
+
+def write_material(material: SubEditMaterial, path: str | os.PathLike, name: str = "SubEditMaterial",
+                   texture_dir: str = "textures", half: bool = False, error_map: np.ndarray | None = None) -> Path:
+    """Write ``material`` as a new material layer at ``path`` with textures in ``texture_dir`` beside it.
+
+    ``error_map`` ``(H, W)``, when given, is written as the ``subedit:fitErrorMap`` texture.
+    """
+    path = Path(path)
+    if not Sdf.Path.IsValidIdentifier(name):
+        raise InputError(f"material name {name!r} is not a valid USD prim name")
+    files = write_textures(material, path.parent / texture_dir, name, half=half, error_map=error_map)
+    stage = Usd.Stage.CreateInMemory(path.name)
+    author_material(stage, f"/{name}", material, {key: relative_asset(f, path) for key, f in files.items()})
+    config = relative_asset(write_color_config(path.parent), path)
+    set_stage_metadata(stage, name, MATERIAL_METERS_PER_UNIT, color_config=config)
+    return save_stage(stage, path)
+
+
+def has_material_api(prim: Usd.Prim) -> bool:
+    """Whether ``prim`` has SubEditMaterialAPI applied (composed ``apiSchemas``)."""
+    return MATERIAL_API in prim.GetAppliedSchemas()
+
+
+def material_prims(stage: Usd.Stage) -> list[Usd.Prim]:
+    """All prims of the stage that carry SubEditMaterialAPI."""
+    return [prim for prim in stage.Traverse() if has_material_api(prim)]
+
+
+def resolved_asset(prim: Usd.Prim, name: str) -> Path:
+    """The resolved file of an asset attribute; :class:`InputError` names the prim if it does not resolve."""
+    attr = prim.GetAttribute(name)
+    value = attr.Get() if attr else None
+    if not value or not value.path:
+        raise InputError(f"{prim.GetPath()}: {name} is not authored")
+    if not value.resolvedPath:
+        raise InputError(f"{prim.GetPath()}: {name} @{value.path}@ does not resolve to a file")
+    return Path(value.resolvedPath)
+
+
+def _scalar(prim: Usd.Prim, name: str):
+    value = prim.GetAttribute(name).Get()
+    if value is None:
+        raise InputError(f"{prim.GetPath()}: {name} has no value")
+    return value
+
+
+def read_material(prim: Usd.Prim) -> SubEditMaterial:
+    """Read the SubEdit material of a prim (textures through OpenImageIO); errors name the prim or file."""
+    if not has_material_api(prim):
+        raise InputError(f"{prim.GetPath()}: no {MATERIAL_API} applied")
+    segments = int(_scalar(prim, SEGMENTS))
+    albedo = textures.read_rgb(resolved_asset(prim, ALBEDO))
+    rng = textures.read_rgb(resolved_asset(prim, RANGE))
+    shape = textures.read_shape(resolved_asset(prim, SHAPE), segments)
+    if not albedo.shape == rng.shape == shape.shape[:3]:
+        raise InputError(f"{prim.GetPath()}: texture sizes disagree (albedo {albedo.shape[1]}x{albedo.shape[0]}, "
+                         f"range {rng.shape[1]}x{rng.shape[0]}, shape {shape.shape[1]}x{shape.shape[0]})")
+    fit = prim.GetAttribute(FIT_ERROR).Get()
+    try:
+        return SubEditMaterial(
+            albedo=albedo, range=rng, shape=shape,
+            max_radius=float(_scalar(prim, MAX_RADIUS)), pixel_pitch=float(_scalar(prim, PIXEL_PITCH)),
+            scale=float(_scalar(prim, SCALE)), ior=float(_scalar(prim, IOR)),
+            fit_error=tuple(float(e) for e in fit) if fit is not None else None)
+    except InputError as exc:
+        if str(exc).startswith(str(prim.GetPath())):
+            raise
+        raise InputError(f"{prim.GetPath()}: {exc}") from exc
+
+
+def read_error_map(prim: Usd.Prim) -> np.ndarray | None:
+    """The ``subedit:fitErrorMap`` texture ``(H, W)`` of a fitted material, or None if not authored."""
+    attr = prim.GetAttribute(FIT_ERROR_MAP)
+    value = attr.Get() if attr else None
+    if not value or not value.path:
+        return None
+    pixels, names, _ = textures.read_exr(resolved_asset(prim, FIT_ERROR_MAP))
+    return textures.select_channels(resolved_asset(prim, FIT_ERROR_MAP), pixels, names, ["Y"])[..., 0]
