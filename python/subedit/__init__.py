@@ -5,14 +5,21 @@ first USD stage is opened in the process; :class:`subedit.errors.SchemaError` sa
 (On a machine without usd-core, such as a GPU node that only runs kernels from a source
 checkout, there can be no stage: the package then imports for its array and kernel modules.)
 
-Modules, by what they hold:
+Subpackages, from the bottom layer up; a module imports only from its own subpackage or lower
+layers (``tests/test_layers.py`` checks it; docs/design.md section 8 describes each module):
 
-* :mod:`subedit.profile` -- profile math: log profiles, (albedo, range, shape), distances
-* :mod:`subedit.material` -- the :class:`SubEditMaterial` value
-* :mod:`subedit.textures` -- EXR texture I/O (OpenImageIO)
-* :mod:`subedit.usd_io` -- materials in USD stages
-* :mod:`subedit.validation` -- ``pxr.UsdValidation`` validators behind ``subedit check``
-* :mod:`subedit.analytic` -- dipole profiles and procedural materials
+0. :mod:`subedit.errors` -- the exceptions every layer raises
+1. :mod:`subedit.model` -- profile math, the material value, media, optics, the stencil tensor (numpy, scipy)
+2. :mod:`subedit.io` -- EXR textures, OCIO display images, atomic publication;
+   :mod:`subedit.kernels` -- Warp device choice and shared device functions
+3. :mod:`subedit.capture` -- the capture format, writer, ingest, export and synthesis;
+   :mod:`subedit.usd` -- the schema plugin, materials, stages, scene extraction, validation, frame specs
+4. :mod:`subedit.simulate` -- the Monte Carlo simulator; :mod:`subedit.fit` -- fitting captures;
+   :mod:`subedit.edit` -- edit ops, selection, the USD edit stack, baking;
+   :mod:`subedit.mesh` -- mesh preparation
+5. :mod:`subedit.render` -- the Warp renderer and frames of a shot
+
+:mod:`subedit.testing` holds helpers for tests and benchmarks; the library never imports it.
 """
 
 try:

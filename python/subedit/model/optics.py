@@ -16,6 +16,7 @@ def fresnel_reflectance(cos_i: np.ndarray, eta: float) -> np.ndarray:
     cos_i = np.clip(np.asarray(cos_i, dtype=np.float64), 0.0, 1.0)
     sin_t2 = eta * eta * (1.0 - cos_i * cos_i)
     cos_t = np.sqrt(np.maximum(1.0 - sin_t2, 0.0))
-    r_s = (eta * cos_i - cos_t) / (eta * cos_i + cos_t)
-    r_p = (cos_i - eta * cos_t) / (cos_i + eta * cos_t)
+    with np.errstate(invalid="ignore", divide="ignore"):  # 0 / 0 at grazing incidence, where TIR answers
+        r_s = (eta * cos_i - cos_t) / (eta * cos_i + cos_t)
+        r_p = (cos_i - eta * cos_t) / (cos_i + eta * cos_t)
     return np.where(sin_t2 >= 1.0, 1.0, 0.5 * (r_s * r_s + r_p * r_p))
