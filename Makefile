@@ -34,10 +34,12 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest
 
-# Regenerate the codeless schema's generatedSchema.usda and plugInfo.json from schema.usda.
+# Regenerate the codeless schema's generatedSchema.usda and plugInfo.json from schema.usda,
+# then the library's table of its names, tokens and fallbacks (python/subedit/usd/tokens.py).
 schema: $(STAMP)
 	cd schemas/subedit && ../../$(BIN)/python -m pxr.Usd.usdGenSchema schema.usda .
 	$(BIN)/python schemas/fix_plug_info.py schemas/subedit/plugInfo.json
+	$(BIN)/python schemas/gen_tokens.py schemas/subedit/schema.usda python/subedit/usd/tokens.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
