@@ -18,21 +18,21 @@ from ..errors import InputError
 from ..io import textures
 from ..io.colour import write_color_config
 from ..model.material import SubEditMaterial
-from .schema import MATERIAL_API
 from .stage_io import save_stage, set_stage_metadata
-
-# Property names of SubEditMaterialAPI (schemas/subedit/schema.usda).
-ALBEDO = "subedit:albedo"
-RANGE = "subedit:range"
-SHAPE = "subedit:shape"
-SEGMENTS = "subedit:segments"
-MAX_RADIUS = "subedit:maxRadius"
-PIXEL_PITCH = "subedit:pixelPitch"
-SCALE = "subedit:scale"
-IOR = "subedit:ior"
-FIT_ERROR = "subedit:fitError"
-FIT_ERROR_MAP = "subedit:fitErrorMap"
-EDITS = "subedit:edits"
+from .tokens import (  # SubEditMaterialAPI's property names; other modules import them from here
+    ALBEDO,
+    EDITS,  # noqa: F401  (re-exported: the edit stack's relationship)
+    FIT_ERROR,
+    FIT_ERROR_MAP,
+    IOR,
+    MATERIAL_API,
+    MAX_RADIUS,
+    PIXEL_PITCH,
+    RANGE,
+    SCALE,
+    SEGMENTS,
+    SHAPE,
+)
 
 TEXTURES = (ALBEDO, RANGE, SHAPE)
 

@@ -12,10 +12,12 @@ from pathlib import Path
 from pxr import Plug, Tf, Usd
 
 from ..errors import SchemaError
+from .tokens import LIBRARY_NAME, MATERIAL_API, OP_BASE
 
-MATERIAL_API = "SubEditMaterialAPI"
-OP_BASE = "SubEditOp"
-PLUGIN_NAME = "subEdit"
+__all__ = ["MATERIAL_API", "OP_BASE", "PLUGIN_NAME", "PLUGIN_DIRS", "is_registered", "plugin_dir", "register"]
+
+#: The plugin's name in ``plugInfo.json``: usdGenSchema names it after the schema's libraryName.
+PLUGIN_NAME = LIBRARY_NAME
 
 _PACKAGE = Path(__file__).resolve().parent
 #: Where the plugin files may be: installed inside the package (``subedit/usd/plugin``), or the

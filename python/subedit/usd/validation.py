@@ -12,23 +12,29 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from pxr import Sdf, Usd, UsdShade, UsdValidation
+from pxr import Sdf, Tf, Usd, UsdShade, UsdValidation
 
 from ..errors import InputError
 from ..io import textures
 from . import schema
-from .material_io import (
+from .material_io import has_material_api
+from .tokens import (
     ALBEDO,
+    ALLOWED_TOKENS,
+    CLASS_PREFIX,
     FIT_ERROR,
     FIT_ERROR_MAP,
     IOR,
+    MASK,
     MAX_RADIUS,
+    OP_BASE,
     PIXEL_PITCH,
     RANGE,
     SCALE,
+    SCRIBBLE_POINTS,
+    SCRIBBLE_VALUES,
     SEGMENTS,
     SHAPE,
-    has_material_api,
 )
 
 KEYWORD = "SubEditValidators"
@@ -68,10 +74,13 @@ def _error(name: str, prim: Usd.Prim, message: str, prop: str | None = None,
 
 
 def _subedit_schema_names(prim: Usd.Prim) -> tuple[str, list[str]]:
-    """The prim's type name and the SubEdit API schema names authored in its ``apiSchemas``."""
+    """The prim's type name and the SubEdit API schema names authored in its ``apiSchemas``.
+
+    Unknown schemas have no Tf type to test with ``IsA``, so these go by the schema's class prefix.
+    """
     listop = prim.GetMetadata("apiSchemas")
     apis = listop.ApplyOperations([]) if listop is not None else []
-    return prim.GetTypeName(), [name for name in apis if name.startswith("SubEdit")]
+    return prim.GetTypeName(), [name for name in apis if name.startswith(CLASS_PREFIX)]
 
 
 def check_schema_registered(stage: Usd.Stage, time_range=None) -> list:
@@ -85,7 +94,7 @@ def check_schema_registered(stage: Usd.Stage, time_range=None) -> list:
         type_name, apis = _subedit_schema_names(prim)
         applied = set(prim.GetAppliedSchemas())
         unknown = [name for name in apis if name not in applied]
-        if type_name.startswith("SubEdit") and prim.GetPrimTypeInfo().GetSchemaType().isUnknown:
+        if type_name.startswith(CLASS_PREFIX) and prim.GetPrimTypeInfo().GetSchemaType().isUnknown:
             unknown.insert(0, type_name)
         if unknown:
             errors.append(_error(
@@ -209,37 +218,34 @@ def check_material_textures(prim: Usd.Prim, time_range=None) -> list:
     return errors
 
 
-#: Token-array properties of the ops and the tokens they may hold (USD has no allowedTokens for arrays).
-_TOKEN_LISTS = {"subedit:channels": ("albedo", "range", "shape"), "subedit:targets": ("albedo", "range")}
+def _token_problems(prim: Usd.Prim) -> list:
+    """Token-valued properties (single tokens and token arrays) holding tokens the schema does not allow."""
+    errors = []
+    for name, allowed in ALLOWED_TOKENS.get(prim.GetTypeName(), {}).items():
+        value = prim.GetAttribute(name).Get()
+        values = [value] if isinstance(value, str) else list(value or [])
+        bad = [v for v in values if v not in allowed]
+        if bad:
+            errors.append(_error("UnknownToken", prim, f"{prim.GetPath()}.{name} = {', '.join(map(str, bad))} is "
+                                 f"not one of {', '.join(allowed)}", name))
+    return errors
 
 
 def check_op_parameters(prim: Usd.Prim, time_range=None) -> list:
     """Edit ops: tokens among the allowed ones, scribbles paired and in [0, 1], mask present and readable."""
-    if not prim.GetTypeName().startswith("SubEdit") or not prim.GetTypeName().endswith("Op"):
+    if not prim.IsA(Tf.Type.FindByName(OP_BASE)):
         return []
-    errors = []
-    definition = prim.GetPrimDefinition()
-    for name in definition.GetPropertyNames():
-        spec = definition.GetSchemaAttributeSpec(name)
-        if spec is None:
-            continue
-        value = prim.GetAttribute(name).Get()
-        allowed = list(spec.allowedTokens) or list(_TOKEN_LISTS.get(name, ()))
-        values = [value] if isinstance(value, str) else (list(value) if name in _TOKEN_LISTS and value else [])
-        bad = [v for v in values if allowed and v not in allowed]
-        if bad:
-            errors.append(_error("UnknownToken", prim, f"{prim.GetPath()}.{name} = {', '.join(map(str, bad))} is "
-                                 f"not one of {', '.join(allowed)}", name))
-    points = prim.GetAttribute("subedit:scribblePoints").Get()
-    values = prim.GetAttribute("subedit:scribbleValues").Get()
+    errors = _token_problems(prim)
+    points = prim.GetAttribute(SCRIBBLE_POINTS).Get()
+    values = prim.GetAttribute(SCRIBBLE_VALUES).Get()
     if (points is not None or values is not None) and len(points or []) != len(values or []):
         errors.append(_error("ScribbleMismatch", prim, f"{prim.GetPath()}: {len(points or [])} scribble points but "
-                             f"{len(values or [])} values", "subedit:scribbleValues"))
+                             f"{len(values or [])} values", SCRIBBLE_VALUES))
     elif values is not None and not all(0.0 <= v <= 1.0 for v in values):
-        errors.append(_error("ScribbleValues", prim, f"{prim.GetPath()}.subedit:scribbleValues must lie in [0, 1]",
-                             "subedit:scribbleValues"))
-    if prim.GetAttribute("subedit:mask").HasAuthoredValue():
-        _load_texture(prim, "subedit:mask", textures.read_exr, errors)
+        errors.append(_error("ScribbleValues", prim, f"{prim.GetPath()}.{SCRIBBLE_VALUES} must lie in [0, 1]",
+                             SCRIBBLE_VALUES))
+    if prim.GetAttribute(MASK).HasAuthoredValue():
+        _load_texture(prim, MASK, textures.read_exr, errors)
     return errors
 
 
