@@ -1,8 +1,9 @@
 """Baking edit stacks: a material's composed ops applied in order to its base textures.
 
 :func:`bake_material` is what the renderer and ``subedit bake`` call. Each op prim is turned into
-its selection (mask texture, else scribbles propagated by :mod:`subedit.selection`, else
-everything) and its parameters, then into one pure function of :mod:`subedit.ops`. Results are
+its selection (mask texture, else scribbles propagated by :mod:`subedit.edit.selection`, else
+everything), then handed to the op registered for its schema type (:mod:`subedit.edit.registry`),
+which reads its parameters and applies one pure function of :mod:`subedit.edit.ops`. Results are
 cached by content: the key hashes the base textures, every applying op's type and authored
 values, and the files and source materials they reference, so an unchanged material is read
 back instead of recomputed.
@@ -24,7 +25,9 @@ from ..errors import InputError
 from ..io import atomic, textures
 from ..model.material import SubEditMaterial
 from ..usd import material_io
-from . import ops, selection, stack
+from ..usd.tokens import MASK, OP_BASE, SCRIBBLE_POINTS, SCRIBBLE_VALUES, SELECT_SIGMA, SPATIAL_SIGMA, STRENGTH
+from . import ops, registry, selection, stack
+from .params import OpParams
 
 
 @dataclass
@@ -38,35 +41,10 @@ class BakeResult:
     ops: list[str]
 
 
-def _value(prim: Usd.Prim, name: str, default=None):
-    attr = prim.GetAttribute(name)
-    value = attr.Get() if attr else None
-    return default if value is None else value
-
-
-def _asset(prim: Usd.Prim, name: str) -> Path | None:
-    value = _value(prim, name)
-    if not value or not value.path:
-        return None
-    if not value.resolvedPath:
-        raise InputError(f"{prim.GetPath()}: {name} @{value.path}@ does not resolve to a file")
-    return Path(value.resolvedPath)
-
-
-def _source_material(op: Usd.Prim) -> SubEditMaterial | None:
-    rel = op.GetRelationship("subedit:sourceMaterial")
-    targets = rel.GetTargets() if rel else []
-    if not targets:
-        return None
-    source = op.GetStage().GetPrimAtPath(targets[0])
-    if not source or not material_io.has_material_api(source):
-        raise InputError(f"{op.GetPath()}: subedit:sourceMaterial <{targets[0]}> is not a SubEdit material")
-    return material_io.read_material(source)  # its base textures: source stacks are not baked into others
-
-
 def op_selection(op: Usd.Prim, material: SubEditMaterial) -> np.ndarray:
     """The op's selection ``(H, W)``: its mask texture, else its scribbles propagated, else everything."""
-    mask_file = _asset(op, "subedit:mask")
+    params = OpParams(op, OP_BASE)
+    mask_file = params.asset(MASK)
     if mask_file is not None:
         pixels, names, _ = textures.read_exr(mask_file)
         if pixels.shape[:2] != (material.height, material.width):
@@ -74,99 +52,32 @@ def op_selection(op: Usd.Prim, material: SubEditMaterial) -> np.ndarray:
                              f"the material {material.width}x{material.height}")
         channel = names.index("Y") if "Y" in names else 0
         return np.clip(pixels[..., channel], 0.0, 1.0)
-    points = _value(op, "subedit:scribblePoints")
+    points = params.value(SCRIBBLE_POINTS)
     if points is not None and len(points):
-        values = _value(op, "subedit:scribbleValues", [])
+        values = params.value(SCRIBBLE_VALUES)
         try:
-            return selection.soft_selection(material, np.array(points, np.float64), np.array(values, np.float64),
-                                            select_sigma=_value(op, "subedit:selectSigma"),
-                                            spatial_sigma=_value(op, "subedit:spatialSigma"))
+            return selection.soft_selection(material, np.array(points, np.float64),
+                                            np.array(values if values is not None else [], np.float64),
+                                            select_sigma=params.value(SELECT_SIGMA),
+                                            spatial_sigma=params.value(SPATIAL_SIGMA))
         except InputError as exc:
             raise InputError(f"{op.GetPath()}: {exc}") from exc
     return np.ones((material.height, material.width), np.float32)
 
 
 def apply_op(op: Usd.Prim, material: SubEditMaterial) -> SubEditMaterial:
-    """Apply one op prim to ``material`` (a new material; the input is untouched)."""
+    """Apply one op prim to ``material`` (a new material; the input is untouched) by its registered op."""
     mask = op_selection(op, material)
-    strength = float(_value(op, "subedit:strength", 1.0))
-    kind = op.GetTypeName()
+    strength = float(OpParams(op, OP_BASE).value(STRENGTH))
+    kind = registry.lookup(op)
+    if kind is None:
+        raise InputError(f"{op.GetPath()}: unknown op type {op.GetTypeName() or '(typeless)'}")
     try:
-        if kind == "SubEditAdjustOp":
-            return ops.adjust(material, mask, str(_value(op, "subedit:target", "albedo")),
-                              scale=tuple(_value(op, "subedit:scale", (1, 1, 1))),
-                              offset=tuple(_value(op, "subedit:offset", (0, 0, 0))),
-                              knot_scale=_array(_value(op, "subedit:knotScale")),
-                              knot_offset=_array(_value(op, "subedit:knotOffset")), strength=strength)
-        if kind == "SubEditPaintOp":
-            return _paint(op, material, mask, strength)
-        if kind == "SubEditPasteOp":
-            return _paste(op, material, mask, strength)
-        if kind == "SubEditFilterOp":
-            return ops.filter_material(material, mask, str(_value(op, "subedit:filter", "gaussian")),
-                                       radius=float(_value(op, "subedit:radius", 1.0)),
-                                       amount=float(_value(op, "subedit:amount", 1.0)),
-                                       range_sigma=float(_value(op, "subedit:rangeSigma", 0.1)),
-                                       targets=tuple(_value(op, "subedit:targets", ("albedo", "range"))),
-                                       strength=strength)
+        return kind.apply(op, material, mask, strength)
     except InputError as exc:
         if str(exc).startswith(str(op.GetPath())):
             raise
         raise InputError(f"{op.GetPath()}: {exc}") from exc
-    raise InputError(f"{op.GetPath()}: unknown op type {kind or '(typeless)'}")
-
-
-def _array(value) -> np.ndarray | None:
-    return None if value is None or len(value) == 0 else np.array(value, np.float64)
-
-
-def _paint(op: Usd.Prim, material: SubEditMaterial, mask: np.ndarray, strength: float) -> SubEditMaterial:
-    source = str(_value(op, "subedit:source", "constant"))
-    channels = tuple(_value(op, "subedit:channels", ("albedo", "range", "shape")))
-    weight = float(_value(op, "subedit:weight", 1.0))
-    if source == "point":
-        point = _value(op, "subedit:sourcePoint")
-        if point is None:
-            raise InputError(f"{op.GetPath()}: source is point but subedit:sourcePoint is not set")
-        src = ops.point_source(material, int(point[0]), int(point[1]))
-    elif source == "material":
-        other = _source_material(op)
-        if other is None:
-            raise InputError(f"{op.GetPath()}: source is material but subedit:sourceMaterial has no target")
-        src = ops.material_source(other, material)
-    elif source == "constant":
-        shape = _array(_value(op, "subedit:shape"))
-        n1 = material.segments + 1
-        if shape is not None:
-            if shape.size == n1:
-                shape = np.broadcast_to(shape, (3, n1))
-            elif shape.size == 3 * n1:
-                shape = shape.reshape(3, n1)
-            else:
-                raise InputError(f"{op.GetPath()}: subedit:shape has {shape.size} values; "
-                                 f"need {n1} or {3 * n1} (segments + 1 per channel)")
-        src = {"source_albedo": _array(_value(op, "subedit:albedo")),
-               "source_range": _array(_value(op, "subedit:range")), "source_shape": shape}
-    else:
-        raise InputError(f"{op.GetPath()}: unknown paint source {source!r}")
-    return ops.paint(material, mask, **src, weight=weight, channels=channels, strength=strength)
-
-
-def _paste(op: Usd.Prim, material: SubEditMaterial, mask: np.ndarray, strength: float) -> SubEditMaterial:
-    region = _value(op, "subedit:sourceRegion")
-    offset = _value(op, "subedit:targetOffset", (0, 0))
-    if region is None:
-        raise InputError(f"{op.GetPath()}: subedit:sourceRegion is not set")
-    other = _source_material(op)
-    if other is not None:
-        albedo, rng = other.albedo, other.range
-    else:
-        image = _asset(op, "subedit:sourceImage")
-        if image is None:
-            raise InputError(f"{op.GetPath()}: needs subedit:sourceMaterial or subedit:sourceImage")
-        albedo, rng = textures.read_rgb(image), None
-    return ops.paste(material, mask, albedo, rng, tuple(int(v) for v in region), tuple(int(v) for v in offset),
-                     strength=strength)
 
 
 def evaluate_stack(material: SubEditMaterial, op_prims: list[Usd.Prim], conserve_energy: bool = False

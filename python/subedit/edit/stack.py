@@ -19,12 +19,21 @@ from pathlib import Path
 from pxr import Sdf, Tf, Usd
 
 from ..errors import InputError
-from ..usd.material_io import EDITS, has_material_api
-from ..usd.schema import MATERIAL_API
+from ..usd.material_io import has_material_api
+from ..usd.tokens import EDITS, ENABLED, MATERIAL_API, OP_BASE
+from . import ops, registry  # noqa: F401  (importing ops registers every op, which OP_TYPES lists)
 
-OP_TYPES = {"adjust": "SubEditAdjustOp", "paint": "SubEditPaintOp", "paste": "SubEditPasteOp",
-            "filter": "SubEditFilterOp"}
-ENABLED = "subedit:enabled"
+#: Each registered op's name (``add_op``'s kind) and schema type, e.g. ``"adjust": "SubEditAdjustOp"``.
+OP_TYPES = {kind.name: kind.schema_type for kind in registry.registered()}
+
+
+class NotInLayerStackError(InputError):
+    """The layer to author in is not in the stage's root layer stack."""
+
+    def __init__(self, layer: str, stage: str):
+        super().__init__(f"{layer}: not a sublayer of {stage}; add it to the stage's layer stack first")
+        self.layer = layer
+        self.stage = stage
 
 
 @dataclass(frozen=True)
@@ -101,13 +110,13 @@ def edit_layer(stage: Usd.Stage, path: str | os.PathLike, material: Usd.Prim, ad
     """The layer ops will be authored in: in the root layer stack, and not the material's defining layer.
 
     With ``add_sublayer`` a layer not yet in the stack is created if needed and inserted as the
-    strongest sublayer of the root layer (which is then rewritten); otherwise that is an error.
+    strongest sublayer of the root layer (which is then rewritten); otherwise that is a
+    :class:`NotInLayerStackError`.
     """
     layer = layer_in_stack(stage, path)
     if layer is None:
         if not add_sublayer:
-            raise InputError(f"{path}: not a sublayer of {stage.GetRootLayer().identifier}; "
-                             "pass --add-sublayer to insert it as the strongest sublayer")
+            raise NotInLayerStackError(str(path), stage.GetRootLayer().identifier)
         root = stage.GetRootLayer()
         if root.identifier == defining_layer(material):
             raise InputError(f"{root.identifier}: defines {material.GetPath()}, so it is not rewritten; make a shot "
@@ -190,7 +199,7 @@ def remove_op(stage: Usd.Stage, layer: Sdf.Layer, material: Usd.Prim, op_path: s
 
 def _op_prim(stage: Usd.Stage, op_path: str) -> Usd.Prim:
     prim = stage.GetPrimAtPath(op_path) if Sdf.Path.IsValidPathString(op_path) else Usd.Prim()
-    if not prim or not prim.GetTypeName().startswith("SubEdit"):
+    if not prim or not prim.IsA(Tf.Type.FindByName(OP_BASE)):
         raise InputError(f"{op_path}: not a SubEdit op prim")
     return prim
 
