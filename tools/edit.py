@@ -68,6 +68,20 @@ def _common(sub: argparse.ArgumentParser) -> None:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    # imported here, not at the top: importing subedit registers the schema plugin, which main() guards
+    from subedit.usd.tokens import (
+        ADJUST_OP,
+        ALLOWED_TOKENS,
+        CHANNELS,
+        FALLBACKS,
+        FILTER,
+        FILTER_OP,
+        PAINT_OP,
+        SOURCE,
+        TARGET,
+        TARGETS,
+    )
+
     parser.add_argument("stage", help="the stage (its root layer lists LAYER as a sublayer)")
     parser.add_argument("--layer", required=True, help="layer to author in")
     parser.add_argument("--material", required=True, help="material prim path, e.g. /Wax")
@@ -80,55 +94,52 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print what was authored as JSON")
     ops = parser.add_subparsers(dest="op", metavar="OP")
     adjust = ops.add_parser("adjust", help="scale/offset albedo, range or the shape's knots")
-    adjust.add_argument("--target", choices=("albedo", "range", "shape"), required=True)
+    adjust.add_argument("--target", choices=ALLOWED_TOKENS[ADJUST_OP][TARGET], required=True)
     adjust.add_argument("--scale", type=floats(3), help="R,G,B multiplier (or one value)")
     adjust.add_argument("--offset", type=floats(3), help="R,G,B offset (or one value)")
     adjust.add_argument("--knot-scale", type=floats(), help="per-knot multipliers of the shape")
     adjust.add_argument("--knot-offset", type=floats(), help="per-knot offsets of the shape")
     paint = ops.add_parser("paint", help="blend a source profile into the selection")
-    paint.add_argument("--source", choices=("constant", "point", "material"), default="constant")
+    paint.add_argument("--source", choices=ALLOWED_TOKENS[PAINT_OP][SOURCE], default=FALLBACKS[PAINT_OP][SOURCE])
     paint.add_argument("--albedo", type=floats(3))
     paint.add_argument("--range", type=floats(3), help="R,G,B range in mm")
     paint.add_argument("--shape", type=floats(), help="segments+1 knots (shared) or 3(segments+1)")
     paint.add_argument("--source-point", type=ints(2), help="X,Y texel of the source profile")
     paint.add_argument("--source-material", help="prim path of the source material")
     paint.add_argument("--weight", type=float)
-    paint.add_argument("--channels", type=tokens(("albedo", "range", "shape")))
+    paint.add_argument("--channels", type=tokens(ALLOWED_TOKENS[PAINT_OP][CHANNELS]))
     paste = ops.add_parser("paste", help="Poisson-paste a pattern's albedo and range gradients")
     paste.add_argument("--source-material", help="prim path of the source material")
     paste.add_argument("--source-image", help="RGB image whose gradients are pasted")
     paste.add_argument("--source-region", type=ints(4), required=True, help="X0,Y0,X1,Y1 (half-open)")
     paste.add_argument("--target-offset", type=ints(2), default=(0, 0), help="X,Y in the target")
     filt = ops.add_parser("filter", help="gaussian, bilateral or unsharp filter on albedo and range")
-    filt.add_argument("--filter", choices=("gaussian", "bilateral", "unsharp"), required=True)
+    filt.add_argument("--filter", choices=ALLOWED_TOKENS[FILTER_OP][FILTER], required=True)
     filt.add_argument("--radius", type=float)
     filt.add_argument("--amount", type=float)
     filt.add_argument("--range-sigma", type=float)
-    filt.add_argument("--targets", type=tokens(("albedo", "range")))
+    filt.add_argument("--targets", type=tokens(ALLOWED_TOKENS[FILTER_OP][TARGETS]))
     for sub in (adjust, paint, paste, filt):
         _common(sub)
 
 
-#: CLI option -> schema property, per op (None values are not authored: the schema's fallback applies).
-PROPERTIES = {
-    "strength": "subedit:strength", "mask": "subedit:mask", "select_sigma": "subedit:selectSigma",
-    "spatial_sigma": "subedit:spatialSigma", "target": "subedit:target", "scale": "subedit:scale",
-    "offset": "subedit:offset", "knot_scale": "subedit:knotScale", "knot_offset": "subedit:knotOffset",
-    "source": "subedit:source", "albedo": "subedit:albedo", "range": "subedit:range", "shape": "subedit:shape",
-    "source_point": "subedit:sourcePoint", "source_material": "subedit:sourceMaterial",
-    "weight": "subedit:weight", "channels": "subedit:channels", "source_image": "subedit:sourceImage",
-    "source_region": "subedit:sourceRegion", "target_offset": "subedit:targetOffset", "filter": "subedit:filter",
-    "radius": "subedit:radius", "amount": "subedit:amount", "range_sigma": "subedit:rangeSigma",
-    "targets": "subedit:targets",
-}
+def flag_dest(prop: str) -> str:
+    """The op flag's dest for a schema property: ``subedit:selectSigma`` -> ``select_sigma`` (``--select-sigma``)."""
+    return re.sub(r"(?<=[a-z0-9])([A-Z])", r"_\1", prop.partition(":")[2]).lower()
 
 
-def op_values(args: argparse.Namespace) -> dict:
-    """Schema property values from the parsed op flags."""
-    values = {prop: getattr(args, opt) for opt, prop in PROPERTIES.items() if getattr(args, opt, None) is not None}
+def op_values(args: argparse.Namespace, schema_type: str) -> dict:
+    """Schema property values from the parsed op flags (unset flags are not authored: the schema's fallback applies).
+
+    Each op flag is named after the property it sets; the scribbles fill the two scribble properties.
+    """
+    from subedit.usd.tokens import PROPERTIES, SCRIBBLE_POINTS, SCRIBBLE_VALUES
+
+    values = {prop: getattr(args, flag_dest(prop)) for prop in PROPERTIES[schema_type]
+              if getattr(args, flag_dest(prop), None) is not None}
     if args.scribble:
-        values["subedit:scribblePoints"] = [(x, y) for x, y, _ in args.scribble]
-        values["subedit:scribbleValues"] = [v for _, _, v in args.scribble]
+        values[SCRIBBLE_POINTS] = [(x, y) for x, y, _ in args.scribble]
+        values[SCRIBBLE_VALUES] = [v for _, _, v in args.scribble]
     return values
 
 
@@ -139,14 +150,19 @@ def run(args: argparse.Namespace) -> int:
 
     actions = sum(x is not None for x in (args.op, args.disable, args.remove))
     if actions != 1:
-        raise InputError("give exactly one of: an OP (adjust, paint, paste, filter), --disable OP_PRIM, "
+        raise InputError(f"give exactly one of: an OP ({', '.join(stack.OP_TYPES)}), --disable OP_PRIM, "
                          "--remove OP_PRIM")
     stage = stage_io.open_stage(args.stage)
     material = stack.material_prim(stage, args.material)
     root_before = stage.GetRootLayer().subLayerPaths[:]
-    layer = stack.edit_layer(stage, args.layer, material, add_sublayer=args.add_sublayer)
+    try:
+        layer = stack.edit_layer(stage, args.layer, material, add_sublayer=args.add_sublayer)
+    except stack.NotInLayerStackError as exc:
+        raise InputError(f"{exc.layer}: not a sublayer of {exc.stage}; "
+                         "pass --add-sublayer to insert it as the strongest sublayer") from exc
     if args.op:
-        path = stack.add_op(stage, layer, material, args.op, op_values(args), name=args.name, prepend=args.prepend)
+        values = op_values(args, stack.OP_TYPES[args.op])
+        path = stack.add_op(stage, layer, material, args.op, values, name=args.name, prepend=args.prepend)
         bake.apply_op(stage.GetPrimAtPath(path), material_io.read_material(material))  # check before writing
         record = {"authored": str(path), "type": stack.OP_TYPES[args.op]}
     elif args.disable:
