@@ -208,3 +208,23 @@ def test_op_parameters_are_checked(tmp_path, material_stage):
     assert by_name["ScribbleValues"].sites == ("/Wax/paint.subedit:scribbleValues",)
     assert by_name["ScribbleMismatch"].sites == ("/Wax/odd.subedit:scribbleValues",)
     assert run_subedit("check", layer).returncode == 1
+
+
+def test_op_parameters_are_checked_on_registered_op_types_only(tmp_path):
+    """Op prims are recognised by IsA(SubEditOp): an op-named Xform and a type USD does not know are not ops."""
+    layer = tmp_path / "lookalikes.usda"
+    layer.write_text(usda("Root", """def Xform "Root" {
+    def Xform "SubEditLooksLikeAnOp" {
+        float[] subedit:scribbleValues = [2]
+    }
+    def SubEditFutureOp "Future" {
+        float[] subedit:scribbleValues = [2]
+    }
+    def SubEditAdjustOp "Real" {
+        float2[] subedit:scribblePoints = [(1, 1)]
+        float[] subedit:scribbleValues = [2]
+    }
+}
+"""))
+    found = [f for f in findings_of(layer) if f.validator == "subedit:OpParameters"]
+    assert {s for f in found for s in f.sites} == {"/Root/Real.subedit:scribbleValues"}

@@ -2,15 +2,18 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 
 import numpy as np
 import pytest
-from pxr import Sdf, Usd
-from subedit.edit import bake, ops, stack
+from pxr import Sdf, Tf, Usd
+from subedit.edit import bake, ops, params, registry, stack
+from subedit.errors import InputError, SchemaError
 from subedit.io import textures
 from subedit.model import analytic, profile
-from subedit.usd import material_io, stage_io
+from subedit.usd import material_io, stage_io, tokens
+from subedit_tools import edit as edit_tool
 
 from .conftest import run_subedit
 
@@ -224,3 +227,75 @@ def test_add_sublayer_inserts_into_the_shot_but_never_the_base(shot, tmp_path):
                           "--add-sublayer", "adjust", "--target", "albedo")
     assert refused.returncode == 2 and "not rewritten" in refused.stderr
     assert (shot / "wax.usda").read_bytes() == base and not (shot / "fx2.usda").exists()
+
+
+def test_library_names_no_flag_when_the_layer_is_not_a_sublayer(shot):
+    """The library says what is wrong with the layer; the CLI adds its flag (test_cli_refuses_... above)."""
+    stage = Usd.Stage.Open(str(shot / "shot.usda"))
+    with pytest.raises(stack.NotInLayerStackError, match="not a sublayer of .*shot.usda; add it to the stage's") as err:
+        stack.edit_layer(stage, shot / "other.usda", stage.GetPrimAtPath("/Wax"))
+    assert "--" not in str(err.value) and err.value.layer == str(shot / "other.usda")
+
+
+def test_every_op_type_of_the_schema_is_registered():
+    """Each concrete SubEditOp type of the schema has an apply function, and OP_TYPES lists exactly those."""
+    base = Tf.Type.FindByName(tokens.OP_BASE)
+    op_types = {name for name in tokens.CONCRETE_TYPES if Tf.Type.FindByName(name).IsA(base)}
+    assert {kind.schema_type for kind in registry.registered()} == op_types == set(stack.OP_TYPES.values())
+    assert stack.OP_TYPES == {"adjust": tokens.ADJUST_OP, "paint": tokens.PAINT_OP, "paste": tokens.PASTE_OP,
+                              "filter": tokens.FILTER_OP}
+
+
+def test_ops_are_looked_up_by_schema_type():
+    stage = Usd.Stage.CreateInMemory()
+    for name, schema_type in stack.OP_TYPES.items():
+        kind = registry.lookup(stage.DefinePrim(f"/{name}", schema_type))
+        assert kind is not None and (kind.name, kind.schema_type) == (name, schema_type)
+    assert registry.lookup(stage.DefinePrim("/Thing", "Xform")) is None
+    assert registry.lookup(stage.DefinePrim("/Future", "SubEditFutureOp")) is None  # unknown to USD: no Tf type
+
+
+def test_an_unregistered_op_type_is_reported_by_prim(small_material):
+    stage = Usd.Stage.CreateInMemory()
+    with pytest.raises(InputError, match="^/Future: unknown op type SubEditFutureOp$"):
+        bake.apply_op(stage.DefinePrim("/Future", "SubEditFutureOp"), small_material)
+
+
+def test_only_op_schema_types_register():
+    with pytest.raises(SchemaError, match="not a registered SubEditOp"):
+        registry.register_op("api", tokens.MATERIAL_API, lambda *args: None)
+    with pytest.raises(SchemaError, match="'adjust' is taken by SubEditAdjustOp"):
+        registry.register_op("adjust", tokens.FILTER_OP, lambda *args: None)
+    assert stack.OP_TYPES == {kind.name: kind.schema_type for kind in registry.registered()}  # nothing changed
+
+
+def _plain(value):
+    return value if isinstance(value, (bool, int, float, str)) else tuple(value)
+
+
+def test_unauthored_parameters_read_the_schema_fallbacks():
+    """OpParams falls back to tokens.FALLBACKS, which is what USD itself returns for an unauthored attribute."""
+    stage = Usd.Stage.CreateInMemory()
+    typed = params.OpParams(stage.DefinePrim("/Blur", tokens.FILTER_OP), tokens.FILTER_OP)
+    bare = params.OpParams(stage.DefinePrim("/Bare"), tokens.FILTER_OP)  # a typeless prim: no attributes at all
+    for name, fallback in tokens.FALLBACKS[tokens.FILTER_OP].items():
+        assert _plain(typed.value(name)) == fallback == bare.value(name), name
+    assert typed.value(tokens.MASK) is None and bare.array(tokens.SCRIBBLE_VALUES) is None
+
+
+def _subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return action.choices
+
+
+def test_op_flags_are_named_after_their_schema_properties():
+    """Each op flag (but --scribble) authors the property it is named after, and no other option shares one's name."""
+    parser = argparse.ArgumentParser()
+    edit_tool.add_arguments(parser)
+    verbs = _subparsers(parser)
+    assert set(verbs) == set(stack.OP_TYPES)
+    every = {edit_tool.flag_dest(p) for t in stack.OP_TYPES.values() for p in tokens.PROPERTIES[t]}
+    assert not {a.dest for a in parser._actions} & every
+    for name, sub in verbs.items():
+        dests = {a.dest for a in sub._actions} - {"help", "scribble"}
+        assert dests <= {edit_tool.flag_dest(p) for p in tokens.PROPERTIES[stack.OP_TYPES[name]]}, name

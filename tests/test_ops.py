@@ -21,9 +21,11 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from scipy import ndimage
 from subedit.edit import ops
+from subedit.edit.ops import _filter, _paint
 from subedit.errors import InputError
 from subedit.model import analytic, profile
 from subedit.model.material import SubEditMaterial
+from subedit.usd import tokens
 
 F32 = 1e-6  # float32 storage, see the module docstring
 
@@ -372,6 +374,18 @@ def test_filters_change_only_the_selection(kind):
         np.testing.assert_array_equal(getattr(result, name)[outside], getattr(MATERIAL, name)[outside])
         assert not np.allclose(getattr(result, name)[~outside], getattr(MATERIAL, name)[~outside], rtol=1e-4)
     assert_same(result, MATERIAL, names=("shape",))
+
+
+def test_the_ops_cover_the_schema_tokens():
+    """Every token the schema allows has its code, and the ops accept exactly the schema's tokens."""
+    allowed = tokens.ALLOWED_TOKENS
+    assert set(_filter.FILTERS) == set(ops.FILTER_KINDS) == set(allowed[tokens.FILTER_OP][tokens.FILTER])
+    assert set(_paint.SOURCES) == set(allowed[tokens.PAINT_OP][tokens.SOURCE])
+    assert ops.FILTER_TARGETS == allowed[tokens.FILTER_OP][tokens.TARGETS]
+    assert ops.PAINT_CHANNELS == allowed[tokens.PAINT_OP][tokens.CHANNELS]
+    assert ops.ADJUST_TARGETS == allowed[tokens.ADJUST_OP][tokens.TARGET]
+    material_arrays = {"albedo", "range", "shape"}  # what the ops can edit, by SubEditMaterial attribute
+    assert set(ops.ADJUST_TARGETS) | set(ops.PAINT_CHANNELS) | set(ops.FILTER_TARGETS) <= material_arrays
 
 
 def test_filter_targets_are_independent():

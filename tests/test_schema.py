@@ -9,12 +9,13 @@ import textwrap
 
 import pytest
 import subedit
-from pxr import Sdf, Tf, Usd, UsdShade
-from subedit.usd import schema
+from pxr import Plug, Sdf, Tf, Usd, UsdShade
+from subedit.usd import schema, tokens
 
 from .conftest import REPO
 
 SCHEMA_DIR = REPO / "schemas" / "subedit"
+TOKENS = REPO / "python" / "subedit" / "usd" / "tokens.py"
 
 MATERIAL_PROPERTIES = {
     "subedit:albedo": ("asset", None, Sdf.VariabilityVarying),
@@ -58,6 +59,86 @@ def test_stale_generated_schema_fails_validation(tmp_path):
     result = usd_gen_schema(copy, "--validate")
     assert result.returncode != 0
     assert "validation failed" in result.stdout + result.stderr
+
+
+def gen_tokens(schema_usda, tokens_py, *flags) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(REPO / "schemas" / "gen_tokens.py"), *flags, str(schema_usda),
+                           str(tokens_py)], capture_output=True, text=True)
+
+
+def test_tokens_module_is_up_to_date():
+    result = gen_tokens(SCHEMA_DIR / "schema.usda", TOKENS, "--check")
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_stale_tokens_module_fails_the_check(tmp_path):
+    """The check above can fail: a property added to schema.usda but not regenerated into tokens.py is caught."""
+    source = (SCHEMA_DIR / "schema.usda").read_text()
+    anchor = "    float subedit:amount = 1 ("
+    new_property = '    float subedit:newProperty = 2 (\n        doc = "Not generated yet."\n    )\n'
+    (tmp_path / "schema.usda").write_text(source.replace(anchor, new_property + anchor))
+    stale = gen_tokens(tmp_path / "schema.usda", TOKENS, "--check")
+    assert stale.returncode == 1 and "make schema" in stale.stderr
+    fresh = tmp_path / "tokens.py"
+    assert gen_tokens(tmp_path / "schema.usda", fresh).returncode == 0
+    assert 'NEW_PROPERTY = "subedit:newProperty"' in fresh.read_text() and "NEW_PROPERTY: 2.0" in fresh.read_text()
+
+
+def test_tokens_module_imports_without_usd():
+    """tokens.py is plain constants: it loads with pxr blocked and without the package (no stage, no plugin)."""
+    result = run_python(f"""
+        import importlib.util, sys
+        sys.modules["pxr"] = None
+        spec = importlib.util.spec_from_file_location("tokens", {str(TOKENS)!r})
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        print(module.MATERIAL_API, module.FALLBACKS[module.FILTER_OP][module.FILTER])
+    """)
+    assert result.stdout.split() == ["SubEditMaterialAPI", "gaussian"], result.stderr
+
+
+def _definition(name: str) -> Usd.PrimDefinition:
+    registry = Usd.SchemaRegistry()
+    return registry.FindConcretePrimDefinition(name) or registry.FindAppliedAPIPrimDefinition(name)
+
+
+def _plain(value):
+    """A USD value as tokens.py writes it: tuples for vectors and arrays."""
+    return value if isinstance(value, (bool, int, float, str)) else tuple(_plain(v) for v in value)
+
+
+def test_tokens_classes_are_the_plugin_types():
+    plugin_types = Plug.Registry().GetPluginWithName(schema.PLUGIN_NAME).metadata["Types"]
+    assert set(tokens.PROPERTIES) == set(plugin_types)
+    assert all(name.startswith(tokens.CLASS_PREFIX) for name in plugin_types)
+    concrete = {name for name in plugin_types if Usd.SchemaRegistry().FindConcretePrimDefinition(name)}
+    assert set(tokens.CONCRETE_TYPES) == concrete
+
+
+@pytest.mark.parametrize("name", [n for n in tokens.PROPERTIES if n != tokens.OP_BASE])
+def test_tokens_agree_with_the_registered_definitions(name):
+    """Names, fallbacks and allowed tokens of tokens.py are what USD's registered prim definitions hold."""
+    definition = _definition(name)
+    assert definition is not None, name
+    assert set(definition.GetPropertyNames()) == set(tokens.PROPERTIES[name])
+    for prop in tokens.PROPERTIES[name]:
+        spec = definition.GetSchemaAttributeSpec(prop)
+        if spec is None:
+            assert definition.GetSchemaRelationshipSpec(prop) is not None, prop
+            continue
+        fallback = definition.GetAttributeFallbackValue(prop)
+        # exact: tokens.py holds the float32 fallbacks widened to Python floats, as USD returns them
+        assert tokens.FALLBACKS.get(name, {}).get(prop) == (None if fallback is None else _plain(fallback)), prop
+        allowed = tuple(spec.allowedTokens) or (_plain(fallback) if str(spec.typeName) == "token[]" else None)
+        assert tokens.ALLOWED_TOKENS.get(name, {}).get(prop) == (allowed or None), prop
+
+
+def test_op_base_tokens_are_inherited_by_every_op():
+    base = Tf.Type.FindByName(tokens.OP_BASE)
+    for name in tokens.CONCRETE_TYPES:
+        assert Tf.Type.FindByName(name).IsA(base), name
+        assert tokens.PROPERTIES[name][:len(tokens.PROPERTIES[tokens.OP_BASE])] == tokens.PROPERTIES[tokens.OP_BASE]
+        assert tokens.FALLBACKS[tokens.OP_BASE].items() <= tokens.FALLBACKS[name].items()
 
 
 def test_installed_plugin_matches_the_source():
