@@ -82,7 +82,7 @@ def sweep_warp(system: solver.NormalSystem, build_seconds: float, tensor: stenci
 
 def sweep_lsqr(system: solver.NormalSystem, tensor: stencil.StencilTensor, caps: Sequence[int],
                lam: float) -> list[SweepPoint]:
-    """scipy lsqr (:func:`subedit.solver_reference.solve_reference`) from zero, stopped at each cap per channel.
+    """scipy lsqr (:func:`subedit.fit.reference.solve_reference`) from zero, stopped at each cap per channel.
 
     Its time includes assembling the sparse matrix and the normal-equation set-up of the y arrays.
     """
