@@ -34,11 +34,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 
 from pxr import Gf, Usd, UsdGeom, UsdLux  # noqa: E402
 from subedit.kernels.device import resolve_device, wp  # noqa: E402
-from subedit.model import (
-    analytic,  # noqa: E402
-    )
-from subedit.render import lights, render  # noqa: E402
-from subedit.testing import scenes
+from subedit.model import analytic  # noqa: E402
+from subedit.render import lights  # noqa: E402
+from subedit.render.passes import DeviceScene  # noqa: E402
+from subedit.render.points import shading_points  # noqa: E402
+from subedit.testing import scenes  # noqa: E402
 from subedit.usd import scene  # noqa: E402
 
 MPU = 0.001  # millimetre scene units
@@ -77,7 +77,7 @@ def plane_stage(size_mm: float, count: int, aspect: float, dome: bool = False, c
     return stage
 
 
-def frame_passes(ds: render.DeviceScene, em, sc, width: int, height: int, env):
+def frame_passes(ds: DeviceScene, em, sc, width: int, height: int, env):
     """One frame on resident data, timed per pass (device synchronised): the timings, the pair
     counts and the image (device arrays)."""
     out = {}
@@ -100,9 +100,9 @@ def frame_passes(ds: render.DeviceScene, em, sc, width: int, height: int, env):
 def setup(stage: Usd.Stage, device: str, cutoff: float = 1.0):
     sc = scene.load_scene(stage)
     t = time.perf_counter()
-    pts = render.shading_points(sc, device)
+    pts = shading_points(sc, device)
     materials = [wax()] * len(pts.material_paths)
-    ds = render.DeviceScene(pts, materials, MPU, device, cutoff)
+    ds = DeviceScene(pts, materials, MPU, device, cutoff)
     wp.synchronize_device(ds.dev)
     return sc, pts, ds, time.perf_counter() - t
 

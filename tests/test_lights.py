@@ -9,7 +9,8 @@ import OpenImageIO as oiio
 import pytest
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
 from subedit.errors import InputError
-from subedit.render import lights, render
+from subedit.render import lights, passes
+from subedit.render.points import ShadingPoints, shading_points
 from subedit.testing import scenes
 from subedit.usd import scene
 
@@ -21,9 +22,9 @@ def _stage() -> Usd.Stage:
     return stage
 
 
-def _points(stage: Usd.Stage) -> tuple[scene.Scene, render.ShadingPoints]:
+def _points(stage: Usd.Stage) -> tuple[scene.Scene, ShadingPoints]:
     sc = scene.load_scene(stage, require_camera=False)
-    return sc, render.shading_points(sc)
+    return sc, shading_points(sc)
 
 
 def _write_texture(path, pixels: np.ndarray) -> str:
@@ -55,13 +56,13 @@ def test_rect_light_matches_the_parallel_rectangle_closed_form():
     rect.CreateIntensityAttr(4.0)
     rect.AddTranslateOp().Set(Gf.Vec3d(0, 0, 1.5))  # faces -Z (down) by default
     sc, pts = _points(stage)
-    e = render.irradiance(pts, lights.emitters(sc.lights, area_samples=256), "cpu")
+    e = passes.irradiance(pts, lights.emitters(sc.lights, area_samples=256), "cpu")
     expected = 4.0 * 4.0 * _rect_corner_irradiance(1.0, 0.5, 1.5)
     np.testing.assert_allclose(e[4], expected, rtol=5e-3)
     # Seen from behind (the light flipped to face up) it gives nothing.
     rect.AddRotateXOp().Set(180.0)
     sc, pts = _points(stage)
-    assert np.all(render.irradiance(pts, sc.lights, "cpu") == 0.0)
+    assert np.all(passes.irradiance(pts, sc.lights, "cpu") == 0.0)
 
 
 def test_rect_light_texture_lights_its_half(tmp_path):
@@ -83,7 +84,7 @@ def test_rect_light_texture_lights_its_half(tmp_path):
     em = lights.emitters(sc.lights, area_samples=64)
     plain = lights.emitters([lights_without_texture(sc.lights[0])], area_samples=64)
     np.testing.assert_allclose(em.emission.sum(axis=0), 0.5 * plain.emission.sum(axis=0), rtol=1e-6)
-    e = render.irradiance(pts, em, "cpu")[:, 0]
+    e = passes.irradiance(pts, em, "cpu")[:, 0]
     assert e[:4].min() > 5 * e[4:].max()
 
 
@@ -107,7 +108,7 @@ def test_sphere_light_irradiance_is_pi_l_sin2():
     sc, pts = _points(stage)
     errors = []
     for count in (64, 256, 1024):
-        e = render.irradiance(pts, lights.emitters(sc.lights, area_samples=count), "cpu")
+        e = passes.irradiance(pts, lights.emitters(sc.lights, area_samples=count), "cpu")
         errors.append(abs(float(e[0, 0]) / (math.pi * 3.0 * 0.25**2) - 1.0))
     assert errors[1] < 0.01 and errors[2] < errors[0]
 
@@ -131,7 +132,7 @@ def test_constant_dome_gives_pi_l(count):
     scenes.define_grid_mesh(stage, "/Plane", 0.2, 2)
     UsdLux.DomeLight.Define(stage, "/Dome").CreateIntensityAttr(0.5)
     sc, pts = _points(stage)
-    e = render.irradiance(pts, lights.emitters(sc.lights, dome_samples=count), "cpu")
+    e = passes.irradiance(pts, lights.emitters(sc.lights, dome_samples=count), "cpu")
     np.testing.assert_allclose(e, math.pi * 0.5, rtol=0.01)
 
 
@@ -158,7 +159,7 @@ def test_dome_texture_orientation_and_rotation(tmp_path):
             dome.AddRotateYOp().Set(angle)
         sc, pts = _points(stage)
         np.testing.assert_allclose(pts.normal[0], [1, 0, 0], atol=1e-6)
-        e = render.irradiance(pts, lights.emitters(sc.lights, dome_samples=512), "cpu")[:, 0]
+        e = passes.irradiance(pts, lights.emitters(sc.lights, dome_samples=512), "cpu")[:, 0]
         plus, minus = e[:4].mean(), e[4:].mean()
         lit, dark = (plus, minus) if bright == 0 else (minus, plus)
         assert lit > 0 and dark < 1e-3 * lit

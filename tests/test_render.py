@@ -4,14 +4,16 @@ Fresnel, and the scattering sum, on the ``cpu`` device."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 from pxr import Gf, Usd, UsdGeom, UsdLux, UsdShade
 from subedit.model import analytic, profile
 from subedit.model.material import SubEditMaterial, texel_st
-from subedit.render import lights, render
-from subedit.testing import scenes
+from subedit.render import lights, passes, quadrature
+from subedit.render.points import ShadingPoints, shading_points
+from subedit.testing import probes, scenes
 from subedit.usd import scene
 
 MPU = 0.01  # scene units are centimetres: exercises the scene-unit -> mm conversion
@@ -58,7 +60,7 @@ def test_shading_points_areas_materials_and_mesh():
     scenes.define_grid_mesh(stage, "/A", 2.0, 5)
     scenes.define_grid_mesh(stage, "/B", 1.0, 3, z=1.0)
     sc = scene.load_scene(stage, require_camera=False)
-    pts = render.shading_points(sc)
+    pts = shading_points(sc)
     assert len(pts) == 25 + 9 and pts.triangles.shape == (2 * (16 + 4), 3)
     assert pts.material_paths == [None] and np.all(pts.material == 0)
     np.testing.assert_allclose(pts.area[:25].sum(), 4.0, rtol=1e-6)
@@ -76,9 +78,9 @@ def test_irradiance_distant_point_fresnel_and_visibility():
     scenes.define_grid_mesh(stage, "/Blocker", 2.0, 2, z=1.0, x0=-2.5, y0=-2.5)  # covers x, y < -0.5
     _distant(stage, "/Sun", 3.0)
     sc = scene.load_scene(stage, require_camera=False)
-    pts = render.shading_points(sc)
+    pts = shading_points(sc)
     plane = slice(0, 81)
-    e = render.irradiance(pts, sc.lights, "cpu")[plane]
+    e = passes.irradiance(pts, sc.lights, "cpu")[plane]
     p = pts.position[plane]
     shadow = (p[:, 0] < -0.5 - 1e-3) & (p[:, 1] < -0.5 - 1e-3)
     lit = (p[:, 0] > -0.5 + 1e-3) | (p[:, 1] > -0.5 + 1e-3)
@@ -94,12 +96,12 @@ def test_irradiance_distant_point_fresnel_and_visibility():
     sphere.CreateIntensityAttr(5.0)
     sphere.AddTranslateOp().Set(Gf.Vec3d(1.0, 0.5, 2.0))
     sc = scene.load_scene(stage, require_camera=False)
-    pts = render.shading_points(sc)
+    pts = shading_points(sc)
     ref = sum(lt.irradiance_at(pts.position, pts.normal) for lt in sc.lights)
-    np.testing.assert_allclose(render.irradiance(pts, sc.lights, "cpu"), ref, rtol=1e-5)
+    np.testing.assert_allclose(passes.irradiance(pts, sc.lights, "cpu"), ref, rtol=1e-5)
     eta = 1.5
     mat = _gaussian(ior=eta)
-    e = render.irradiance(pts, sc.lights, "cpu", materials=[mat])
+    e = passes.irradiance(pts, sc.lights, "cpu", materials=[mat])
 
     def ft(cos):
         sin_t = np.sqrt(1 - cos**2) / eta
@@ -123,22 +125,21 @@ def test_irradiance_distant_point_fresnel_and_visibility():
 
 # --------------------------------------------------------------------------- profiles
 def test_kernel_profile_matches_eval_params_profile(small_material):
-    mat = small_material.with_arrays()
-    mat.scale = 1.5
+    mat = replace(small_material, scale=1.5)
     rng = np.random.default_rng(4)
     x = rng.integers(0, mat.width, 12)
     y = rng.integers(0, mat.height, 12)
     st = texel_st(x, y, mat.width, mat.height).astype(np.float32)
     # Off-centre st inside the texel still picks it (nearest texel).
     st += (rng.random((12, 2)) - 0.5).astype(np.float32) * 0.9 / [mat.width, mat.height]
-    pts = render.ShadingPoints(position=np.zeros((12, 3), np.float32), normal=np.zeros((12, 3), np.float32),
+    pts = ShadingPoints(position=np.zeros((12, 3), np.float32), normal=np.zeros((12, 3), np.float32),
                                st=st, area=np.ones(12, np.float32), material=np.zeros(12, np.int32),
                                material_paths=["/M"], triangles=np.zeros((0, 3), np.int32), size=1.0,
                                mean_edge=1.0)
     alpha = mat.range[y, x].max(axis=1) * mat.scale
     r = rng.random(12) * alpha * 1.05  # some beyond the range
     r[0] = 0.0
-    got = render.sample_profiles(pts, [mat], r, "cpu")
+    got = probes.sample_profiles(pts, [mat], r, "cpu")
     ref = profile.eval_params_profile(mat.albedo[y, x], mat.range[y, x], mat.shape[y, x],
                                       (r / mat.scale)[:, None]) / mat.scale**2
     np.testing.assert_allclose(got, ref, rtol=2e-5, atol=1e-7 * ref.max())
@@ -153,8 +154,8 @@ def plane():
     scenes.define_grid_mesh(stage, "/Plane", 4.0, 81)
     _distant(stage, "/Sun", 2.5)
     sc = scene.load_scene(stage, require_camera=False)
-    pts = render.shading_points(sc)
-    return sc, pts, render.irradiance(pts, sc.lights, "cpu")
+    pts = shading_points(sc)
+    return sc, pts, passes.irradiance(pts, sc.lights, "cpu")
 
 
 @pytest.mark.parametrize("make", [_gaussian, lambda: _gaussian(scale=2.0), _dipole],
@@ -168,7 +169,7 @@ def test_flat_plane_radiance_is_albedo_times_irradiance_over_pi(plane, make):
     sc, pts, e = plane
     mat = make()
     np.testing.assert_allclose(e, 2.5, rtol=1e-6)
-    b = render.scatter(pts, e, [mat], "cpu", sc.meters_per_unit)
+    b = passes.scatter(pts, e, [mat], "cpu", sc.meters_per_unit)
     reach = float(mat.range.max()) * mat.scale / (sc.meters_per_unit * 1000)
     p = pts.position
     inner = np.all((p[:, :2] > reach + 0.01) & (p[:, :2] < 4.0 - reach - 0.01), axis=1)
@@ -184,13 +185,13 @@ def test_transport_is_symmetric(small_material):
     sum_{o in b} A_o B_o[E = 1_a] = 1/pi sum_{o in b, j in a} A_o A_j sqrt(P_j P_o)."""
     stage = _stage()
     scenes.define_grid_mesh(stage, "/Plane", 1.2, 25)  # 12 mm, 0.5 mm spacing; the demo wax's ranges are several mm
-    pts = render.shading_points(scene.load_scene(stage, require_camera=False))
+    pts = shading_points(scene.load_scene(stage, require_camera=False))
     x = pts.position[:, 0]
     a = (x < 0.5).astype(np.float32)
     b = (x > 0.7).astype(np.float32)
     ones = np.ones((1, 3), np.float32)
-    ba = render.scatter(pts, a[:, None] * ones, [small_material], "cpu", MPU)
-    ab = render.scatter(pts, b[:, None] * ones, [small_material], "cpu", MPU)
+    ba = passes.scatter(pts, a[:, None] * ones, [small_material], "cpu", MPU)
+    ab = passes.scatter(pts, b[:, None] * ones, [small_material], "cpu", MPU)
     t_ab = (ba * (b * pts.area)[:, None]).sum(axis=0, dtype=np.float64)
     t_ba = (ab * (a * pts.area)[:, None]).sum(axis=0, dtype=np.float64)
     assert np.all(t_ab > 0)
@@ -201,17 +202,17 @@ def test_tessellation_warning():
     stage = _stage()
     scenes.define_grid_mesh(stage, "/Plane", 4.0, 21)  # 2 mm edges
     sc = scene.load_scene(stage, require_camera=False)
-    pts = render.shading_points(sc)
-    msgs = render.tessellation_warnings(pts, [_gaussian(alpha=2.0)], MPU)
+    pts = shading_points(sc)
+    msgs = quadrature.tessellation_warnings(pts, [_gaussian(alpha=2.0)], MPU)
     assert "too coarse" in msgs[0] and "0.1 scene units" in msgs[0] and "off by up to 5.1 %" in msgs[1]
-    assert render.tessellation_warnings(pts, [_gaussian(alpha=5.0)], MPU) == []
+    assert quadrature.tessellation_warnings(pts, [_gaussian(alpha=5.0)], MPU) == []
     # Edges at a quarter of the range: an exponential profile (mean free path alpha / 9.2), whose
     # energy sits mostly within the point's own disc, is integrated as well as a Gaussian.
-    pts = render.shading_points(scene.load_scene(_fine_stage(), require_camera=False))
+    pts = shading_points(scene.load_scene(_fine_stage(), require_camera=False))
     exp = _homogeneous(0.8, 2.0, math.log(profile.RANGE_EPS) * profile.shape_knots(32))
     for mat in (_gaussian(alpha=2.0), exp):
-        assert render.tessellation_warnings(pts, [mat], MPU) == []
-        assert render.lattice_error(mat, 0.5) < 0.02
+        assert quadrature.tessellation_warnings(pts, [mat], MPU) == []
+        assert quadrature.lattice_error(mat, 0.5) < 0.02
 
 
 def test_quadrature_converges_on_peaked_profiles():
@@ -224,12 +225,12 @@ def test_quadrature_converges_on_peaked_profiles():
     for count in (21, 41):  # 1 mm and 0.5 mm spacing over a 20 mm plane
         stage = _stage()
         scenes.define_grid_mesh(stage, "/Plane", 2.0, count)
-        pts = render.shading_points(scene.load_scene(stage, require_camera=False))
-        b = render.scatter(pts, np.ones((len(pts), 3)), [exp], "cpu", MPU)
+        pts = shading_points(scene.load_scene(stage, require_camera=False))
+        b = passes.scatter(pts, np.ones((len(pts), 3)), [exp], "cpu", MPU)
         centre = np.argmin(np.linalg.norm(pts.position[:, :2] - 1.0, axis=1))
         err = float(b[centre, 0] * math.pi / 0.8 - 1.0)
         spacing = 20.0 / (count - 1)
-        assert abs(abs(err) - render.lattice_error(exp, spacing, texels=1)) < 0.005
+        assert abs(abs(err) - quadrature.lattice_error(exp, spacing, texels=1)) < 0.005
         errors.append(abs(err))
     assert errors[1] < errors[0] < 0.05
 
@@ -249,11 +250,11 @@ def test_two_materials_render_as_each_alone(small_material):
     for path, mat in (("/A", "/Mat/Gauss"), ("/B", "/Mat/Wax")):
         UsdShade.MaterialBindingAPI.Apply(stage.GetPrimAtPath(path)).Bind(UsdShade.Material.Define(stage, mat))
     sc = scene.load_scene(stage, require_camera=False)
-    pts = render.shading_points(sc)
+    pts = shading_points(sc)
     assert pts.material_paths == ["/Mat/Gauss", "/Mat/Wax"]
     e = np.random.default_rng(1).random((len(pts), 3)).astype(np.float32)
-    both = render.scatter(pts, e, [_gaussian(alpha=1.5), small_material], "cpu", MPU)
-    alone = [render.scatter(pts, e, [m, m], "cpu", MPU) for m in (_gaussian(alpha=1.5), small_material)]
+    both = passes.scatter(pts, e, [_gaussian(alpha=1.5), small_material], "cpu", MPU)
+    alone = [passes.scatter(pts, e, [m, m], "cpu", MPU) for m in (_gaussian(alpha=1.5), small_material)]
     np.testing.assert_allclose(both[:441], alone[0][:441], rtol=1e-6)
     np.testing.assert_allclose(both[441:], alone[1][441:], rtol=1e-6)
 
@@ -295,10 +296,10 @@ def test_camera_rays_and_interpolation(ortho):
     scenes.define_grid_mesh(stage, "/Plane", 4.0, 9, x0=-2.0, y0=-2.0)
     _camera(stage, "/Cam", (0.0, -6.0, 6.0), rotate_x=45.0, ortho=ortho, aperture=60.0 if ortho else 20.0)
     sc = scene.load_scene(stage)
-    pts = render.shading_points(sc)
+    pts = shading_points(sc)
     b = np.repeat((pts.position[:, 0] + 2 * pts.position[:, 1])[:, None], 3, axis=1)
     w, h = 64, 48
-    img = render.camera_pass(pts, b, sc.camera, w, h)
+    img = passes.camera_pass(pts, b, sc.camera, w, h)
     p, inside = _plane_hits(sc.camera, w, h, -2.0, 2.0)
     hit = img.alpha.reshape(-1) > 0
     near_border = np.any(np.abs(np.abs(p[:, :2]) - 2.0) < 1e-4, axis=1)
@@ -316,7 +317,7 @@ def test_camera_clipping_range():
     for clip, seen in (((1.0, 4.0), False), ((6.0, 9.0), False), ((4.0, 6.0), True)):
         _camera(stage, "/Cam", (0.0, 0.0, 5.0), clip=clip)
         sc = scene.load_scene(stage)
-        img = render.camera_pass(render.shading_points(sc), np.ones((9, 3)), sc.camera, 8, 8)
+        img = passes.camera_pass(shading_points(sc), np.ones((9, 3)), sc.camera, 8, 8)
         assert bool(img.alpha.any()) is seen
 
 
@@ -338,21 +339,21 @@ def test_camera_fresnel_and_mirror_reflection_of_the_dome():
     UsdLux.DomeLight.Define(stage, "/Dome").CreateIntensityAttr(0.75)
     _camera(stage, "/Cam", (0.0, -5.0 * math.sqrt(3), 5.0), rotate_x=60.0, ortho=True)
     sc = scene.load_scene(stage)
-    pts = render.shading_points(sc)
+    pts = shading_points(sc)
     env = lights.environment(sc.lights)
     ones = np.ones((len(pts), 3))
     eta = 1.5
-    img = render.camera_pass(pts, ones, sc.camera, 8, 8, [_gaussian(ior=eta)], lights.specular_targets(sc.lights), env)
+    img = passes.camera_pass(pts, ones, sc.camera, 8, 8, [_gaussian(ior=eta)], lights.specular_targets(sc.lights), env)
     cos = np.array(0.5)
     fr, f0 = _fresnel(cos, eta), _fresnel(np.array(1.0), eta)
     np.testing.assert_allclose(img.rgb, (1 - fr) / (1 - f0) + fr * 0.75, rtol=1e-5)
-    img = render.camera_pass(pts, ones, sc.camera, 8, 8, [_gaussian()], None, env)
+    img = passes.camera_pass(pts, ones, sc.camera, 8, 8, [_gaussian()], None, env)
     np.testing.assert_allclose(img.rgb, 1.0, rtol=1e-6)
     _camera(stage, "/Cam", (0.0, 0.0, 5.0), rotate_x=-90.0)  # looking along the horizon, away from the plane
     sc = scene.load_scene(stage)
-    img = render.camera_pass(pts, ones, sc.camera, 8, 8, None, None, env)
+    img = passes.camera_pass(pts, ones, sc.camera, 8, 8, None, None, env)
     assert np.all(img.alpha == 0) and np.allclose(img.rgb, 0.75, rtol=1e-6)
-    img = render.camera_pass(pts, ones, sc.camera, 8, 8, None, None, env, background=False)
+    img = passes.camera_pass(pts, ones, sc.camera, 8, 8, None, None, env, background=False)
     assert np.all(img.rgb == 0)
 
 
@@ -374,8 +375,8 @@ def test_mirror_reflection_sees_sun_disc_and_blocker():
         if blocked:
             scenes.define_grid_mesh(stage, "/Card", 3.0, 2, z=1.0, x0=-3.0, y0=1.5)
         sc = scene.load_scene(stage)
-        pts = render.shading_points(sc)
-        img = render.camera_pass(pts, np.zeros((len(pts), 3)), sc.camera, w, h, [_gaussian(ior=eta)],
+        pts = shading_points(sc)
+        img = passes.camera_pass(pts, np.zeros((len(pts), 3)), sc.camera, w, h, [_gaussian(ior=eta)],
                                  lights.specular_targets(sc.lights))
         assert np.all(img.alpha == 1)
         p, _ = _plane_hits(sc.camera, w, h, -2.0, 2.0)

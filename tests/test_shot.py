@@ -10,7 +10,8 @@ from subedit import capture, fit
 from subedit.edit import stack
 from subedit.errors import InputError
 from subedit.model import analytic, stencil
-from subedit.render import render, shot
+from subedit.render import shot
+from subedit.render.points import shading_points
 from subedit.simulate import volumes
 from subedit.testing import scenes
 from subedit.usd import material_io, scene, stage_io
@@ -127,7 +128,7 @@ def test_render_matches_the_captures_measured_transport(tmp_path):
     frame = next(shot.render_frames(tmp_path / "quad.usda", [None], options=shot.RenderOptions(resolution=(W, H))))
     img = frame.image.rgb
 
-    area = render.shading_points(scene.load_scene(Usd.Stage.Open(str(tmp_path / "quad.usda")),
+    area = shading_points(scene.load_scene(Usd.Stage.Open(str(tmp_path / "quad.usda")),
                                                   require_camera=False)).area[:W * H]
     weight = np.where(pts[:, 0] > cut, 2.0, 0.0) * area
     direct = _direct_sum(tensor, weight).reshape(H, W, 3)

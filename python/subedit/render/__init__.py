@@ -2,7 +2,11 @@
 
 Layer 5, the top of the library: may import every other layer.
 
-* :mod:`~subedit.render.render` -- shading points, the irradiance, scattering and camera kernels
+* :mod:`~subedit.render.points` -- shading points at the mesh vertices, with their areas
+* :mod:`~subedit.render.kernels` -- the ``@wp.struct`` records and every kernel (one module: compiled once)
+* :mod:`~subedit.render.passes` -- :class:`~subedit.render.passes.DeviceScene`: irradiance, scattering and camera
+  passes on device-resident data
+* :mod:`~subedit.render.quadrature` -- the scattering sum's quadrature error and tessellation warnings
 * :mod:`~subedit.render.lights` -- UsdLux lights as deterministic emitters
 * :mod:`~subedit.render.shot` -- frames of a shot: materials baked, passes run and timed
 """

@@ -3,7 +3,7 @@ stacks baked, the lights' emitters and the renderer's passes (:mod:`subedit.rend
 
 A frame is rendered as DESIGN.md section 5 describes: shading points at the mesh vertices,
 irradiance, the scattering sum, then camera rays. Materials are read from the composed stage;
-a material with an edit stack is baked in memory (:func:`subedit.bake.evaluate_stack`) once
+a material with an edit stack is baked in memory (:func:`subedit.edit.bake.evaluate_stack`) once
 and kept for later frames.
 Nothing is written here but the images the caller asks for.
 
@@ -29,7 +29,10 @@ from ..kernels.device import resolve_device, wp
 from ..model.material import SubEditMaterial
 from ..usd import material_io, scene
 from ..usd.stage_io import open_stage
-from . import lights, render
+from . import lights
+from .passes import DeviceScene, Image
+from .points import ShadingPoints, shading_points
+from .quadrature import tessellation_warnings
 
 #: Image width when neither the options nor the render settings give a resolution (usdrecord's default).
 DEFAULT_WIDTH = 960
@@ -44,7 +47,7 @@ PASSES = ("scene", "materials", "setup", "irradiance", "scatter", "camera")
 class RenderOptions:
     """How to render: ``resolution`` (w, h) overrides the settings; ``device`` a Warp device;
     ``dome_samples``/``area_samples`` the emitters per dome and per sphere or rect light
-    (:mod:`subedit.lights`); ``cutoff`` the gather radius in ranges (:class:`render.DeviceScene`);
+    (:mod:`subedit.render.lights`); ``cutoff`` the gather radius in ranges (:class:`passes.DeviceScene`);
     ``background`` whether rays that miss show the dome."""
 
     resolution: tuple[int, int] | None = None
@@ -60,7 +63,7 @@ class Frame:
     """One rendered frame: the image, what it was rendered from, and what it cost."""
 
     time: float | None
-    image: render.Image
+    image: Image
     camera: scene.Camera
     resolution: tuple[int, int]
     shading_points: int
@@ -117,7 +120,7 @@ def image_size(sc: scene.Scene, options: RenderOptions) -> tuple[int, int]:
     return int(w), int(h)
 
 
-def _materials(sc: scene.Scene, points: render.ShadingPoints, cache: MaterialCache) -> list[SubEditMaterial]:
+def _materials(sc: scene.Scene, points: ShadingPoints, cache: MaterialCache) -> list[SubEditMaterial]:
     first_mesh = {}
     for m in sc.meshes:
         first_mesh.setdefault(m.material, m.path)
@@ -147,10 +150,10 @@ def render_scene(sc: scene.Scene, options: RenderOptions | None = None, cache: M
     t = _time.perf_counter()
     if progress:
         progress(1, len(PASSES))  # the scene is loaded by the caller
-    points = render.shading_points(sc, options.device)
+    points = shading_points(sc, options.device)
     materials = _materials(sc, points, cache)
     t = lap("materials", t)
-    ds = render.DeviceScene(points, materials, sc.meters_per_unit, options.device, options.cutoff)
+    ds = DeviceScene(points, materials, sc.meters_per_unit, options.device, options.cutoff)
     emitters = lights.emitters(sc.lights, options.dome_samples, options.area_samples)
     targets = lights.specular_targets(sc.lights)
     env = lights.environment(sc.lights)
@@ -164,9 +167,9 @@ def render_scene(sc: scene.Scene, options: RenderOptions | None = None, cache: M
     camera = sc.camera.conformed(width / height * (settings.pixel_aspect_ratio if settings else 1.0),
                                  settings.conform_policy if settings else "expandAperture")
     rgb, alpha = ds.camera(b, camera, width, height, targets, env, options.background)
-    image = render.Image(rgb.numpy().reshape(height, width, 3), alpha.numpy().reshape(height, width))
+    image = Image.from_device(rgb, alpha, width, height)
     lap("camera", t)
-    warnings = render.tessellation_warnings(points, materials, sc.meters_per_unit)
+    warnings = tessellation_warnings(points, materials, sc.meters_per_unit)
     if sum(1 for lt in sc.lights if lt.kind == "dome") > 1:
         warnings.append("more than one dome light: all light the scene, only the first is seen in the background "
                         "and in reflections")

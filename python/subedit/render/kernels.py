@@ -1,0 +1,458 @@
+"""The renderer's Warp records and kernels (DESIGN.md section 5; Jensen and Buhler 2002), in one
+module so that a fresh machine compiles them once.
+
+Records (``@wp.struct``) group what the kernels read, so each kernel takes a handful of
+parameters: :class:`Surface` (the shading points and their ``wp.Mesh``), :class:`Profiles` (each
+point's profile, from its material's nearest texel), :class:`EmitterArrays` (the irradiance's
+emitters), :class:`CameraView` (the pixel rays), :class:`TargetArrays` and :class:`DomeMap` (what
+mirror and missed rays see). Each record is a **struct of arrays**: threads of a launch read the
+same field of neighbouring points, which keeps loads coalesced on CUDA, each field is filled
+directly from numpy or by one kernel, and the profiles' log shapes (a variable number of knots
+per material) stay one flat pool the per-point ``base`` indexes.
+
+Kernels, in the order a frame runs them:
+
+1. :func:`lookup_texels`, :func:`point_constants`, :func:`point_radius`, :func:`self_energy_kernel`:
+   each point's :class:`Profiles` fields, gather radius and self term (once per scene).
+2. :func:`irradiance_kernel`: ``E_j`` with shadow rays and Fresnel transmittance (step 2).
+3. :func:`scatter_kernel`: ``B(x_o) = 1/pi sum_j Rd(x_j, x_o) E_j A_j`` over a ``wp.HashGrid``
+   (step 3, paper eq. 3-4; the quadrature of :mod:`subedit.render.quadrature`).
+4. :func:`camera_kernel`: one ray per pixel, ``B`` interpolated, plus mirror reflection (step 4).
+"""
+
+from __future__ import annotations
+
+from ..kernels.device import wp
+from ..kernels.optics import fresnel_outside, fresnel_ratio
+from .quadrature import DISC_RULE_RADIUS, NEAR_DISCS
+
+#: ln 0 for the profile kernels: exp(0.5 LOG_ZERO + anything finite) underflows to 0.
+LOG_ZERO = -1.0e30
+
+
+# --------------------------------------------------------------------------- records
+@wp.struct
+class Surface:
+    """The shading points on the device: ``mesh`` the ``wp.Mesh`` id of all triangles (its points are
+    ``position``, its flat triangle ``indices``), per point ``normal``, ``area`` (scene units^2) and
+    ``material`` index, per material its ``ior``; ``eps`` the shadow-ray offset (scene units)."""
+
+    mesh: wp.uint64
+    position: wp.array(dtype=wp.vec3)
+    indices: wp.array(dtype=wp.int32)
+    normal: wp.array(dtype=wp.vec3)
+    area: wp.array(dtype=wp.float32)
+    material: wp.array(dtype=wp.int32)
+    ior: wp.array(dtype=wp.float32)
+    eps: wp.float32
+
+
+@wp.struct
+class Profiles:
+    """One profile per point, from its material's nearest texel, with the material's ``scale`` folded in:
+    ``log_norm`` ln(C / a^2) and ``inv_alpha`` 1 / a per channel (a = scale alpha, mm), ``segments`` n,
+    ``base`` the index in ``log_shape`` (all materials' ln S knots, channel-major per texel) of the
+    point's first knot."""
+
+    log_norm: wp.array(dtype=wp.vec3)
+    inv_alpha: wp.array(dtype=wp.vec3)
+    segments: wp.array(dtype=wp.int32)
+    base: wp.array(dtype=wp.int32)
+    log_shape: wp.array(dtype=wp.float32)
+
+
+@wp.struct
+class EmitterArrays:
+    """:class:`subedit.render.lights.Emitters` on the device, one entry per emitter."""
+
+    kind: wp.array(dtype=wp.int32)
+    where: wp.array(dtype=wp.vec3)
+    normal: wp.array(dtype=wp.vec3)
+    emission: wp.array(dtype=wp.vec3)
+
+
+@wp.struct
+class CameraView:
+    """Pixel rays of a ``width x height`` image: the eye and the view's ``right``/``up``/``back`` axes
+    (world), the frustum window ``lo``..``hi`` (on the unit-distance plane, or the camera plane when
+    ``orthographic``), the clipping range ``near``..``far`` (view depth)."""
+
+    eye: wp.vec3
+    right: wp.vec3
+    up: wp.vec3
+    back: wp.vec3
+    lo: wp.vec2
+    hi: wp.vec2
+    orthographic: wp.int32
+    width: wp.int32
+    height: wp.int32
+    near: wp.float32
+    far: wp.float32
+
+
+@wp.struct
+class TargetArrays:
+    """:class:`subedit.render.lights.SpecularTargets` on the device, one entry per target."""
+
+    kind: wp.array(dtype=wp.int32)
+    centre: wp.array(dtype=wp.vec3)
+    u: wp.array(dtype=wp.vec3)
+    v: wp.array(dtype=wp.vec3)
+    param: wp.array(dtype=wp.float32)
+    radiance: wp.array(dtype=wp.vec3)
+
+
+@wp.struct
+class DomeMap:
+    """The dome's latlong ``image`` and ``world_to_dome`` rotation (column-vector form); ``present`` 0
+    without a dome, ``background`` 0 when missed rays show black instead of the dome."""
+
+    image: wp.array2d(dtype=wp.vec3)
+    world_to_dome: wp.mat33
+    present: wp.int32
+    background: wp.int32
+
+
+# --------------------------------------------------------------------------- profiles
+@wp.kernel
+def lookup_texels(st: wp.array(dtype=wp.vec2), material: wp.array(dtype=wp.int32),
+                  tex_width: wp.array(dtype=wp.int32), tex_height: wp.array(dtype=wp.int32),
+                  tex_offset: wp.array(dtype=wp.int32), shape_offset: wp.array(dtype=wp.int32),
+                  material_segments: wp.array(dtype=wp.int32),
+                  texel: wp.array(dtype=wp.int32), prof: Profiles):
+    """Nearest texel of st: x = floor(s W), y = floor((1 - t) H), clamped (texel centre at
+    st = ((x + 0.5) / W, 1 - (y + 0.5) / H)); its flat index, n and the start of its log shapes."""
+    i = wp.tid()
+    m = material[i]
+    w = tex_width[m]
+    h = tex_height[m]
+    x = wp.clamp(int(wp.floor(st[i][0] * float(w))), 0, w - 1)
+    y = wp.clamp(int(wp.floor((1.0 - st[i][1]) * float(h))), 0, h - 1)
+    local = y * w + x
+    n = material_segments[m]
+    texel[i] = tex_offset[m] + local
+    prof.segments[i] = n
+    prof.base[i] = shape_offset[m] + local * 3 * (n + 1)
+
+
+@wp.kernel
+def point_constants(texel: wp.array(dtype=wp.int32), material: wp.array(dtype=wp.int32),
+                    scale: wp.array(dtype=float), albedo: wp.array(dtype=wp.vec3), rng: wp.array(dtype=wp.vec3),
+                    prof: Profiles):
+    """Per point, from its nearest texel: ln(C / a^2) and 1 / a with a = scale alpha, since
+    P(r / scale) / scale^2 = C / a^2 S(r / a) (a material's scale stretches its distances)."""
+    i = wp.tid()
+    c = albedo[texel[i]]
+    a = rng[texel[i]] * scale[material[i]]
+    tiny = 1.0e-30  # a black texel: ln 0 kept finite
+    prof.log_norm[i] = wp.vec3(wp.log(wp.max(c[0], tiny) / (a[0] * a[0])),
+                               wp.log(wp.max(c[1], tiny) / (a[1] * a[1])),
+                               wp.log(wp.max(c[2], tiny) / (a[2] * a[2])))
+    prof.inv_alpha[i] = wp.vec3(1.0 / a[0], 1.0 / a[1], 1.0 / a[2])
+
+
+@wp.func
+def log_profile_value(log_norm: float, inv_alpha: float, log_shape: wp.array(dtype=float), base: int, n: int,
+                      r: float) -> float:
+    """ln P(r) = ln(C / alpha^2) + ln S(r / alpha), ln S linear between the knots u_k = k / n and
+    P = 0 (LOG_ZERO) beyond alpha (paper eq. 10; profile.eval_params_profile)."""
+    u = r * inv_alpha
+    if u > 1.0:
+        return LOG_ZERO
+    t = u * float(n)
+    k = wp.min(int(t), n - 1)
+    w = t - float(k)
+    return log_norm + (1.0 - w) * log_shape[base + k] + w * log_shape[base + k + 1]
+
+
+@wp.func
+def log_profile_rgb(prof: Profiles, i: int, r_mm: float) -> wp.vec3:
+    """The three channels' ln P of point ``i`` at real distance ``r_mm`` (the scale already in
+    ``log_norm`` and ``inv_alpha``: ln(C / (scale alpha)^2), 1 / (scale alpha))."""
+    a = prof.inv_alpha[i]
+    c = prof.log_norm[i]
+    n = prof.segments[i]
+    base = prof.base[i]
+    return wp.vec3(log_profile_value(c[0], a[0], prof.log_shape, base, n, r_mm),
+                   log_profile_value(c[1], a[1], prof.log_shape, base + (n + 1), n, r_mm),
+                   log_profile_value(c[2], a[2], prof.log_shape, base + 2 * (n + 1), n, r_mm))
+
+
+@wp.func
+def expm1_over_x(x: float) -> float:
+    """(e^x - 1) / x, stable at x -> 0 (profile._expm1_over_x)."""
+    if wp.abs(x) < 1.0e-4:
+        return 1.0 + x / 2.0 + x * x / 6.0
+    return (wp.exp(x) - 1.0) / x
+
+
+@wp.func
+def moment1_factor(x: float) -> float:
+    """int_0^1 e^(x t) t dt = (e^x (x - 1) + 1) / x^2, stable at x -> 0 (profile._moment1_factor)."""
+    if wp.abs(x) < 1.0e-3:
+        return 0.5 + x / 3.0 + x * x / 8.0 + x * x * x / 30.0
+    return (wp.exp(x) * (x - 1.0) + 1.0) / (x * x)
+
+
+@wp.func
+def disc_energy(log_shape: wp.array(dtype=float), base: int, n: int, u: float) -> float:
+    """G(u) = 2 pi int_0^u S(v) v dv: the fraction of a profile's energy within u ranges of the entry
+    point (1 at u >= 1 for a normalised shape), in closed form per log-linear segment
+    (profile.segment_moments: e^a L (v0 E1(s) + L E2(s)) over a segment of length L from v0)."""
+    h = 1.0 / float(n)
+    total = float(0.0)
+    for k in range(n):
+        v0 = float(k) * h
+        if v0 >= u:
+            break
+        a = log_shape[base + k]
+        s = log_shape[base + k + 1] - a
+        length = wp.min(h, u - v0)
+        s = s * length / h  # the log-linear piece over the part of the segment inside u
+        total = total + wp.exp(a) * length * (v0 * expm1_over_x(s) + length * moment1_factor(s))
+    return 2.0 * wp.pi * total
+
+
+@wp.kernel
+def self_energy_kernel(surface: Surface, prof: Profiles, mm_per_unit: float, out: wp.array(dtype=wp.vec3)):
+    """int_disc P dA = C G(rho / a) over the point's own disc of area A (radius rho = sqrt(A / pi), mm):
+    the energy a point's own irradiance scatters out within its area (the scattering sum's self term,
+    exact where a lattice sample P(0) A would not be: peaked profiles concentrate energy near r = 0)."""
+    i = wp.tid()
+    n = prof.segments[i]
+    rho = wp.sqrt(surface.area[i] / wp.pi) * mm_per_unit
+    a = prof.inv_alpha[i]
+    c = prof.log_norm[i]
+    base = prof.base[i]
+    e = wp.vec3(0.0)
+    for ch in range(3):
+        albedo = wp.exp(c[ch]) / (a[ch] * a[ch])  # C = e^(ln(C / a^2)) a^2
+        e[ch] = albedo * disc_energy(prof.log_shape, base + ch * (n + 1), n, wp.min(rho * a[ch], 1.0))
+    out[i] = e
+
+
+@wp.kernel
+def point_radius(prof: Profiles, cutoff: float, mm_per_unit: float, out: wp.array(dtype=float)):
+    """Query radius of a point in scene units: ``cutoff`` times its largest channel range (scaled)."""
+    i = wp.tid()
+    a = prof.inv_alpha[i]
+    out[i] = cutoff / (wp.min(a[0], wp.min(a[1], a[2])) * mm_per_unit)
+
+
+# --------------------------------------------------------------------------- irradiance
+@wp.kernel
+def irradiance_kernel(surface: Surface, em: EmitterArrays, far: float, out: wp.array(dtype=wp.vec3)):
+    """E_j = sum_emitters V emission max(0, n . l) Ft(theta) / Ft(0), times 1 / d^2 for a point and
+    max(0, n_l . -l) / d^2 for an area emitter (DESIGN.md section 5 step 2; lights.py); V = 0 when
+    the shadow ray from x_j + eps n hits the mesh."""
+    i = wp.tid()
+    p = surface.position[i]
+    n = surface.normal[i]
+    origin = p + surface.eps * n
+    eta = surface.ior[surface.material[i]]
+    e = wp.vec3(0.0)
+    for k in range(em.kind.shape[0]):
+        to_light = -em.where[k]
+        falloff = float(1.0)
+        max_t = far
+        if em.kind[k] != 0:
+            d = em.where[k] - p
+            dist = wp.length(d)
+            if dist <= 0.0:
+                continue
+            to_light = d / dist
+            falloff = 1.0 / (dist * dist)
+            if em.kind[k] == 2:
+                falloff = falloff * wp.max(0.0, -wp.dot(em.normal[k], to_light))
+            max_t = wp.length(em.where[k] - origin)
+        cos = wp.dot(n, to_light)
+        if cos <= 0.0 or falloff <= 0.0:
+            continue
+        hit = wp.mesh_query_ray(surface.mesh, origin, to_light, max_t)
+        if hit.result:
+            continue
+        e = e + em.emission[k] * (cos * falloff * fresnel_ratio(cos, eta))
+    out[i] = e
+
+
+# --------------------------------------------------------------------------- scattering
+@wp.func
+def pair_rd(prof: Profiles, o: int, j: int, r_mm: float) -> wp.vec3:
+    """Rd = sqrt(P_o(r) P_j(r)) = exp((ln P_o + ln P_j) / 2) per channel (paper eq. 4)."""
+    lo = log_profile_rgb(prof, o, r_mm)
+    lj = log_profile_rgb(prof, j, r_mm)
+    return wp.vec3(wp.exp(0.5 * (lo[0] + lj[0])), wp.exp(0.5 * (lo[1] + lj[1])), wp.exp(0.5 * (lo[2] + lj[2])))
+
+
+@wp.func
+def disc_rule_rd(prof: Profiles, o: int, j: int, r_mm: float, rho: float) -> wp.vec3:
+    """Rd averaged over j's disc of radius rho by the seven-point degree-5 disc rule: its centre (1/4)
+    and six points at q = rho sqrt(2/3) (1/8 each), whose distances from o are r +- q and
+    sqrt(r^2 + q^2 +- r q) (twice each) (module notes of subedit.render.quadrature)."""
+    q = rho * DISC_RULE_RADIUS
+    across_far = wp.sqrt(r_mm * r_mm + q * q + r_mm * q)
+    across_near = wp.sqrt(r_mm * r_mm + q * q - r_mm * q)
+    return 0.25 * pair_rd(prof, o, j, r_mm) + 0.125 * (
+        pair_rd(prof, o, j, r_mm + q) + pair_rd(prof, o, j, wp.abs(r_mm - q))) + 0.25 * (
+        pair_rd(prof, o, j, across_far) + pair_rd(prof, o, j, across_near))
+
+
+@wp.kernel
+def scatter_kernel(grid: wp.uint64, surface: Surface, prof: Profiles, radius: wp.array(dtype=float),
+                   self_energy: wp.array(dtype=wp.vec3), mm_per_unit: float, e: wp.array(dtype=wp.vec3),
+                   out: wp.array(dtype=wp.vec3), pairs: wp.array(dtype=wp.int32)):
+    """B(x_o) = 1/pi [sum_{j != o} Rd(o, j) E_j A_j + E_o int_disc P_o dA] over j within x_o's range,
+    Rd = sqrt(P_j(r) P_o(r)) (DESIGN.md section 5 step 3; paper eq. 3-4; Jensen and Buhler 2002),
+    averaged over j's disc (of the pair's mean area, so the weight stays symmetric) for neighbours
+    nearer than NEAR_DISCS disc radii (subedit.render.quadrature); r and A in mm, mm^2."""
+    tid = wp.tid()
+    o = wp.hash_grid_point_id(grid, tid)
+    p = surface.position[o]
+    query_r = radius[o]
+    area_scale = mm_per_unit * mm_per_unit
+    acc = wp.vec3(0.0)
+    count = int(0)
+    query = wp.hash_grid_query(grid, p, query_r)
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if j == o:
+            acc = acc + wp.cw_mul(self_energy[o], e[o])
+            count += 1
+            continue
+        d = wp.length(surface.position[j] - p)
+        if d <= query_r:
+            r_mm = d * mm_per_unit
+            rho = wp.sqrt((surface.area[o] + surface.area[j]) / (2.0 * wp.pi)) * mm_per_unit
+            rd = wp.vec3(0.0)
+            if r_mm < NEAR_DISCS * rho:
+                rd = disc_rule_rd(prof, o, j, r_mm, rho)
+            else:
+                rd = pair_rd(prof, o, j, r_mm)
+            acc = acc + wp.cw_mul(rd, e[j]) * (surface.area[j] * area_scale)
+            count += 1
+    out[o] = acc / wp.pi
+    pairs[o] = count
+
+
+# --------------------------------------------------------------------------- camera
+@wp.func
+def environment_radiance(dome: DomeMap, d: wp.vec3) -> wp.vec3:
+    """The dome's latlong radiance along world direction d, bilinear, wrapping in longitude
+    (OpenEXR latlong convention; lights.latlong_coordinates)."""
+    h = dome.image.shape[0]
+    w = dome.image.shape[1]
+    q = dome.world_to_dome * d
+    x = (wp.pi - wp.atan2(q[0], q[2])) / (2.0 * wp.pi) * float(w) - 0.5
+    y = (0.5 * wp.pi - wp.asin(wp.clamp(q[1], -1.0, 1.0))) / wp.pi * float(h) - 0.5
+    x0 = int(wp.floor(x))
+    y0 = int(wp.floor(y))
+    fx = x - float(x0)
+    fy = y - float(y0)
+    xa = ((x0 % w) + w) % w
+    xb = (xa + 1) % w
+    ya = wp.clamp(y0, 0, h - 1)
+    yb = wp.clamp(y0 + 1, 0, h - 1)
+    top = (1.0 - fx) * dome.image[ya, xa] + fx * dome.image[ya, xb]
+    bottom = (1.0 - fx) * dome.image[yb, xa] + fx * dome.image[yb, xb]
+    return (1.0 - fy) * top + fy * bottom
+
+
+@wp.func
+def target_radiance(targets: TargetArrays, o: wp.vec3, d: wp.vec3) -> wp.vec3:
+    """Radiance of the lights a ray (o, d) sees (lights.SpecularTargets): a sun disc when d is within its
+    half angle, a sphere it intersects, a rectangle it meets from the emitting (-Z) side."""
+    out = wp.vec3(0.0)
+    for k in range(targets.kind.shape[0]):
+        centre = targets.centre[k]
+        if targets.kind[k] == 0:
+            if wp.dot(d, centre) >= targets.param[k]:
+                out = out + targets.radiance[k]
+        elif targets.kind[k] == 1:
+            oc = o - centre
+            b = wp.dot(oc, d)
+            disc = b * b - (wp.dot(oc, oc) - targets.param[k] * targets.param[k])
+            if disc >= 0.0 and -b + wp.sqrt(disc) > 0.0:
+                out = out + targets.radiance[k]
+        else:
+            u = targets.u[k]
+            v = targets.v[k]
+            z = wp.normalize(wp.cross(u, v))  # the light's +Z; it emits along -Z
+            dz = wp.dot(d, z)
+            if dz > 0.0:
+                t = wp.dot(centre - o, z) / dz
+                if t > 0.0:
+                    q = o + t * d - centre
+                    a = wp.dot(q, u) / wp.dot(u, u)
+                    c = wp.dot(q, v) / wp.dot(v, v)
+                    if wp.abs(a) <= 1.0 and wp.abs(c) <= 1.0:
+                        out = out + targets.radiance[k]
+    return out
+
+
+@wp.func
+def pixel_ray(cam: CameraView, tid: int):
+    """Origin and unit direction of the ray through pixel tid's centre: window point
+    (x, y) = lo + ((i + 0.5) / W, 1 - (j + 0.5) / H) (hi - lo) on the unit-distance plane from the eye
+    (perspective) or on the camera plane along -back (orthographic)."""
+    i = tid % cam.width
+    j = tid // cam.width
+    x = cam.lo[0] + (float(i) + 0.5) / float(cam.width) * (cam.hi[0] - cam.lo[0])
+    y = cam.hi[1] - (float(j) + 0.5) / float(cam.height) * (cam.hi[1] - cam.lo[1])
+    o = cam.eye
+    d = wp.normalize(x * cam.right + y * cam.up - cam.back)
+    if cam.orthographic != 0:
+        o = cam.eye + x * cam.right + y * cam.up
+        d = wp.normalize(-cam.back)
+    return o, d
+
+
+@wp.func
+def shade_hit(surface: Surface, b: wp.array(dtype=wp.vec3), targets: TargetArrays, dome: DomeMap,
+              face: int, bu: float, bv: float, face_normal: wp.vec3, p: wp.vec3, d: wp.vec3) -> wp.vec3:
+    """Ft(theta_o)/Ft(0) B + Fr(theta_o) L(reflected) where ray direction d hits ``face`` at p, barycentrics
+    (bu, bv) (DESIGN.md section 5 step 4): B and the shading normal interpolated; the mirror ray sees
+    the targets and the dome unless the mesh blocks it."""
+    i0 = surface.indices[face * 3 + 0]
+    i1 = surface.indices[face * 3 + 1]
+    i2 = surface.indices[face * 3 + 2]
+    w = 1.0 - bu - bv
+    n = wp.normalize(bu * surface.normal[i0] + bv * surface.normal[i1] + w * surface.normal[i2])
+    cos_o = -wp.dot(n, d)
+    if cos_o < 0.0:  # seen from behind its shading normal: shade the side facing the camera
+        n = -n
+        cos_o = -cos_o
+    eta = surface.ior[surface.material[i0]]
+    colour = fresnel_ratio(cos_o, eta) * (bu * b[i0] + bv * b[i1] + w * b[i2])
+    fr = fresnel_outside(cos_o, eta)
+    if fr > 0.0:
+        r = d + 2.0 * cos_o * n
+        origin = p + surface.eps * face_normal * wp.sign(wp.dot(face_normal, r))
+        blocked = wp.mesh_query_ray(surface.mesh, origin, r, 1.0e30)
+        if not blocked.result:
+            spec = target_radiance(targets, origin, r)
+            if dome.present != 0:
+                spec = spec + environment_radiance(dome, r)
+            colour = colour + fr * spec
+    return colour
+
+
+@wp.kernel
+def camera_kernel(surface: Surface, b: wp.array(dtype=wp.vec3), cam: CameraView, targets: TargetArrays,
+                  dome: DomeMap, out: wp.array(dtype=wp.vec3), alpha: wp.array(dtype=float)):
+    """Pixel = Ft(theta_o)/Ft(0) B(hit) + Fr(theta_o) L(reflected) (DESIGN.md section 5 step 4) for the
+    ray through the pixel's centre, clipped to [near, far] in view depth t (d . forward); rays that
+    miss show the dome (background on) or black, with alpha 0."""
+    tid = wp.tid()
+    o, d = pixel_ray(cam, tid)
+    depth_per_t = wp.dot(d, -wp.normalize(cam.back))
+    t0 = cam.near / depth_per_t
+    hit = wp.mesh_query_ray(surface.mesh, o + t0 * d, d, cam.far / depth_per_t - t0)
+    colour = wp.vec3(0.0)
+    a = float(0.0)
+    if hit.result:
+        colour = shade_hit(surface, b, targets, dome, hit.face, hit.u, hit.v, hit.normal, o + (t0 + hit.t) * d, d)
+        a = 1.0
+    elif dome.present != 0 and dome.background != 0:
+        colour = environment_radiance(dome, d)
+    out[tid] = colour
+    alpha[tid] = a

@@ -1,0 +1,281 @@
+"""The renderer's passes (DESIGN.md section 5; Jensen and Buhler 2002) on a device-resident scene.
+
+A :class:`DeviceScene` uploads the shading points (:mod:`subedit.render.points`), their materials'
+profiles and the acceleration structures once; its passes launch the kernels of
+:mod:`subedit.render.kernels`:
+
+2. :meth:`DeviceScene.irradiance`: ``E_j`` from every light's emitters
+   (:mod:`subedit.render.lights`: directional ``E = emission max(0, n . l)``, point
+   ``E = I max(0, n . l) / d^2``, area ``dE = L dA max(0, n . l) max(0, n_l . -l) / d^2``), each zero
+   when a shadow ray from ``x_j + eps n_j`` towards it hits the mesh, times the Fresnel
+   transmittance into the material normalised at normal incidence, ``Ft(theta_i) / Ft(0)`` with
+   ``Ft = 1 - Fr`` (unpolarised Fresnel reflectance from air into ``ior``; 1 when ``ior = 1``).
+3. :meth:`DeviceScene.scatter`: the exitant radiance
+
+       B(x_o) = 1/pi sum_j Rd(x_j, x_o) E_j A_j,   Rd(x_j, x_o) = sqrt(P_j(r) P_o(r))   (paper eq. 3-4)
+
+   over the neighbours ``j`` within range (a ``wp.HashGrid``), the point itself included, by the
+   quadrature of :mod:`subedit.render.quadrature`. ``P(r) = C / alpha^2 S(r / alpha)`` (paper eq.
+   10), ``S`` interpolated in the log domain between its ``n + 1`` knots and zero beyond ``alpha``,
+   exactly as :func:`subedit.model.profile.eval_params_profile`. Each point's ``(C, alpha, S)`` is
+   the **nearest texel** of its material at its ``st`` (texel ``(x, y)`` covers
+   ``[x / W, (x + 1) / W) x (1 - (y + 1) / H, 1 - y / H]``, ``st`` clamped to the texture, no
+   wrap, no filtering). Distances: ``r_mm = r_scene * meters_per_unit * 1000`` real
+   millimetres; a material's ``scale`` multiplies its scattering distances, so its profile at
+   real distance ``r_mm`` is ``P(r_mm / scale) / scale^2`` (albedo kept). Areas are converted to
+   mm^2 the same way, so ``Rd A`` is dimensionless and ``B`` has the units of ``E`` per sr.
+   The outgoing Fresnel factor is normalised the same way as the incoming one and is 1 for a
+   view along the normal: the camera pass multiplies ``B`` by ``Ft(theta_o) / Ft(0)``.
+4. :meth:`DeviceScene.camera`: one ray per pixel centre (the camera's frustum, clipped to its
+   clipping range) against the ``wp.Mesh``; at a hit, ``B`` interpolated with the hit's
+   barycentrics and the pixel is ``Ft(theta_o) / Ft(0) B + Fr(theta_o) L(reflected ray)``
+   (``theta_o`` against the interpolated normal; ``Fr = 0`` when ``ior = 1``), where the mirror ray
+   sees the dome, sun discs, spheres and rectangles (:class:`subedit.render.lights.SpecularTargets`)
+   unless the mesh blocks it. Pixels without a hit show the dome (or black).
+
+:func:`irradiance`, :func:`scatter` and :func:`camera_pass` run one pass on host arrays. The same
+kernels run on ``cpu`` and ``cuda``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+from ..kernels.device import resolve_device, wp
+from ..model.material import SubEditMaterial
+from . import kernels
+from .lights import Emitters, Environment, SpecularTargets, emitters, specular_targets
+from .points import ShadingPoints
+
+#: Shadow-ray origin offset along the normal, relative to the scene's bounding-box diagonal.
+SHADOW_EPS = 1.0e-4
+
+#: Hash-grid cells per axis.
+GRID_DIM = 128
+
+
+@dataclass(frozen=True)
+class Image:
+    """A rendered image: ``rgb`` (H, W, 3) linear radiance and ``alpha`` (H, W), 1 where a ray hit the mesh."""
+
+    rgb: np.ndarray
+    alpha: np.ndarray
+
+    @classmethod
+    def from_device(cls, rgb: wp.array, alpha: wp.array, width: int, height: int) -> Image:
+        """The image of the camera pass's row-major device arrays (:meth:`DeviceScene.camera`)."""
+        return cls(rgb=rgb.numpy().reshape(height, width, 3), alpha=alpha.numpy().reshape(height, width))
+
+
+def _iors(points: ShadingPoints, materials: list[SubEditMaterial] | None) -> np.ndarray:
+    """Each material's ``ior`` (index-matched, 1, for every bound path without materials)."""
+    return np.array([m.ior for m in materials] if materials else [1.0] * max(1, len(points.material_paths)),
+                    np.float32)
+
+
+def _vec3(x) -> wp.array:
+    """Rows of three floats as a ``wp.vec3`` array on the current device."""
+    return wp.array(np.asarray(x, np.float32).reshape(-1, 3), dtype=wp.vec3)
+
+
+def _ints(x) -> wp.array:
+    """An int32 array on the current device."""
+    return wp.array(np.asarray(x, np.int32), dtype=wp.int32)
+
+
+def _emitter_arrays(em: Emitters) -> kernels.EmitterArrays:
+    out = kernels.EmitterArrays()
+    out.kind = _ints(em.kind)
+    out.where, out.normal, out.emission = _vec3(em.where), _vec3(em.normal), _vec3(em.emission)
+    return out
+
+
+def _target_arrays(targets: SpecularTargets) -> kernels.TargetArrays:
+    out = kernels.TargetArrays()
+    out.kind = _ints(targets.kind)
+    out.centre, out.u, out.v = _vec3(targets.centre), _vec3(targets.u), _vec3(targets.v)
+    out.param = wp.array(targets.param, dtype=wp.float32)
+    out.radiance = _vec3(targets.radiance)
+    return out
+
+
+def _dome_map(env: Environment | None, background: bool) -> kernels.DomeMap:
+    """The dome for the camera kernel; a black 1 x 1 image (never read: ``present`` 0) without one."""
+    out = kernels.DomeMap()
+    image = env.image if env is not None else np.zeros((1, 1, 3), np.float32)
+    rotation = env.world_to_dome.T if env is not None else np.eye(3)  # column-vector form of the row-vector matrix
+    out.image = wp.array(np.ascontiguousarray(image, np.float32), dtype=wp.vec3)
+    out.world_to_dome = wp.mat33(*np.asarray(rotation, np.float32).ravel())
+    out.present = int(env is not None)
+    out.background = int(background)
+    return out
+
+
+def _camera_view(camera, width: int, height: int) -> kernels.CameraView:
+    """The pixel rays of ``camera`` (a :class:`subedit.usd.scene.Camera`) from its ``Gf.Frustum``."""
+    fr = camera.frustum
+    win = fr.GetWindow()
+    view_inv = np.array(fr.ComputeViewInverse(), dtype=np.float64).reshape(4, 4)
+    right, up, back, eye = (wp.vec3(*view_inv[k, :3].astype(np.float32)) for k in range(4))
+    near, far = camera.clipping_range
+    out = kernels.CameraView()
+    out.eye, out.right, out.up, out.back = eye, right, up, back
+    out.lo, out.hi = wp.vec2(*win.GetMin()), wp.vec2(*win.GetMax())
+    out.orthographic = int(fr.GetProjectionType() != fr.Perspective)
+    out.width, out.height = int(width), int(height)
+    out.near, out.far = float(near), float(far)
+    return out
+
+
+class DeviceScene:
+    """Shading points, their materials' profiles and the acceleration structures, resident on one
+    device, so a frame's passes launch kernels without host round trips (an interactive preview
+    re-runs them for every light, camera or edit change on unchanged geometry).
+
+    ``materials[k]`` is the material of ``points.material_paths[k]`` (``None``: index-matched, no
+    profiles). With ``profiles`` off only the materials' ``ior`` is uploaded, for the irradiance
+    and camera passes alone. ``cutoff`` scales every point's gather radius (1 gathers the whole
+    profile, which is zero beyond its range).
+    """
+
+    def __init__(self, points: ShadingPoints, materials: list[SubEditMaterial] | None, meters_per_unit: float,
+                 device: str = "cpu", cutoff: float = 1.0, profiles: bool = True):
+        self.points = points
+        self.dev = resolve_device(device)
+        self.mm_per_unit = float(meters_per_unit) * 1000.0
+        self.mesh = points.mesh(device)
+        self.grid = None
+        with wp.ScopedDevice(self.dev):
+            self.surface = self._surface(materials)
+            if materials is not None and profiles:
+                self.profiles = self._profiles(materials)
+                self._gather(float(cutoff))
+
+    def _surface(self, materials: list[SubEditMaterial] | None) -> kernels.Surface:
+        points = self.points
+        s = kernels.Surface()
+        s.mesh, s.position, s.indices = self.mesh.id, self.mesh.points, self.mesh.indices
+        s.normal = wp.array(points.normal, dtype=wp.vec3)
+        s.area = wp.array(points.area, dtype=wp.float32)
+        s.material = wp.array(points.material, dtype=wp.int32)
+        s.ior = wp.array(_iors(points, materials), dtype=wp.float32)
+        s.eps = float(SHADOW_EPS * max(points.size, 1e-12))
+        return s
+
+    def _profiles(self, materials: list[SubEditMaterial]) -> kernels.Profiles:
+        """Flat texture arrays of all materials, each point's nearest texel and profile constants."""
+        points = self.points
+        if len(materials) < len(points.material_paths):
+            raise InputError(f"{len(points.material_paths)} materials are bound but {len(materials)} were given")
+        albedo = np.concatenate([m.albedo.reshape(-1, 3) for m in materials]).astype(np.float32)
+        rng = np.concatenate([m.range.reshape(-1, 3) for m in materials]).astype(np.float32)
+        if not np.all(rng > 0):
+            raise InputError("every texel's range must be positive")
+        log_shape = np.concatenate([np.log(np.maximum(m.shape.astype(np.float64), 1e-30)).reshape(-1)
+                                    for m in materials]).astype(np.float32)
+        w = np.array([m.width for m in materials], np.int32)
+        h = np.array([m.height for m in materials], np.int32)
+        n = np.array([m.segments for m in materials], np.int32)
+        tex_off = np.concatenate([[0], np.cumsum(w * h)[:-1]]).astype(np.int32)
+        shape_off = np.concatenate([[0], np.cumsum(w * h * 3 * (n + 1))[:-1]]).astype(np.int32)
+        count = len(points)
+        prof = kernels.Profiles()
+        prof.log_shape = wp.array(log_shape, dtype=wp.float32)
+        prof.segments = wp.zeros(count, dtype=wp.int32)
+        prof.base = wp.zeros(count, dtype=wp.int32)
+        prof.log_norm = wp.zeros(count, dtype=wp.vec3)
+        prof.inv_alpha = wp.zeros(count, dtype=wp.vec3)
+        texel = wp.zeros(count, dtype=wp.int32)
+        wp.launch(kernels.lookup_texels, dim=count,
+                  inputs=[wp.array(points.st, dtype=wp.vec2), self.surface.material, _ints(w), _ints(h), _ints(tex_off),
+                          _ints(shape_off), _ints(n)],
+                  outputs=[texel, prof])
+        scale = np.array([m.scale for m in materials], np.float32)
+        wp.launch(kernels.point_constants, dim=count,
+                  inputs=[texel, self.surface.material, wp.array(scale, dtype=wp.float32), _vec3(albedo), _vec3(rng)],
+                  outputs=[prof])
+        self.max_range_mm = max(float(m.range.max()) * m.scale for m in materials)
+        return prof
+
+    def _gather(self, cutoff: float) -> None:
+        """Each point's gather radius and self term, and the hash grid the scatter pass queries."""
+        count = len(self.points)
+        self.radius = wp.zeros(count, dtype=wp.float32)
+        wp.launch(kernels.point_radius, dim=count, inputs=[self.profiles, cutoff, self.mm_per_unit],
+                  outputs=[self.radius])
+        self.self_energy = wp.zeros(count, dtype=wp.vec3)
+        wp.launch(kernels.self_energy_kernel, dim=count, inputs=[self.surface, self.profiles, self.mm_per_unit],
+                  outputs=[self.self_energy])
+        self.grid = wp.HashGrid(GRID_DIM, GRID_DIM, GRID_DIM)
+        self.grid.build(self.mesh.points, cutoff * self.max_range_mm / self.mm_per_unit)
+
+    def irradiance(self, lights) -> wp.array:
+        """E_j (N vec3) from :class:`~subedit.render.lights.Emitters` or scene lights (module notes, step 2)."""
+        em = lights if isinstance(lights, Emitters) else emitters(lights)
+        with wp.ScopedDevice(self.dev):
+            out = wp.zeros(len(self.points), dtype=wp.vec3)
+            wp.launch(kernels.irradiance_kernel, dim=len(self.points),
+                      inputs=[self.surface, _emitter_arrays(em), 1.0e3 * max(self.points.size, 1e-12)],
+                      outputs=[out])
+        return out
+
+    def scatter(self, e) -> tuple[wp.array, wp.array]:
+        """B (N vec3) from the irradiance ``e`` (a device array or (N, 3) numpy) and each point's pair count."""
+        if self.grid is None:
+            raise InputError("scatter needs the points' materials")
+        with wp.ScopedDevice(self.dev):
+            e = e if isinstance(e, wp.array) else _vec3(e)
+            out = wp.zeros(len(self.points), dtype=wp.vec3)
+            pairs = wp.zeros(len(self.points), dtype=wp.int32)
+            wp.launch(kernels.scatter_kernel, dim=len(self.points),
+                      inputs=[self.grid.id, self.surface, self.profiles, self.radius, self.self_energy,
+                              self.mm_per_unit, e],
+                      outputs=[out, pairs])
+        return out, pairs
+
+    def camera(self, b, camera, width: int, height: int, targets: SpecularTargets | None = None,
+               env: Environment | None = None, background: bool = True) -> tuple[wp.array, wp.array]:
+        """Radiance (H*W vec3, row-major from the top-left pixel) and alpha of ``camera`` (a
+        :class:`subedit.usd.scene.Camera`) from the points' ``b`` (module notes, step 4)."""
+        targets = targets if targets is not None else specular_targets([])
+        count = width * height
+        with wp.ScopedDevice(self.dev):
+            b = b if isinstance(b, wp.array) else _vec3(b)
+            out = wp.zeros(count, dtype=wp.vec3)
+            alpha = wp.zeros(count, dtype=wp.float32)
+            wp.launch(kernels.camera_kernel, dim=count,
+                      inputs=[self.surface, b, _camera_view(camera, width, height), _target_arrays(targets),
+                              _dome_map(env, background)],
+                      outputs=[out, alpha])
+        return out, alpha
+
+
+def irradiance(points: ShadingPoints, lights, device: str = "cpu",
+               materials: list[SubEditMaterial] | None = None) -> np.ndarray:
+    """Irradiance ``E_j`` (N, 3) of every shading point (module notes, step 2). ``lights`` are
+    :class:`subedit.render.lights.Emitters` or :class:`subedit.usd.scene.Light` (turned into emitters
+    with the default sample counts). The Fresnel factor uses each point's material ``ior``
+    (index-matched when ``materials`` is None)."""
+    return DeviceScene(points, materials, 1.0, device, profiles=False).irradiance(lights).numpy()
+
+
+def scatter(points: ShadingPoints, e: np.ndarray, materials: list[SubEditMaterial], device: str = "cpu",
+            meters_per_unit: float = 0.01, cutoff: float = 1.0) -> np.ndarray:
+    """Exitant radiance ``B`` (N, 3) at normal exitance (module notes, step 3) from the irradiance
+    ``e`` (N, 3); ``materials[k]`` is the material of ``points.material_paths[k]``. ``cutoff`` as in
+    :class:`DeviceScene`."""
+    return DeviceScene(points, materials, meters_per_unit, device, cutoff).scatter(e)[0].numpy()
+
+
+def camera_pass(points: ShadingPoints, b: np.ndarray, camera, width: int, height: int,
+                materials: list[SubEditMaterial] | None = None, targets: SpecularTargets | None = None,
+                env: Environment | None = None, background: bool = True, device: str = "cpu") -> Image:
+    """The image of ``camera`` at ``width x height`` from the shading points' radiance ``b`` (N, 3)
+    (module notes, step 4); ``targets`` and ``env`` are what mirror rays (``ior > 1``) and missed
+    rays see; ``materials`` give the ``ior``."""
+    ds = DeviceScene(points, materials, 1.0, device, profiles=False)
+    rgb, alpha = ds.camera(b, camera, width, height, targets, env, background)
+    return Image.from_device(rgb, alpha, width, height)
