@@ -278,8 +278,8 @@ def _camera(stage, path, eye, rotate_x=0.0, ortho=False, clip=(0.1, 1000.0), ape
 
 
 def _plane_hits(camera: scene.Camera, w: int, h: int, lo: float, hi: float):
-    """Where scene.Camera.rays meet the plane z = 0 and whether inside [lo, hi]^2 (the reference)."""
-    org, d = camera.rays(w, h)
+    """Where probes.camera_rays meet the plane z = 0 and whether inside [lo, hi]^2 (the reference)."""
+    org, d = probes.camera_rays(camera, w, h)
     t = -org[:, 2] / d[:, 2]
     p = org + t[:, None] * d
     inside = (t > 0) & np.all((p[:, :2] > lo) & (p[:, :2] < hi), axis=1)
@@ -288,7 +288,7 @@ def _plane_hits(camera: scene.Camera, w: int, h: int, lo: float, hi: float):
 
 @pytest.mark.parametrize("ortho", [False, True], ids=["perspective", "orthographic"])
 def test_camera_rays_and_interpolation(ortho):
-    """The kernel's pixel rays are scene.Camera.rays (hit mask of a tilted view onto a plane,
+    """The kernel's pixel rays are probes.camera_rays (hit mask of a tilted view onto a plane,
     pixels off the plane's border by float32 rounding excepted), and B is interpolated
     linearly: with B = x + 2 y on the vertices, an index-matched surface shows x + 2 y of the
     hit point (exact for a linear function on planar triangles, float32 rounding aside)."""

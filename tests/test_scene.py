@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade, Vt
 from subedit.errors import InputError
+from subedit.testing import probes
 from subedit.usd import scene
 
 QUAD = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
@@ -271,7 +272,7 @@ def test_perspective_camera_rays_match_aperture_geometry_and_gf_frustum():
     assert (c.focal_length, c.horizontal_aperture, c.vertical_aperture) == (50, 36, 24)
     np.testing.assert_allclose(c.clipping_range, (0.1, 100), rtol=1e-6)
     w, h = 5, 3
-    org, dirs = c.rays(w, h)
+    org, dirs = probes.camera_rays(c, w, h)
     assert org.shape == (15, 3) and dirs.shape == (15, 3)
     np.testing.assert_allclose(np.linalg.norm(dirs, axis=1), 1, atol=1e-12)
     rot = c.transform[:3, :3]
@@ -301,7 +302,7 @@ def test_orthographic_camera_rays_are_parallel_on_the_aperture_window():
     cam.CreateClippingRangeAttr(Gf.Vec2f(1, 10))
     c = scene.load_scene(stage).camera
     assert c.projection == "orthographic"
-    org, dirs = c.rays(5, 3)
+    org, dirs = probes.camera_rays(c, 5, 3)
     np.testing.assert_allclose(dirs, np.tile([0, 0, -1], (15, 1)), atol=1e-12)
     # origins on the camera plane, window = aperture * 0.1 scene units
     np.testing.assert_allclose(org[0], [-0.8, 2 / 3 * 0.5, 5], atol=1e-6)

@@ -26,7 +26,7 @@ Conventions
   the render settings' ``includedPurposes``/``materialBindingPurposes``, subdivision (meshes are
   used as their control cage), motion blur.
 * Lights: see :class:`Light` for the units of ``emission`` per kind.
-* Cameras: :class:`Camera` wraps ``Gf.Camera`` / ``Gf.Frustum``; rays run along
+* Cameras: :class:`Camera` wraps ``Gf.Camera`` / ``Gf.Frustum``; the renderer's pixel rays run along
   ``Gf.Frustum.ComputePickRay``'s, from the eye (or the camera plane when orthographic).
 """
 
@@ -40,7 +40,7 @@ import numpy as np
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux, UsdRender, UsdShade
 
 from ..errors import InputError
-from .geometry import Mesh, matrix, normalise, read_mesh, transform_points
+from .geometry import Mesh, matrix, normalise, read_mesh
 from .stage_io import open_stage
 
 DEFAULT_TIME = Usd.TimeCode.Default()
@@ -225,35 +225,6 @@ class Camera:
         half = np.array([w, h]) / 2
         frustum.SetWindow(Gf.Range2d(Gf.Vec2d(*(centre - half)), Gf.Vec2d(*(centre + half))))
         return replace(self, frustum=frustum)
-
-    def rays(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
-        """World-space rays through the pixel centres of a ``width x height`` image, row-major
-        from the top-left pixel (image y down): origins (H*W, 3) and unit directions (H*W, 3).
-        Directions are those of ``frustum.ComputePickRay(ndc)`` with
-        ``ndc = (2 (i + 0.5) / W - 1, 1 - 2 (j + 0.5) / H)`` and each ray lies on the pick ray's
-        line, but the origin is the eye (perspective) or the point on the camera's z = 0 plane
-        (orthographic), not Gf's start point pushed ``near`` along the ray: the renderer clips
-        with ``clipping_range`` itself (the view-space depth of a hit is ``t * -d_view.z``).
-        The frustum window is stretched to the image: conform it first (:meth:`conformed`)."""
-        fr = self.frustum
-        win = fr.GetWindow()
-        lo, hi = np.array(win.GetMin()), np.array(win.GetMax())
-        i = (np.arange(width) + 0.5) / width
-        j = (np.arange(height) + 0.5) / height
-        x = lo[0] + i * (hi[0] - lo[0])
-        y = hi[1] - j * (hi[1] - lo[1])
-        xx, yy = np.meshgrid(x, y)  # (H, W)
-        n = xx.size
-        view_inv = matrix(fr.ComputeViewInverse())
-        if fr.GetProjectionType() == Gf.Frustum.Perspective:
-            local_dir = np.stack([xx.ravel(), yy.ravel(), -np.ones(n)], axis=1)
-            local_org = np.zeros((n, 3))
-        else:
-            local_dir = np.tile([0.0, 0.0, -1.0], (n, 1))
-            local_org = np.stack([xx.ravel(), yy.ravel(), np.zeros(n)], axis=1)
-        origins = transform_points(local_org, view_inv)
-        directions = normalise(local_dir @ view_inv[:3, :3])
-        return origins, directions
 
 
 def read_camera(prim: Usd.Prim, time=DEFAULT_TIME) -> Camera:
