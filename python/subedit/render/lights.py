@@ -1,4 +1,4 @@
-"""UsdLux lights (:class:`subedit.scene.Light`) as what the renderer's kernels evaluate.
+"""UsdLux lights (:class:`subedit.usd.scene.Light`) as what the renderer's kernels evaluate.
 
 Irradiance (DESIGN.md section 5 step 2) needs ``E = int L V cos`` at every shading point. Each
 light becomes a fixed, deterministic set of **emitters**, so the irradiance kernel is one loop
@@ -43,7 +43,7 @@ DISC, SPHERE, RECT = 0, 1, 2
 ENVIRONMENT_WIDTH = 1024
 
 
-@dataclass
+@dataclass(frozen=True)
 class Emitters:
     """Emitter arrays for the irradiance kernel (float32, one row per emitter).
 
@@ -61,7 +61,7 @@ class Emitters:
         return len(self.kind)
 
 
-@dataclass
+@dataclass(frozen=True)
 class SpecularTargets:
     """Lights a mirror ray can see: ``kind`` (M,), ``centre`` (M, 3) (direction towards a sun disc),
     ``u``/``v`` (M, 3) a rectangle's half-extent vectors, ``param`` (M,) cos of a disc's half angle or
@@ -75,7 +75,7 @@ class SpecularTargets:
     radiance: np.ndarray
 
 
-@dataclass
+@dataclass(frozen=True)
 class Environment:
     """The dome seen along rays: ``image`` (H, W, 3) radiance (texture times emission) and
     ``world_to_dome`` (3, 3) rotating world directions (row vectors) into the dome's frame."""
@@ -220,9 +220,13 @@ def emitters(lights, dome_samples: int = 128, area_samples: int = 16) -> Emitter
             radiance = dome_radiance(lt, up, texels=dome_samples)
             add(DIRECTIONAL, -up, (0.0, 0.0, 0.0), radiance * (4.0 * math.pi / dome_samples))
     if not kind:
-        return Emitters(np.zeros(0, np.int32), *(np.zeros((0, 3), np.float32) for _ in range(3)))
-    return Emitters(np.concatenate(kind), *(np.ascontiguousarray(np.concatenate(a), np.float32)
-                                            for a in (where, normal, emission)))
+        none = np.zeros((0, 3), np.float32)
+        return Emitters(kind=np.zeros(0, np.int32), where=none, normal=none, emission=none)
+
+    def rows(parts: list) -> np.ndarray:
+        return np.ascontiguousarray(np.concatenate(parts), np.float32)
+
+    return Emitters(kind=np.concatenate(kind), where=rows(where), normal=rows(normal), emission=rows(emission))
 
 
 def specular_targets(lights) -> SpecularTargets:
@@ -242,12 +246,13 @@ def specular_targets(lights) -> SpecularTargets:
             mean = read_texture(lt.texture).reshape(-1, 3).mean(axis=0) if lt.texture else np.ones(3)
             rows.append((RECT, lt.position, m[0, :3] * lt.width / 2, m[1, :3] * lt.height / 2, 0.0,
                          lt.emission * mean))
-    if not rows:
-        z3 = np.zeros((0, 3), np.float32)
-        return SpecularTargets(np.zeros(0, np.int32), z3, z3, z3, np.zeros(0, np.float32), z3)
-    cols = list(zip(*rows, strict=True))
-    return SpecularTargets(np.array(cols[0], np.int32), *(np.array(c, np.float32).reshape(-1, 3) for c in cols[1:4]),
-                           np.array(cols[4], np.float32), np.array(cols[5], np.float32).reshape(-1, 3))
+    kind, centre, u, v, param, radiance = zip(*rows, strict=True) if rows else ((),) * 6
+
+    def vec3(col: tuple) -> np.ndarray:
+        return np.array(col, np.float32).reshape(-1, 3)
+
+    return SpecularTargets(kind=np.array(kind, np.int32), centre=vec3(centre), u=vec3(u), v=vec3(v),
+                           param=np.array(param, np.float32), radiance=vec3(radiance))
 
 
 def environment(lights, max_width: int = ENVIRONMENT_WIDTH) -> Environment | None:
@@ -262,4 +267,5 @@ def environment(lights, max_width: int = ENVIRONMENT_WIDTH) -> Environment | Non
         image = read_texture(dome.texture, w, h) * dome.emission.astype(np.float32)
     else:
         image = np.broadcast_to(dome.emission.astype(np.float32), (1, 2, 3)).copy()
-    return Environment(np.ascontiguousarray(image, np.float32), _rotation(dome.transform).T.astype(np.float32))
+    return Environment(image=np.ascontiguousarray(image, np.float32),
+                       world_to_dome=_rotation(dome.transform).T.astype(np.float32))

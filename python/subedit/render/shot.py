@@ -18,7 +18,7 @@ from __future__ import annotations
 import os
 import time as _time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from pxr import Usd
@@ -58,9 +58,10 @@ class RenderOptions:
     background: bool = True
 
 
-@dataclass
+@dataclass(frozen=True)
 class Frame:
-    """One rendered frame: the image, what it was rendered from, and what it cost."""
+    """One rendered frame: the image, what it was rendered from, and what it cost (``seconds`` per
+    pass of :data:`PASSES`; :func:`render_frames` adds ``scene`` and ``total``)."""
 
     time: float | None
     image: Image
@@ -195,9 +196,8 @@ def render_frames(path: str | os.PathLike, frames: list[float | None], prims: li
         load = _time.perf_counter() - t0
         report = (lambda done, total, f=f: progress(f, done, total)) if progress else None
         frame = render_scene(sc, options, cache, report, f)
-        frame.seconds = {"scene": load, **frame.seconds}
-        frame.seconds["total"] = sum(frame.seconds.values())
-        yield frame
+        seconds = {"scene": load, **frame.seconds}
+        yield replace(frame, seconds={**seconds, "total": sum(seconds.values())})
 
 
 def stage_frame_range(path: str | os.PathLike) -> tuple[float, float] | None:
