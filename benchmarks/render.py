@@ -35,6 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 from pxr import Gf, Usd, UsdGeom, UsdLux  # noqa: E402
 from subedit.kernels.device import resolve_device, wp  # noqa: E402
 from subedit.model import analytic  # noqa: E402
+from subedit.model.material import EDGE_FRACTION  # noqa: E402
 from subedit.render import lights  # noqa: E402
 from subedit.render.passes import DeviceScene  # noqa: E402
 from subedit.render.points import shading_points  # noqa: E402
@@ -109,7 +110,7 @@ def setup(stage: Usd.Stage, device: str, cutoff: float = 1.0):
 
 def speed(points: int, device: str, width: int, height: int, repeats: int) -> list[dict]:
     material = wax()
-    spacing = material.EDGE_FRACTION * float(material.range.min())
+    spacing = EDGE_FRACTION * float(material.range.min())
     count = int(round(math.sqrt(points)))
     rows = []
     for dome in (False, True):
@@ -163,7 +164,7 @@ def accuracy(device: str) -> dict:
 
     record = {"device": device, "reference": {"spacing_mm": ref_spacing, "points": ref_points, "frame_s": ref_time},
               "density": [], "cutoff": []}
-    for fraction in (1.5, 1.0, 0.75, material.EDGE_FRACTION, 0.35, 0.25, 0.15):
+    for fraction in (1.5, 1.0, 0.75, EDGE_FRACTION, 0.35, 0.25, 0.15):
         img, _, t, n = render_image(stage_at(fraction * smallest), device, 1.0, width, height)
         record["density"].append({"edge_over_range": fraction, "points": n, "frame_s": t, "error": error(img)})
         print(f"density: edge {fraction:5.2f} x smallest range  {n:>7,d} points  frame {t * 1e3:8.1f} ms  "
