@@ -50,3 +50,13 @@ def test_demo_chain_runs_end_to_end_at_a_tiny_size(tmp_path):
     assert before.shape == (48, 64, 3) and before.max() > 0
     assert np.abs(after - before).max() > 0.01 * before.max()
     assert 0 < np.abs(review - before).sum() < np.abs(after - before).sum()
+
+
+def test_input_errors_are_value_errors():
+    """Callers that catch ValueError for bad arguments catch the library's InputError too."""
+    import pytest
+    from subedit.errors import InputError, SubEditError
+
+    with pytest.raises(ValueError, match="bad value"):
+        raise InputError("bad value")
+    assert issubclass(InputError, SubEditError)
