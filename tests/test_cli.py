@@ -2,8 +2,14 @@
 
 from __future__ import annotations
 
+import argparse
+import pickle
 import subprocess
 import sys
+
+import pytest
+from subedit.errors import InputError, OptionError, SubEditError
+from subedit_tools import cli
 
 from .conftest import REPO, run_subedit
 
@@ -54,9 +60,22 @@ def test_demo_chain_runs_end_to_end_at_a_tiny_size(tmp_path):
 
 def test_input_errors_are_value_errors():
     """Callers that catch ValueError for bad arguments catch the library's InputError too."""
-    import pytest
-    from subedit.errors import InputError, SubEditError
-
     with pytest.raises(ValueError, match="bad value"):
         raise InputError("bad value")
     assert issubclass(InputError, SubEditError)
+
+
+def test_option_errors_are_named_by_their_flag():
+    """The library names an option by its field; the tool names it by the flag whose dest it is."""
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--lambda", dest="lam", type=float)
+    parser.add_argument("--max-radius", type=float)
+    flags = cli.option_flags(parser)
+    assert flags == {"help": "--help", "lam": "--lambda", "max_radius": "--max-radius"}
+    error = OptionError("lam", -1.0, "must be >= 0")
+    assert str(error) == "lam -1.0: must be >= 0"
+    assert cli.error_message(error, flags) == "--lambda -1.0: must be >= 0"
+    assert cli.error_message(OptionError("tol", 2.0, "must lie in (0, 1)"), flags) == "tol 2.0: must lie in (0, 1)"
+    assert cli.error_message(InputError("x.usda: not found"), flags) == "x.usda: not found"
+    copy = pickle.loads(pickle.dumps(error))
+    assert (copy.option, copy.value, copy.problem, str(copy)) == ("lam", -1.0, "must be >= 0", str(error))

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 from subedit import capture, fit
+from subedit.errors import OptionError
 from subedit.fit import reference as reference
 from subedit.fit import solver
 from subedit.model import analytic, profile
@@ -195,6 +196,21 @@ def test_cli_rejects_bad_options(tmp_path, truth, args, message):
     result = run_subedit("fit", tmp_path / "cap", "-o", tmp_path / "x.usda", *args)
     assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr
     assert not (tmp_path / "x.usda").exists()
+
+
+@pytest.mark.parametrize("options,field", [
+    ({"segments": 1}, "segments"), ({"lam": -1.0}, "lam"), ({"max_radius": 0.0}, "max_radius"),
+    ({"weights": "poisson"}, "weights"), ({"tol": 1.0}, "tol"), ({"max_iters": -1}, "max_iters"),
+])
+def test_options_name_the_field_not_a_flag(options, field):
+    with pytest.raises(OptionError) as info:
+        fit.FitOptions(**options).check()
+    assert info.value.option == field and str(info.value).startswith(f"{field} ") and "--" not in str(info.value)
+
+
+def test_a_radius_beyond_the_capture_names_the_option(exact):
+    with pytest.raises(OptionError, match=r"max_radius 99.0: exceeds the capture's"):
+        fit.restrict_radius(exact, 99.0)
 
 
 def test_cli_missing_capture(tmp_path):

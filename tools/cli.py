@@ -1,7 +1,8 @@
-"""What every verb shares: the error convention, exit codes and JSON output."""
+"""What every verb shares: the error convention, exit codes, JSON output and option flags."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 from collections.abc import Callable, Iterator
@@ -26,6 +27,21 @@ def fail(verb: str, message: str) -> int:
     """Print the one-line error for unusable input and return exit code 2."""
     print(f"subedit {verb}: error: {message}", file=sys.stderr)
     return EXIT_BAD_INPUT
+
+
+def option_flags(parser: argparse.ArgumentParser) -> dict[str, str]:
+    """Each optional argument's ``dest`` and its long flag (``lam``: ``--lambda``), to name options in errors."""
+    # argparse has no public accessor for a parser's arguments; _actions is what its help formatter reads.
+    return {action.dest: max(action.option_strings, key=len) for action in parser._actions if action.option_strings}
+
+
+def error_message(exc: Exception, flags: dict[str, str]) -> str:
+    """The library's message for the user: an option the library names by its field is named by its flag."""
+    from subedit.errors import OptionError
+
+    if isinstance(exc, OptionError) and exc.option in flags:
+        return exc.renamed(flags[exc.option])
+    return str(exc)
 
 
 def print_json(value) -> None:

@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from . import bake, check, edit, edits_list, fit, mesh, render, simulate
-from .cli import EXIT_CODES_HELP, EXIT_INTERRUPTED, fail
+from .cli import EXIT_CODES_HELP, EXIT_INTERRUPTED, error_message, fail, option_flags
 
 VERBS = (simulate, fit, edit, edits_list, bake, mesh, render, check)
 
@@ -27,7 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
         sub = verbs.add_parser(module.NAME, parents=[common], help=module.HELP, description=module.DESCRIPTION,
                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EXIT_CODES_HELP)
         module.add_arguments(sub)
-        sub.set_defaults(run=module.run)
+        sub.set_defaults(run=module.run, flags=option_flags(sub))
     return parser
 
 
@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     except SubEditError as exc:
         if args.debug:
             raise
-        return fail(args.verb, str(exc))
+        return fail(args.verb, error_message(exc, args.flags))
     except KeyboardInterrupt:
         print(f"subedit {args.verb}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -18,7 +18,7 @@ import numpy as np
 from scipy.ndimage import distance_transform_edt
 
 from .. import capture
-from ..errors import InputError
+from ..errors import InputError, OptionError
 from ..model import profile
 from ..model.material import SubEditMaterial
 from ..model.stencil import StencilTensor
@@ -44,17 +44,19 @@ class FitOptions:
     min_pairs: int | None = None      # per point and channel; default: segments + 1
 
     def check(self) -> None:
-        """Reject settings that cannot work, naming the option."""
+        """Reject settings that cannot work: :class:`OptionError` names the field and the problem."""
         if self.segments < 2:
-            raise InputError(f"--segments {self.segments}: need at least 2")
+            raise OptionError("segments", self.segments, "need at least 2")
         if self.lam < 0:
-            raise InputError(f"--lambda {self.lam}: must be >= 0")
+            raise OptionError("lam", self.lam, "must be >= 0")
         if self.max_radius is not None and self.max_radius <= 0:
-            raise InputError(f"--max-radius {self.max_radius}: must be positive")
+            raise OptionError("max_radius", self.max_radius, "must be positive")
         if self.weights not in WEIGHTS:
-            raise InputError(f"--weights {self.weights!r}: expected one of {', '.join(WEIGHTS)}")
-        if not (0 < self.tol < 1) or self.max_iters < 0:
-            raise InputError("--tol must lie in (0, 1) and --max-iters be >= 0")
+            raise OptionError("weights", self.weights, f"expected one of {', '.join(WEIGHTS)}")
+        if not 0 < self.tol < 1:
+            raise OptionError("tol", self.tol, "must lie in (0, 1)")
+        if self.max_iters < 0:
+            raise OptionError("max_iters", self.max_iters, "must be >= 0")
 
 
 @dataclass
@@ -93,7 +95,7 @@ class FitResult:
 def restrict_radius(tensor: StencilTensor, max_radius: float) -> StencilTensor:
     """The tensor with only the stencil entries within ``max_radius`` mm (a smaller fit radius)."""
     if max_radius > tensor.max_radius_mm * (1 + 1e-9):
-        raise InputError(f"--max-radius {max_radius} mm exceeds the capture's {tensor.max_radius_mm} mm")
+        raise OptionError("max_radius", max_radius, f"exceeds the capture's {tensor.max_radius_mm} mm")
     keep = tensor.radii_mm <= max_radius * (1 + 1e-9)
     return StencilTensor(tensor.width, tensor.height, tensor.pixel_pitch_mm, max_radius,
                                  tensor.offsets[keep], tensor.radii_mm[keep], tensor.rd[:, keep],
@@ -206,7 +208,7 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     span = 2 * rs / tensor.pixel_pitch_mm
     if min(tensor.width, tensor.height) < span:
         notes.append(f"the sample ({tensor.width}x{tensor.height} px) is narrower than 2 rs = {span:.0f} px: "
-                     "profiles at the largest radii rest on few pairs; consider --max-radius")
+                     "profiles at the largest radii rest on few pairs; consider a smaller fit radius rs")
     return FitResult(material, error_map.reshape(tensor.height, tensor.width), error, model_error,
                      result.iterations, result.residual, result.converged, seconds, setup, prep,
                      int((~supported).sum()), tensor.num_points, tensor.num_offsets, str(system.device), phat,

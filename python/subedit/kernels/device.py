@@ -11,7 +11,7 @@ from contextlib import contextmanager
 
 import warp as wp
 
-from ..errors import InputError
+from ..errors import OptionError
 
 # Warp's init banner and module-load lines go to stdout, which --json output owns.
 wp.config.log_level = wp.LOG_WARNING
@@ -33,7 +33,7 @@ def _native_stderr_silenced():
 
 
 def resolve_device(name: str = "cpu") -> wp.context.Device:
-    """The Warp device called ``name`` (``cpu``, ``cuda`` or ``cuda:N``); :class:`InputError` if absent."""
+    """The Warp device called ``name`` (``cpu``, ``cuda`` or ``cuda:N``); :class:`OptionError` if absent."""
     global _initialized
     if not _initialized:
         if name == "cpu":
@@ -43,9 +43,9 @@ def resolve_device(name: str = "cpu") -> wp.context.Device:
             wp.init()
         _initialized = True
     if name.startswith("cuda") and not wp.is_cuda_available():
-        raise InputError(f"Warp device {name!r} is not available here (no CUDA driver or GPU; use --device cpu)")
+        raise OptionError("device", name, "Warp device not available here (no CUDA driver or GPU: use 'cpu')")
     try:
         return wp.get_device(name)
     except (RuntimeError, ValueError) as exc:
         known = ", ".join(d.alias for d in wp.get_devices())
-        raise InputError(f"Warp device {name!r} is not available here (available: {known})") from exc
+        raise OptionError("device", name, f"Warp device not available here (available: {known})") from exc
