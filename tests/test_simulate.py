@@ -7,8 +7,9 @@ import json
 import numpy as np
 import pytest
 from subedit import capture
-from subedit.errors import InputError
+from subedit.errors import InputError, OptionError
 from subedit.simulate import montecarlo, volumes
+from subedit_tools.simulate import parse_settings
 
 from .conftest import run_subedit
 
@@ -44,7 +45,7 @@ def test_library_volumes_hold_their_constituents():
 
 
 def test_settings_override_coefficients():
-    settings = volumes.parse_settings(["sigma_s=1,2,3", "sigma_a=0.1", "g=0.5", "ior=1.3", "depth=4"])
+    settings = parse_settings(["sigma_s=1,2,3", "sigma_a=0.1", "g=0.5", "ior=1.3", "depth=4"])
     volume = volumes.library_entry("homogeneous").volume(4, 4, settings=settings)
     assert np.allclose(volume.sigma_s[0, 0, 0], [1, 2, 3]) and np.allclose(volume.sigma_a[0, 0, 0], 0.1)
     assert (volume.g, volume.ior, volume.depth) == (0.5, 1.3, pytest.approx(4.0))
@@ -52,11 +53,20 @@ def test_settings_override_coefficients():
 
 @pytest.mark.parametrize("pairs,message", [
     (["colour=1"], "KEY one of"), (["sigma_s=a"], "not a number"), (["sigma_a=1,2"], "one or three"),
-    (["g=0.1,0.2"], "one value"), (["depth=0"], "positive"), (["ior"], "KEY=VALUE"),
+    (["g=0.1,0.2"], "one value"), (["depth=0"], "'depth=0': must be positive"), (["ior"], "KEY=VALUE"),
+    (["sigma_a=-1"], "'sigma_a=-1': needs three finite non-negative"),
 ])
 def test_bad_settings_are_rejected(pairs, message):
     with pytest.raises(InputError, match=message):
-        volumes.parse_settings(pairs)
+        parse_settings(pairs)
+
+
+@pytest.mark.parametrize("values,field", [({"depth": 0.0}, "depth"), ({"sigma_s": (1.0, -1.0, 1.0)}, "sigma_s"),
+                                          ({"sigma_a": (1.0, 2.0)}, "sigma_a")])
+def test_settings_name_the_bad_setting(values, field):
+    with pytest.raises(OptionError) as info:
+        volumes.Settings(**values)
+    assert info.value.option == field and "--" not in str(info.value)
 
 
 def test_unknown_material_lists_the_library():

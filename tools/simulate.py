@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import re
+from typing import TYPE_CHECKING
 
 from .cli import EXIT_OK, print_json, progress_bar
+
+if TYPE_CHECKING:
+    from subedit.simulate.volumes import Settings
 
 NAME = "simulate"
 HELP = "simulate a capture of a library material with the Monte Carlo slab simulator"
@@ -29,6 +34,47 @@ def beams_spec(text: str) -> str:
     if text in ("all", "center") or re.fullmatch(r"stride:[1-9]\d*", text):
         return text
     raise argparse.ArgumentTypeError(f"{text!r}: expected all, center or stride:S")
+
+
+#: ``--set`` keys that take one value or three (R,G,B); the other settings take one.
+COEFFICIENTS = ("sigma_s", "sigma_a")
+
+
+def _setting(pair: str, keys: tuple[str, ...]) -> tuple[str, float | tuple[float, ...]]:
+    """One ``KEY=VALUE`` of ``--set``: the key and its number, or three for a coefficient."""
+    from subedit.errors import InputError
+
+    key, sep, text = pair.partition("=")
+    key = key.strip()
+    if not sep or key not in keys:
+        raise InputError(f"--set {pair!r}: expected KEY=VALUE with KEY one of {', '.join(keys)}")
+    try:
+        numbers = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise InputError(f"--set {pair!r}: {text!r} is not a number") from None
+    if key in COEFFICIENTS:
+        if len(numbers) not in (1, 3):
+            raise InputError(f"--set {pair!r}: give one or three non-negative values (1/mm)")
+        return key, numbers * 3 if len(numbers) == 1 else numbers
+    if len(numbers) != 1:
+        raise InputError(f"--set {pair!r}: give one value")
+    return key, numbers[0]
+
+
+def parse_settings(pairs: list[str]) -> Settings:
+    """The :class:`~subedit.simulate.volumes.Settings` of ``--set KEY=VALUE`` arguments (a later key wins)."""
+    from subedit.errors import InputError, OptionError
+    from subedit.simulate import volumes
+
+    keys = tuple(f.name for f in dataclasses.fields(volumes.Settings))
+    values, given = {}, {}
+    for pair in pairs:
+        key, value = _setting(pair, keys)
+        values[key], given[key] = value, pair
+    try:
+        return volumes.Settings(**values)
+    except OptionError as exc:  # the library names the setting; name the argument that gave it
+        raise InputError(f"--set {given[exc.option]!r}: {exc.problem}") from None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -61,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
     max_radius = args.max_radius or entry.max_radius
     if pitch <= 0 or max_radius <= 0 or args.photons < 1:
         raise InputError("--pitch and --max-radius must be positive and --photons at least 1")
-    settings = volumes.parse_settings(args.set)
+    settings = parse_settings(args.set)
     volume = entry.volume(width, height, pitch, settings)
     provenance = {"material": entry.name, "settings": {k: v for k, v in vars(settings).items() if v is not None}}
     with progress_bar(f"simulate {entry.name}", "image") as progress:

@@ -15,13 +15,14 @@ that profiles fall to 1e-4 of their peak within a few millimetres, like wax and 
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from ..errors import InputError
+from ..errors import InputError, OptionError
 from ..model.media import (  # noqa: F401  (the library's media, re-exported)
     BLUE_WAX,
     GREEN_MARBLE,
@@ -81,7 +82,11 @@ class Volume:
 
 @dataclass(frozen=True)
 class Settings:
-    """Overrides from ``--set KEY=VALUE``: the base medium's coefficients, g, ior, depth (mm)."""
+    """Overrides of a library sample: the base medium's coefficients (1/mm, R, G, B), g, ior, depth (mm).
+
+    Values that cannot describe a slab raise :class:`OptionError` naming the setting; ``g`` and
+    ``ior`` are checked where the :class:`Volume` is built.
+    """
 
     sigma_s: RGB | None = None
     sigma_a: RGB | None = None
@@ -89,37 +94,17 @@ class Settings:
     ior: float | None = None
     depth: float | None = None
 
+    def __post_init__(self) -> None:
+        for name in ("sigma_s", "sigma_a"):
+            value = getattr(self, name)
+            if value is not None and (len(value) != 3 or not all(math.isfinite(v) and v >= 0 for v in value)):
+                raise OptionError(name, value, "needs three finite non-negative values (R, G, B; 1/mm)")
+        if self.depth is not None and not self.depth > 0:
+            raise OptionError("depth", self.depth, "must be positive (mm)")
+
     def base(self, medium: Medium) -> Medium:
         """``medium`` with the overridden coefficients."""
         return Medium(sigma_s=self.sigma_s or medium.sigma_s, sigma_a=self.sigma_a or medium.sigma_a)
-
-
-SETTING_KEYS = ("sigma_s", "sigma_a", "g", "ior", "depth")
-
-
-def parse_settings(pairs: list[str]) -> Settings:
-    """Parse ``KEY=VALUE`` strings; coefficients take one value or three comma-separated (R,G,B)."""
-    values: dict = {}
-    for pair in pairs:
-        key, sep, text = pair.partition("=")
-        key = key.strip()
-        if not sep or key not in SETTING_KEYS:
-            raise InputError(f"--set {pair!r}: expected KEY=VALUE with KEY one of {', '.join(SETTING_KEYS)}")
-        try:
-            numbers = [float(v) for v in text.split(",")]
-        except ValueError:
-            raise InputError(f"--set {pair!r}: {text!r} is not a number") from None
-        if key in ("sigma_s", "sigma_a"):
-            if len(numbers) not in (1, 3) or min(numbers) < 0:
-                raise InputError(f"--set {pair!r}: give one or three non-negative values (1/mm)")
-            values[key] = tuple(numbers * 3 if len(numbers) == 1 else numbers)
-        else:
-            if len(numbers) != 1:
-                raise InputError(f"--set {pair!r}: give one value")
-            values[key] = numbers[0]
-    if values.get("depth", 1.0) <= 0:
-        raise InputError("--set depth: must be positive (mm)")
-    return Settings(**values)
 
 
 def _fill(mask: np.ndarray, media: list[Medium]) -> tuple[np.ndarray, np.ndarray]:
