@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import pickle
 import subprocess
 import sys
@@ -79,3 +80,30 @@ def test_option_errors_are_named_by_their_flag():
     assert cli.error_message(InputError("x.usda: not found"), flags) == "x.usda: not found"
     copy = pickle.loads(pickle.dumps(error))
     assert (copy.option, copy.value, copy.problem, str(copy)) == ("lam", -1.0, "must be >= 0", str(error))
+
+
+def test_the_library_leaves_process_wide_settings_alone():
+    """Importing the Warp and pymeshlab users changes neither Warp's log level nor file descriptors."""
+    code = ("import os, warp as wp; level = wp.config.log_level; fds = (os.fstat(1), os.fstat(2)); "
+            "import subedit.kernels.device, subedit.mesh.prep, subedit.fit, subedit.simulate.montecarlo; "
+            "print(wp.config.log_level == level, (os.fstat(1), os.fstat(2)) == fds)")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert result.stdout.split() == ["True", "True"]
+
+
+def test_native_stdout_goes_to_stderr_for_the_block(capfd):
+    print("before", flush=False)  # buffered: must come out before the switch, on stdout
+    with cli.native_stdout_to_stderr():
+        os.write(1, b"native\n")
+    os.write(1, b"after\n")
+    out, err = capfd.readouterr()
+    assert (out, err) == ("before\nafter\n", "native\n")
+
+
+def test_quiet_warp_sets_and_restores_the_log_level():
+    import warp as wp
+
+    level = wp.config.log_level
+    with cli.quiet_warp("cpu"):
+        assert wp.config.log_level == wp.LOG_WARNING
+    assert wp.config.log_level == level

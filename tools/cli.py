@@ -1,9 +1,13 @@
-"""What every verb shares: the error convention, exit codes, JSON output and option flags."""
+"""What every verb shares: the error convention, exit codes, JSON output, option flags, and the
+process-wide settings (native output, Warp's log level) that keep ``--json`` stdout clean."""
 
 from __future__ import annotations
 
 import argparse
+import ctypes
+import functools
 import json
+import os
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -68,3 +72,65 @@ def progress_bar(description: str, unit: str, enabled: bool = True) -> Iterator[
         yield update
     finally:
         bar.close()
+
+
+@contextmanager
+def native_output_to(fd: int, target: int) -> Iterator[None]:
+    """Point file descriptor ``fd`` at ``target`` for the block: what native code writes there moves too.
+
+    Python's and C's stdio buffers are flushed on both sides of the switch, so output written
+    before the block does not land inside it, nor the block's after it.
+    """
+    libc = ctypes.CDLL(None)
+
+    def flush() -> None:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        libc.fflush(None)
+
+    flush()
+    saved = os.dup(fd)
+    try:
+        os.dup2(target, fd)
+        yield
+    finally:
+        flush()
+        os.dup2(saved, fd)
+        os.close(saved)
+
+
+@contextmanager
+def native_stdout_to_stderr() -> Iterator[None]:
+    """What native code prints to stdout (MeshLab's filters: "Non Manifold Vertices") goes to stderr,
+    so stdout holds only the verb's own output (``--json``)."""
+    with native_output_to(1, 2):
+        yield
+
+
+@contextmanager
+def quiet_warp(device: str) -> Iterator[None]:
+    """Warp initialised for a verb: its info lines (init banner, module loads) off stdout, which
+    ``--json`` owns, and on ``cpu`` the "no CUDA driver" notice of GPU-less nodes discarded (a
+    ``cuda`` request keeps it: it says why that device is missing)."""
+    import warp as wp
+
+    level = wp.config.log_level
+    wp.config.log_level = wp.LOG_WARNING
+    try:
+        if device == "cpu":
+            with open(os.devnull, "w") as null, native_output_to(2, null.fileno()):
+                wp.init()
+        else:
+            wp.init()
+        yield
+    finally:
+        wp.config.log_level = level
+
+
+def uses_warp(run: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """A verb's ``run`` inside :func:`quiet_warp` for its ``--device``."""
+    @functools.wraps(run)
+    def quiet_run(args: argparse.Namespace) -> int:
+        with quiet_warp(args.device):
+            return run(args)
+    return quiet_run

@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from .cli import EXIT_OK, print_json, progress_bar
+from .cli import EXIT_OK, print_json, progress_bar, uses_warp
 
 NAME = "fit"
 HELP = "fit a capture into a SubEdit material (USD layer plus EXR textures)"
@@ -36,6 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
 
 
+@uses_warp
 def run(args: argparse.Namespace) -> int:
     from subedit import fit
     from subedit.usd import material_io

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .cli import EXIT_OK, print_json, progress_bar
+from .cli import EXIT_OK, native_stdout_to_stderr, print_json, progress_bar
 
 NAME = "mesh"
 HELP = "prepare an OBJ/PLY/STL mesh for rendering (clean, remesh, UVs) as a USD mesh layer"
@@ -44,10 +44,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from subedit.mesh import prep
 
-    with progress_bar("mesh", "step", enabled=not args.json) as progress:
+    with progress_bar("mesh", "step", enabled=not args.json) as progress, native_stdout_to_stderr():
         result = prep.prepare_mesh(args.input, args.output, edge_length_mm=args.edge_length,
-                                       material=args.for_material, uv=args.uv, units=args.units, progress=progress,
-                                       scale=args.scale)
+                                   material=args.for_material, uv=args.uv, units=args.units, progress=progress,
+                                   scale=args.scale)
     for note in result.warnings:
         print(f"subedit mesh: warning: {note}", file=sys.stderr)
     if args.json:

@@ -6,7 +6,7 @@ import argparse
 import sys
 from contextlib import ExitStack
 
-from .cli import EXIT_OK, print_json, progress_bar
+from .cli import EXIT_OK, print_json, progress_bar, uses_warp
 
 NAME = "render"
 HELP = "render a stage with its SubEdit materials (EXR, PNG or JPEG per frame)"
@@ -122,6 +122,7 @@ def _check_options(args: argparse.Namespace) -> None:
     images.resolve_display_view(args.display, args.view)
 
 
+@uses_warp
 def run(args: argparse.Namespace) -> int:
     from subedit.io import images
     from subedit.render import shot

@@ -7,7 +7,7 @@ import dataclasses
 import re
 from typing import TYPE_CHECKING
 
-from .cli import EXIT_OK, print_json, progress_bar
+from .cli import EXIT_OK, print_json, progress_bar, uses_warp
 
 if TYPE_CHECKING:
     from subedit.simulate.volumes import Settings
@@ -93,6 +93,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
 
 
+@uses_warp
 def run(args: argparse.Namespace) -> int:
     from subedit.errors import InputError
     from subedit.simulate import montecarlo, volumes

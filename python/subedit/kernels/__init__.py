@@ -4,6 +4,6 @@ Layer 2: may import :mod:`subedit.model` and :mod:`subedit.errors`; uses Warp on
 simulator's, the solver's and the renderer's kernels live with their layers; what more than one
 of them needs is here.
 
-* :mod:`~subedit.kernels.device` -- Warp initialisation and :func:`resolve_device`
+* :mod:`~subedit.kernels.device` -- Warp device selection, :func:`resolve_device`
 * :mod:`~subedit.kernels.optics` -- Fresnel reflectance and transmittance as ``@wp.func``
 """

@@ -37,13 +37,10 @@ The target comes from an edge length in mm or from a SubEdit material:
 
 from __future__ import annotations
 
-import ctypes
 import math
 import os
-import sys
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -134,23 +131,6 @@ def _absolute(value: float):
     return cls(float(value))
 
 
-@contextmanager
-def _stdout_to_stderr() -> Iterator[None]:
-    """Send what MeshLab's C++ code prints (e.g. "Non Manifold Vertices") to stderr, so stdout
-    stays clean for ``--json``; C buffers are flushed on both sides of the switch."""
-    libc = ctypes.CDLL(None)
-    sys.stdout.flush()
-    libc.fflush(None)
-    saved = os.dup(1)
-    try:
-        os.dup2(2, 1)
-        yield
-    finally:
-        libc.fflush(None)
-        os.dup2(saved, 1)
-        os.close(saved)
-
-
 def _one_line(text: str) -> str:
     return " ".join(str(text).split())
 
@@ -166,8 +146,7 @@ def load_mesh(path: str | os.PathLike) -> pymeshlab.MeshSet:
     ms = pymeshlab.MeshSet()
     cwd = os.getcwd()
     try:
-        with _stdout_to_stderr():
-            ms.load_new_mesh(str(path))
+        ms.load_new_mesh(str(path))
     except pymeshlab.PyMeshLabException as exc:
         raise InputError(f"{path}: cannot read mesh ({_one_line(exc)[:300]})") from exc
     finally:
@@ -221,22 +200,20 @@ def clean(ms: pymeshlab.MeshSet) -> dict[str, int]:
         ("unreferenced_vertices_after_repair", "v", ms.meshing_remove_unreferenced_vertices),
     ]
     counts = {}
-    with _stdout_to_stderr():
-        for name, what, run in steps:
-            mesh = ms.current_mesh()
-            before = mesh.vertex_number() if what == "v" else mesh.face_number()
-            run()
-            mesh = ms.current_mesh()
-            after = mesh.vertex_number() if what == "v" else mesh.face_number()
-            counts[name] = abs(before - after)  # splitting non-manifold vertices adds vertices
+    for name, what, run in steps:
+        mesh = ms.current_mesh()
+        before = mesh.vertex_number() if what == "v" else mesh.face_number()
+        run()
+        mesh = ms.current_mesh()
+        after = mesh.vertex_number() if what == "v" else mesh.face_number()
+        counts[name] = abs(before - after)  # splitting non-manifold vertices adds vertices
     return counts
 
 
 def _remesh_pass(points: np.ndarray, faces: np.ndarray, target: float) -> pymeshlab.MeshSet:
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=points, face_matrix=faces))
-    with _stdout_to_stderr():
-        ms.meshing_isotropic_explicit_remeshing(targetlen=_absolute(target), iterations=REMESH_ITERATIONS)
+    ms.meshing_isotropic_explicit_remeshing(targetlen=_absolute(target), iterations=REMESH_ITERATIONS)
     return ms
 
 
@@ -391,8 +368,7 @@ def voronoi_atlas(points: np.ndarray, faces: np.ndarray) -> tuple[pymeshlab.Mesh
         # A fresh set per attempt: the filter adds the atlas as a new mesh, here always id 1.
         ms = pymeshlab.MeshSet()
         ms.add_mesh(pymeshlab.Mesh(vertex_matrix=points, face_matrix=faces))
-        with _stdout_to_stderr():
-            ms.generate_voronoi_atlas_parametrization(regionnum=regions, overlapflag=False)
+        ms.generate_voronoi_atlas_parametrization(regionnum=regions, overlapflag=False)
         ms.set_current_mesh(ms.mesh_number() - 1)
         mesh = ms.current_mesh()
         if mesh.has_wedge_tex_coord() and _valid_atlas(
@@ -432,8 +408,7 @@ def _check_target(source: Path, target_mm: float, target: float, area: float, un
 # --------------------------------------------------------------------------------------- USD
 def _vertex_normals(ms: pymeshlab.MeshSet) -> np.ndarray:
     # Angle weighting gives the same normal however the fan around a vertex is split.
-    with _stdout_to_stderr():
-        ms.compute_normal_per_vertex(weightmode="By Angle")
+    ms.compute_normal_per_vertex(weightmode="By Angle")
     n = np.array(ms.current_mesh().vertex_normal_matrix(), np.float64)
     return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
 
