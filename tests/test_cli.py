@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import pickle
 import subprocess
@@ -107,3 +108,49 @@ def test_quiet_warp_sets_and_restores_the_log_level():
     with cli.quiet_warp("cpu"):
         assert wp.config.log_level == wp.LOG_WARNING
     assert wp.config.log_level == level
+
+
+@pytest.mark.parametrize("value,text", [(24, "24"), (0.01, "0.01"), (1e-4, "1e-4"), (1.0, "1"), (10_000, "10000"),
+                                        (0.25, "0.25"), (2.5e-7, "2.5e-7"), ("cpu", "cpu"), (None, "None")])
+def test_defaults_are_shown_as_written(value, text):
+    assert cli.shown(value) == text
+
+
+def _parsed(*argv: str) -> dict:
+    from subedit_tools.main import build_parser
+
+    return vars(build_parser({argv[0]}).parse_args(argv))
+
+
+def test_flag_defaults_come_from_the_library():
+    """Every default a verb's flags take is the one its options dataclass or library function writes."""
+    from subedit.fit import FitOptions
+    from subedit.mesh import prep
+    from subedit.render.shot import RenderOptions
+    from subedit.simulate import montecarlo
+
+    fit_args = _parsed("fit", "cap", "-o", "x.usda")
+    assert {k: fit_args[k] for k in ("segments", "lam", "max_radius", "weights", "tol", "max_iters", "device")} == \
+        {k: v for k, v in dataclasses.asdict(FitOptions()).items() if k in fit_args}
+    render_args = _parsed("render", "shot.usda")
+    assert {k: v for k, v in dataclasses.asdict(RenderOptions()).items() if k in render_args} == \
+        {k: render_args[k] for k in ("resolution", "device", "dome_samples", "area_samples", "cutoff")}
+    mesh_args = _parsed("mesh", "in.obj", "-o", "out.usda", "--edge-length", "1")
+    simulate_args = _parsed("simulate", "jade", "-o", "cap")
+    for args, function, names in ((mesh_args, prep.prepare_mesh, ("uv", "units", "scale")),
+                                  (simulate_args, montecarlo.simulate_capture, ("photons", "beams", "seed", "device"))):
+        assert {k: args[k] for k in names} == {k: v for k, v in cli.option_defaults(function).items() if k in names}
+
+
+def test_add_option_names_the_flag_after_the_field():
+    @dataclasses.dataclass
+    class Options:
+        max_steps: int = 7
+        ratio: float = 1e-3
+
+    parser = argparse.ArgumentParser()
+    cli.add_option(parser, Options, "max_steps", "steps (default {default})")
+    cli.add_option(parser, Options, "ratio", "ratio (default {default})", flag="--r")
+    assert vars(parser.parse_args([])) == {"max_steps": 7, "ratio": 1e-3}
+    assert parser.parse_args(["--max-steps", "3", "--r", "0.5"]).max_steps == 3
+    assert "steps (default 7)" in parser.format_help() and "ratio (default 1e-3)" in parser.format_help()

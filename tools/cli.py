@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import dataclasses
 import functools
+import inspect
 import json
 import os
 import sys
@@ -31,6 +33,39 @@ def fail(verb: str, message: str) -> int:
     """Print the one-line error for unusable input and return exit code 2."""
     print(f"subedit {verb}: error: {message}", file=sys.stderr)
     return EXIT_BAD_INPUT
+
+
+def option_defaults(source: type | Callable) -> dict[str, object]:
+    """The defaults written in ``source``: an options dataclass's fields, or a function's keywords."""
+    if dataclasses.is_dataclass(source):
+        return {f.name: f.default for f in dataclasses.fields(source) if f.default is not dataclasses.MISSING}
+    return {name: p.default for name, p in inspect.signature(source).parameters.items() if p.default is not p.empty}
+
+
+def shown(value: object) -> str:
+    """A default as help text writes it: ``24``, ``0.01``, ``1e-4``, ``cpu``."""
+    if not isinstance(value, float):
+        return str(value)
+    fixed = f"{value:.15g}"
+    mantissa, _, exponent = f"{value:.14e}".partition("e")
+    scientific = f"{mantissa.rstrip('0').rstrip('.')}e{int(exponent)}"
+    return min(fixed, scientific, key=len)  # the first, fixed, on a tie
+
+
+def add_option(parser: argparse.ArgumentParser, source: type | Callable, name: str, help: str, *,
+               flag: str | None = None, **kwargs) -> argparse.Action:
+    """Add the flag of option ``name`` of ``source`` (see :func:`option_defaults`), usdrecord-style.
+
+    The flag is ``--name`` with dashes unless ``flag`` is given, its dest ``name`` unless given; its
+    default is the one ``source`` writes and, unless given, so is its type; ``{default}`` in
+    ``help`` shows the default. The library stays the one place a default is written.
+    """
+    default = option_defaults(source)[name]
+    if default is not None and not isinstance(default, bool):
+        kwargs.setdefault("type", type(default))
+    kwargs.setdefault("dest", name)
+    return parser.add_argument(flag or "--" + name.replace("_", "-"), default=default,
+                               help=help.format(default=shown(default)), **kwargs)
 
 
 def option_flags(parser: argparse.ArgumentParser) -> dict[str, str]:

@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from .cli import EXIT_OK, print_json, progress_bar, uses_warp
+from .cli import EXIT_OK, add_option, print_json, progress_bar, uses_warp
 
 NAME = "fit"
 HELP = "fit a capture into a SubEdit material (USD layer plus EXR textures)"
@@ -20,18 +20,21 @@ ln P along r against the pairs' 2 ln Rd residuals (paper default 0.01)."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from subedit.fit import WEIGHTS, FitOptions
+    from subedit.usd import material_io
+
     parser.add_argument("capture", type=Path, help="capture folder (with manifest.json)")
     parser.add_argument("-o", "--output", type=Path, required=True, help="material layer to write (.usda)")
-    parser.add_argument("--segments", type=int, default=24, help="profile segments n (default 24)")
-    parser.add_argument("--lambda", dest="lam", type=float, default=0.01, help="regularisation weight (default 0.01)")
-    parser.add_argument("--max-radius", type=float, help="fit radius rs in mm (default: the capture's)")
-    parser.add_argument("--weights", choices=("uniform", "signal"), default="uniform",
-                        help="pair weights: uniform (paper) or signal (Rd, for shot-noise-limited data)")
-    parser.add_argument("--device", default="cpu", help="Warp device: cpu or cuda (default cpu)")
-    parser.add_argument("--tol", type=float, default=1e-4, help="relative residual to stop at (default 1e-4)")
-    parser.add_argument("--max-iters", type=int, default=200, help="CG iteration cap (default 200)")
-    parser.add_argument("--material-name", default="SubEditMaterial",
-                        help="material prim name (default SubEditMaterial)")
+    add_option(parser, FitOptions, "segments", "profile segments n (default {default})")
+    add_option(parser, FitOptions, "lam", "regularisation weight (default {default})", flag="--lambda")
+    add_option(parser, FitOptions, "max_radius", "fit radius rs in mm (default: the capture's)", type=float)
+    add_option(parser, FitOptions, "weights", "pair weights: uniform (paper) or signal (Rd, for shot-noise-limited "
+               "data)", choices=WEIGHTS)
+    add_option(parser, FitOptions, "device", "Warp device: cpu or cuda (default {default})")
+    add_option(parser, FitOptions, "tol", "relative residual to stop at (default {default})")
+    add_option(parser, FitOptions, "max_iters", "CG iteration cap (default {default})")
+    add_option(parser, material_io.write_material, "name", "material prim name (default {default})",
+               flag="--material-name", dest="material_name")
     parser.add_argument("--half", action="store_true", help="write half-float textures")
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Collection
 
 from . import bake, check, edit, edits_list, fit, mesh, render, simulate
 from .cli import EXIT_CODES_HELP, EXIT_INTERRUPTED, error_message, fail, option_flags
@@ -11,8 +12,13 @@ from .cli import EXIT_CODES_HELP, EXIT_INTERRUPTED, error_message, fail, option_
 VERBS = (simulate, fit, edit, edits_list, bake, mesh, render, check)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser: global options, then one sub-parser per verb."""
+def build_parser(verbs_used: Collection[str] | None = None) -> argparse.ArgumentParser:
+    """The argument parser: global options, then one sub-parser per verb.
+
+    Only the verbs in ``verbs_used`` (all by default) get their arguments: a verb's defaults come
+    from its library, and importing Warp, pymeshlab and the renderer for verbs that will not run
+    would slow every command by seconds. The top-level help lists the verbs without them.
+    """
     from subedit import __version__
 
     common = argparse.ArgumentParser(add_help=False)
@@ -26,9 +32,16 @@ def build_parser() -> argparse.ArgumentParser:
     for module in VERBS:
         sub = verbs.add_parser(module.NAME, parents=[common], help=module.HELP, description=module.DESCRIPTION,
                                formatter_class=argparse.RawDescriptionHelpFormatter, epilog=EXIT_CODES_HELP)
-        module.add_arguments(sub)
+        if verbs_used is None or module.NAME in verbs_used:
+            module.add_arguments(sub)
         sub.set_defaults(run=module.run, flags=option_flags(sub))
     return parser
+
+
+def _named_verb(argv: list[str]) -> set[str]:
+    """The verb ``argv`` names: its first word that is not an option (no global option takes a value)."""
+    words = [word for word in argv if not word.startswith("-")]
+    return set(words[:1])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         if debug:
             raise
         return fail(argv[0] if argv else "", str(exc))
-    args = build_parser().parse_args(argv)
+    args = build_parser(verbs_used=_named_verb(argv)).parse_args(argv)
     try:
         return args.run(args)
     except SubEditError as exc:

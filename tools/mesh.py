@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .cli import EXIT_OK, native_stdout_to_stderr, print_json, progress_bar
+from .cli import EXIT_OK, add_option, native_stdout_to_stderr, print_json, progress_bar
 
 NAME = "mesh"
 HELP = "prepare an OBJ/PLY/STL mesh for rendering (clean, remesh, UVs) as a USD mesh layer"
@@ -22,8 +22,8 @@ read."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    # Choices spelled out (as subedit.meshprep.UV_METHODS and UNITS) so building the parser stays
-    # free of pymeshlab and USD imports; the library checks them again.
+    from subedit.mesh import prep
+
     parser.add_argument("input", metavar="IN", help="mesh file (.obj, .ply, .stl)")
     parser.add_argument("-o", "--output", required=True, metavar="OUT.usda",
                         help="USD layer to write (.usda, .usdc, .usd)")
@@ -31,13 +31,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     target.add_argument("--edge-length", type=float, metavar="MM", help="target mean edge length in mm")
     target.add_argument("--for-material", metavar="MATERIAL.usda",
                         help="take the target from this SubEdit material layer's smallest scattering range")
-    parser.add_argument("--uv", choices=("planar", "box", "atlas"), default="box",
-                        help="texture coordinates (default: box)")
-    parser.add_argument("--units", choices=("mm", "cm", "m"), default="mm",
-                        help="units of the input's coordinates, kept in the output (default: mm)")
-    parser.add_argument("--scale", type=float, default=1.0,
-                        help="multiply the input's coordinates first (e.g. 0.25: pymeshlab's sample bunny at its real "
-                             "15.6 cm with --units m); the edge length applies to the scaled mesh")
+    add_option(parser, prep.prepare_mesh, "uv", "texture coordinates (default: {default})", choices=prep.UV_METHODS)
+    add_option(parser, prep.prepare_mesh, "units", "units of the input's coordinates, kept in the output "
+               "(default: {default})", choices=tuple(prep.UNITS))
+    add_option(parser, prep.prepare_mesh, "scale", "multiply the input's coordinates first (e.g. 0.25: pymeshlab's "
+               "sample bunny at its real 15.6 cm with --units m); the edge length applies to the scaled mesh")
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
 
 

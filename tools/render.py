@@ -6,7 +6,7 @@ import argparse
 import sys
 from contextlib import ExitStack
 
-from .cli import EXIT_OK, print_json, progress_bar, uses_warp
+from .cli import EXIT_OK, add_option, print_json, progress_bar, uses_warp
 
 NAME = "render"
 HELP = "render a stage with its SubEdit materials (EXR, PNG or JPEG per frame)"
@@ -43,6 +43,7 @@ def resolution(text: str) -> tuple[int, int]:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from subedit.io import images
+    from subedit.render.shot import RenderOptions
 
     display, view = images.default_display_view()
     choices = images.displays_and_views()
@@ -56,15 +57,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="render only these prims (with the lights, camera and settings they need)")
     parser.add_argument("--camera", metavar="PRIM", help="camera prim (default: the settings' camera or the first)")
     parser.add_argument("--settings", metavar="PRIM", help="RenderSettings prim (default: renderSettingsPrimPath)")
-    parser.add_argument("--resolution", type=resolution, metavar="WxH", help="image size in pixels")
-    parser.add_argument("--device", default="cpu", help="Warp device: cpu or cuda (default cpu)")
+    add_option(parser, RenderOptions, "resolution", "image size in pixels", type=resolution, metavar="WxH")
+    add_option(parser, RenderOptions, "device", "Warp device: cpu or cuda (default {default})")
     parser.add_argument("--display", help=f"OCIO display for PNG/JPEG (default {display!r})")
     parser.add_argument("--view", help=f"OCIO view for PNG/JPEG (default {view!r}; {views})")
-    parser.add_argument("--cutoff", type=float, default=1.0,
-                        help="gather radius in scattering ranges (default 1: the whole profile; less is faster)")
-    parser.add_argument("--dome-samples", type=int, default=128, help="directions per dome light (default 128)")
-    parser.add_argument("--area-samples", type=int, default=16,
-                        help="points per sphere or rect light (default 16)")
+    add_option(parser, RenderOptions, "cutoff",
+               "gather radius in scattering ranges (default {default}: the whole profile; less is faster)")
+    add_option(parser, RenderOptions, "dome_samples", "directions per dome light (default {default})")
+    add_option(parser, RenderOptions, "area_samples", "points per sphere or rect light (default {default})")
     parser.add_argument("--no-background", action="store_true", help="black where rays miss (not the dome)")
     parser.add_argument("--half", action="store_true", help="write EXRs as half floats")
     parser.add_argument("--json", action="store_true", help="print per-frame seconds, shading points and pairs")

@@ -7,7 +7,7 @@ import dataclasses
 import re
 from typing import TYPE_CHECKING
 
-from .cli import EXIT_OK, print_json, progress_bar, uses_warp
+from .cli import EXIT_OK, add_option, print_json, progress_bar, uses_warp
 
 if TYPE_CHECKING:
     from subedit.simulate.volumes import Settings
@@ -78,15 +78,17 @@ def parse_settings(pairs: list[str]) -> Settings:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from subedit.simulate.montecarlo import simulate_capture
+
     parser.add_argument("material", nargs="?", help="library material (see --list)")
     parser.add_argument("-o", "--output", help="capture folder to write (replaced atomically if it exists)")
     parser.add_argument("--size", type=size, help="sample size in pixels, WxH (default: the material's)")
     parser.add_argument("--pitch", type=float, help="pixel pitch in mm (default: the material's)")
     parser.add_argument("--max-radius", type=float, help="maximum scattering radius rs in mm (default: the material's)")
-    parser.add_argument("--photons", type=int, default=10000, help="photons per beam and channel (default 10000)")
-    parser.add_argument("--beams", type=beams_spec, default="all", help="all, center or stride:S (default all)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--device", default="cpu", help="Warp device: cpu or cuda (default cpu)")
+    add_option(parser, simulate_capture, "photons", "photons per beam and channel (default {default})")
+    add_option(parser, simulate_capture, "beams", "all, center or stride:S (default {default})", type=beams_spec)
+    add_option(parser, simulate_capture, "seed", "random seed (default {default})")
+    add_option(parser, simulate_capture, "device", "Warp device: cpu or cuda (default {default})")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a coefficient: sigma_s, sigma_a, g, ior, depth")
     parser.add_argument("--list", action="store_true", help="list the material library and exit")

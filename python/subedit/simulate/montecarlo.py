@@ -296,7 +296,8 @@ def simulate_images(simulator: SlabSimulator, groups: list[np.ndarray], photons:
 
 
 def simulate_capture(volume: Volume, folder, width: int, height: int, pixel_pitch: float, max_radius: float,
-                     photons: int, beams: str | np.ndarray = "all", seed: int = 0, device: str = "cpu",
+                     photons: int = 10_000, beams: str | np.ndarray = capture.DEFAULT_BEAMS, seed: int = 0,
+                     device: str = "cpu",
                      provenance: dict | None = None, progress: Callable[[int, int], None] | None = None
                      ) -> SimulationStats:
     """Simulate a capture of ``volume`` and write it to ``folder`` in the capture format.
