@@ -36,7 +36,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -847,9 +847,7 @@ def drop_pairs(tensor: stencil.StencilTensor, fraction: float, seed: int, spare_
     keep = rng.random(tensor.valid.shape[:2]) >= fraction
     if spare_self:
         keep[:, np.flatnonzero((tensor.offsets == 0).all(axis=1))] = True
-    return stencil.StencilTensor(tensor.width, tensor.height, tensor.pixel_pitch_mm, tensor.max_radius_mm,
-                                 tensor.offsets, tensor.radii_mm, tensor.rd, tensor.valid & keep[..., None],
-                                 tensor.captured, tensor.invalid_counts)
+    return replace(tensor, valid=tensor.valid & keep[..., None])
 
 
 def variant_label(lam: float, spare_self: bool) -> str:

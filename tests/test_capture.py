@@ -3,6 +3,7 @@ atomicity, image planning, streaming ingest, and the in-model generator's round 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import tracemalloc
@@ -397,6 +398,11 @@ def test_writer_round_trips_manifest_and_extra_keys(tmp_path):
     assert names == ["R", "G", "B"] and spec.format == "float" and spec.getattribute("compression") == "zip"
     assert np.array_equal(pixels, images[1][1].astype(np.float32))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cap"]
+    assert manifest.folder == back.folder == tmp_path / "cap"
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        back.folder = None  # manifests and tensors are values: a changed one is a dataclasses.replace copy
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        capture.ingest(back).valid = None
 
 
 def test_writer_rejects_bad_beams_and_images(tmp_path):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -145,7 +146,7 @@ def test_points_without_pairs_are_filled_from_neighbours(exact):
             p = (-dy) * tensor.width + (-dx)
             if p < tensor.num_points:
                 cut[p, k] = False
-    tensor.valid = cut
+    tensor = dataclasses.replace(tensor, valid=cut)
     result = fit.fit_tensor(tensor)
     assert result.filled == 1
     assert np.array_equal(result.material.shape[0, 0], result.material.shape[0, 1]) or np.array_equal(
@@ -226,7 +227,7 @@ def test_tails_beyond_the_measured_radius_decay(exact, model_truth):
     never gains, and the fitted profiles fall monotonically beyond the cut.
     """
     tensor = fit.restrict_radius(exact, RS)
-    tensor.valid = tensor.valid & (tensor.radii_mm <= 1.2)[None, :, None]
+    tensor = dataclasses.replace(tensor, valid=tensor.valid & (tensor.radii_mm <= 1.2)[None, :, None])
     result = fit.fit_tensor(tensor, fit.FitOptions(segments=SEGMENTS))
     cut = int(np.floor(1.2 / (RS / SEGMENTS))) + 1
     assert np.all(np.diff(result.phat[..., cut:], axis=-1) < 0)

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path, PurePosixPath
 
 import numpy as np
@@ -46,7 +46,7 @@ class CaptureImage:
         self.beams = as_beams(self.beams, self.file)
 
 
-@dataclass
+@dataclass(frozen=True, kw_only=True)
 class CaptureManifest:
     """The contents of ``manifest.json``; ``extra`` holds unknown keys, ``folder`` where it lives (not stored)."""
 
@@ -184,7 +184,8 @@ def manifest_from_json(data: dict, path: Path) -> CaptureManifest:
     for j, image in enumerate(images):
         check_beams(image.beams, width, height, radius, pitch, f"{path}: images[{j}] ({image.file})")
     extra = {key: value for key, value in data.items() if key not in MANIFEST_KEYS}
-    return CaptureManifest(width, height, pitch, radius, images, dark, saturation, extra)
+    return CaptureManifest(width=width, height=height, pixel_pitch_mm=pitch, max_radius_mm=radius, images=images,
+                           dark_frame=dark, saturation=saturation, extra=extra)
 
 
 def read_manifest(folder: str | os.PathLike) -> CaptureManifest:
@@ -197,8 +198,7 @@ def read_manifest(folder: str | os.PathLike) -> CaptureManifest:
     path = folder / MANIFEST_FILE
     if not path.is_file():
         raise InputError(f"{path}: capture manifest not found")
-    manifest = manifest_from_json(_load_json(path), path)
-    manifest.folder = folder
+    manifest = replace(manifest_from_json(_load_json(path), path), folder=folder)
     files = [("dark frame", manifest.dark_frame)] if manifest.dark_frame else []
     for kind, name in files + [("capture image", im.file) for im in manifest.images]:
         if not (folder / name).is_file():

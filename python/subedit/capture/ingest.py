@@ -143,6 +143,7 @@ def ingest(capture: str | os.PathLike | CaptureManifest, progress: Progress | No
         if progress is not None:
             progress(j + 1, len(manifest.images))
     tallies = _finish(rd, counts)
-    return StencilTensor(width, height, pitch, rs, offsets, stencil_radii(offsets, rs, pitch), rd,
-                         _counts_to_mask(counts), captured, tally_invalid(tallies, captured, len(offsets)))
+    return StencilTensor(width=width, height=height, pixel_pitch_mm=pitch, max_radius_mm=rs, offsets=offsets,
+                         radii_mm=stencil_radii(offsets, rs, pitch), rd=rd, valid=_counts_to_mask(counts),
+                         captured=captured, invalid_counts=tally_invalid(tallies, captured, len(offsets)))
 

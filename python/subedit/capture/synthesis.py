@@ -178,6 +178,7 @@ def exact_stencil(material: SubEditMaterial) -> StencilTensor:
         rd[start:start + len(chunk)] = np.where(ok, chunk, 0.0)
         valid[start:start + len(chunk)] = ok
     captured = np.ones(m, dtype=bool)
-    return StencilTensor(material.width, material.height, model.pixel_pitch, model.max_radius, model.offsets,
-                         stencil_radii(model.offsets, model.max_radius, model.pixel_pitch), rd, valid, captured,
-                         tally_invalid(tallies, captured, k))
+    return StencilTensor(width=material.width, height=material.height, pixel_pitch_mm=model.pixel_pitch,
+                         max_radius_mm=model.max_radius, offsets=model.offsets,
+                         radii_mm=stencil_radii(model.offsets, model.max_radius, model.pixel_pitch), rd=rd,
+                         valid=valid, captured=captured, invalid_counts=tally_invalid(tallies, captured, k))

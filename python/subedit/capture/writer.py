@@ -6,6 +6,7 @@ import json
 import os
 import shutil
 from collections.abc import Iterable
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -46,10 +47,11 @@ class CaptureWriter:
         check_scale(max_radius_mm, pixel_pitch_mm)
         if saturation is not None and not is_number(saturation):
             raise InputError(f"{self.folder}: saturation must be a finite number or None, not {saturation!r}")
-        self.manifest = CaptureManifest(width, height, float(pixel_pitch_mm), float(max_radius_mm), [],
-                                        DARK_FILE if dark_frame is not None else None,
-                                        None if saturation is None else float(saturation),
-                                        self._checked_extra(extra))
+        self.manifest = CaptureManifest(width=width, height=height, pixel_pitch_mm=float(pixel_pitch_mm),
+                                        max_radius_mm=float(max_radius_mm), images=[],
+                                        dark_frame=DARK_FILE if dark_frame is not None else None,
+                                        saturation=None if saturation is None else float(saturation),
+                                        extra=self._checked_extra(extra))
         self._dark = None if dark_frame is None else self._checked_pixels(dark_frame, "dark frame")
         self._tmp: Path | None = None
         self._closed = False
@@ -124,7 +126,7 @@ class CaptureWriter:
             self.abort()
             raise
         self._tmp, self._closed = None, True
-        self.manifest.folder = self.folder
+        self.manifest = replace(self.manifest, folder=self.folder)
         return self.manifest
 
     def abort(self) -> None:

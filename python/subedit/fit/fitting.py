@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.ndimage import distance_transform_edt
@@ -29,7 +29,7 @@ from . import solver
 WEIGHTS = ("uniform", "signal")
 
 
-@dataclass
+@dataclass(frozen=True, kw_only=True)
 class FitOptions:
     """Settings of a fit; the defaults are the paper's (n = 24, lambda = 0.01, omega = 1)."""
 
@@ -59,7 +59,7 @@ class FitOptions:
             raise OptionError("max_iters", self.max_iters, "must be >= 0")
 
 
-@dataclass
+@dataclass(frozen=True, kw_only=True)
 class FitResult:
     """The fitted material, its error map, and how the fit went."""
 
@@ -97,9 +97,8 @@ def restrict_radius(tensor: StencilTensor, max_radius: float) -> StencilTensor:
     if max_radius > tensor.max_radius_mm * (1 + 1e-9):
         raise OptionError("max_radius", max_radius, f"exceeds the capture's {tensor.max_radius_mm} mm")
     keep = tensor.radii_mm <= max_radius * (1 + 1e-9)
-    return StencilTensor(tensor.width, tensor.height, tensor.pixel_pitch_mm, max_radius,
-                                 tensor.offsets[keep], tensor.radii_mm[keep], tensor.rd[:, keep],
-                                 tensor.valid[:, keep], tensor.captured, tensor.invalid_counts)
+    return replace(tensor, max_radius_mm=max_radius, offsets=tensor.offsets[keep], radii_mm=tensor.radii_mm[keep],
+                   rd=tensor.rd[:, keep], valid=tensor.valid[:, keep])
 
 
 def pair_weights(tensor: StencilTensor, scheme: str) -> np.ndarray:
@@ -200,19 +199,21 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     x = extrapolate_tails(result.x, knot_support(system))
     x = fill_unsupported(x, supported, tensor.width, tensor.height)
     phat = x.reshape(tensor.height, tensor.width, n + 1, 3).transpose(0, 1, 3, 2)
-    material = stored_material(phat, rs, tensor.pixel_pitch_mm)
+    stored = stored_material(phat, rs, tensor.pixel_pitch_mm)
     _, model_error = fit_errors(system, phat, valid)
-    error_map, error = fit_errors(system, material.log_profiles(), valid)
-    material.fit_error = error
+    error_map, error = fit_errors(system, stored.log_profiles(), valid)
     notes = []
     span = 2 * rs / tensor.pixel_pitch_mm
     if min(tensor.width, tensor.height) < span:
         notes.append(f"the sample ({tensor.width}x{tensor.height} px) is narrower than 2 rs = {span:.0f} px: "
                      "profiles at the largest radii rest on few pairs; consider a smaller fit radius rs")
-    return FitResult(material, error_map.reshape(tensor.height, tensor.width), error, model_error,
-                     result.iterations, result.residual, result.converged, seconds, setup, prep,
-                     int((~supported).sum()), tensor.num_points, tensor.num_offsets, str(system.device), phat,
-                     result.history, notes)
+    # The error is measured on the stored material, so it joins that material as a new value.
+    material = replace(stored, fit_error=error)
+    return FitResult(material=material, error_map=error_map.reshape(tensor.height, tensor.width), error=error,
+                     model_error=model_error, iterations=result.iterations, residual=result.residual,
+                     converged=result.converged, seconds=seconds, setup_seconds=setup, prep_seconds=prep,
+                     filled=int((~supported).sum()), points=tensor.num_points, stencil=tensor.num_offsets,
+                     device=str(system.device), phat=phat, history=result.history, warnings=notes)
 
 
 def stored_material(phat: np.ndarray, max_radius: float, pixel_pitch: float) -> SubEditMaterial:

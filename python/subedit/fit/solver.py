@@ -65,8 +65,9 @@ def build_stencil(offsets: np.ndarray, radii_mm: np.ndarray, max_radius: float, 
     zero = np.flatnonzero((offsets[:, 0] == 0) & (offsets[:, 1] == 0))
     if len(zero) != 1:
         raise ValueError("the stencil must contain the zero offset exactly once")
-    return Stencil(np.ascontiguousarray(offsets, np.int32), seg, w, int(zero[0]), start,
-                   np.array([k for k, _ in flat], np.int32), np.array([c for _, c in flat], np.float32), segments)
+    return Stencil(offsets=np.ascontiguousarray(offsets, np.int32), segment=seg, weight=w, zero=int(zero[0]),
+                   knot_start=start, knot_entry=np.array([k for k, _ in flat], np.int32),
+                   knot_coef=np.array([c for _, c in flat], np.float32), segments=segments)
 
 
 # --------------------------------------------------------------------------- kernels
@@ -491,7 +492,8 @@ def solve(system: NormalSystem, x0: wp.array | None = None, tol: float = 1e-4, m
             progress(iterations, rel)
     converged = rel <= tol
     result = x.numpy()
-    return SolveResult(result, iterations, rel, history, time.perf_counter() - start, converged)
+    return SolveResult(x=result, iterations=iterations, residual=rel, history=history,
+                       seconds=time.perf_counter() - start, converged=converged)
 
 
 def _dot_host(a: wp.array, b: wp.array, dots: _Dots) -> np.ndarray:

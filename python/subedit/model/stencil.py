@@ -80,7 +80,7 @@ def mirror_index(offsets: np.ndarray) -> np.ndarray:
     return index
 
 
-@dataclass
+@dataclass(frozen=True, kw_only=True)
 class StencilTensor:
     """Measured ``Rd`` over the stencil: ``rd[i, k, c] = Rd(x_i, x_i + d_k)`` for every pixel ``i = y W + x``.
 

@@ -234,9 +234,9 @@ class SlabSimulator:
             int(photons), self.sigma_t, self.albedo, self.majorant,
             wp.vec3(*vol.voxel_size), float(vol.g), float(vol.ior), self.pitch, self.width, self.height,
             self.max_radius, self.lateral_limit, self.max_steps, counts, outcomes, steps])
-        result = BeamTallies(counts.numpy(), outcomes.numpy(), int(steps.numpy()[0]), 0.0)
-        result.seconds = time.perf_counter() - start
-        return result
+        # numpy() waits for the launch, so the time is the kernel's, not just its queueing.
+        counts, outcomes, steps = counts.numpy(), outcomes.numpy(), int(steps.numpy()[0])
+        return BeamTallies(counts=counts, outcomes=outcomes, steps=steps, seconds=time.perf_counter() - start)
 
 
 def stream_seeds(seed: int, streams: np.ndarray) -> np.ndarray:
