@@ -18,6 +18,7 @@ import pytest
 from pxr import Usd, UsdGeom
 from subedit.errors import InputError
 from subedit.mesh import prep
+from subedit.mesh.uv import uv_signed_areas, voronoi_atlas
 from subedit.model.material import EDGE_FRACTION
 from subedit.usd import material_io, scene, stage_io
 from subedit_tools.main import main
@@ -83,7 +84,7 @@ def corner_st(mesh: UsdGeom.Mesh) -> np.ndarray:
 def coverage(st: np.ndarray, res: int = 256) -> np.ndarray:
     """How many triangles cover each pixel centre of a ``res x res`` raster of the unit square
     (strictly inside, so pixel centres on an edge shared by two triangles count once at most); a
-    plain loop, independent of prep.uv_coverage."""
+    plain loop, independent of subedit.mesh.uv.uv_coverage."""
     count = np.zeros((res, res), np.int32)
     for t in st * res:
         lo = np.clip(np.floor(t.min(axis=0)).astype(int), 0, res - 1)
@@ -103,7 +104,7 @@ def assert_atlas(st: np.ndarray) -> None:
     """``st`` in [0, 1], no flipped triangle, no pixel covered twice, and the covered pixels about
     the triangles' total area (so the check saw the charts)."""
     assert st.min() >= 0.0 and st.max() <= 1.0
-    areas = prep.uv_signed_areas(st)
+    areas = uv_signed_areas(st)
     assert np.all(areas > 0.0)
     count = coverage(st)
     assert count.max() == 1
@@ -359,6 +360,6 @@ def test_bunny_at_a_coarse_edge_length(tmp_path):
     assert scene.read_mesh(stage.GetDefaultPrim()).st is not None
     points = np.array(mesh.GetPointsAttr().Get(), np.float64)
     faces = np.array(mesh.GetFaceVertexIndicesAttr().Get()).reshape(-1, 3)
-    atlas, _, _ = prep.voronoi_atlas(points, faces)
+    atlas, _, _ = voronoi_atlas(points, faces)
     assert atlas is not None, "no Voronoi atlas passed in any attempt"
     assert_atlas(np.array(atlas.current_mesh().wedge_tex_coord_matrix()).reshape(-1, 3, 2))

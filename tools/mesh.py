@@ -22,7 +22,7 @@ read."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from subedit.mesh import prep
+    from subedit.mesh import prep, uv
 
     parser.add_argument("input", metavar="IN", help="mesh file (.obj, .ply, .stl)")
     parser.add_argument("-o", "--output", required=True, metavar="OUT.usda",
@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     target.add_argument("--edge-length", type=float, metavar="MM", help="target mean edge length in mm")
     target.add_argument("--for-material", metavar="MATERIAL.usda",
                         help="take the target from this SubEdit material layer's smallest scattering range")
-    add_option(parser, prep.prepare_mesh, "uv", "texture coordinates (default: {default})", choices=prep.UV_METHODS)
+    add_option(parser, prep.prepare_mesh, "uv", "texture coordinates (default: {default})", choices=uv.UV_METHODS)
     add_option(parser, prep.prepare_mesh, "units", "units of the input's coordinates, kept in the output "
                "(default: {default})", choices=tuple(prep.UNITS))
     add_option(parser, prep.prepare_mesh, "scale", "multiply the input's coordinates first (e.g. 0.25: pymeshlab's "

@@ -4,4 +4,5 @@ Layer 4: may import :mod:`subedit.usd`, :mod:`subedit.io`, :mod:`subedit.model` 
 :mod:`subedit.errors`; uses pymeshlab.
 
 * :mod:`~subedit.mesh.prep` -- load, clean, remesh, write the ``UsdGeom.Mesh`` layer
+* :mod:`~subedit.mesh.uv` -- texture coordinates: planar, packed box islands, checked Voronoi atlas
 """
