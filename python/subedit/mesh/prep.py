@@ -46,7 +46,7 @@ from .uv import UV_METHODS, parameterise
 EXTENSIONS = (".obj", ".ply", ".stl")
 #: Output layer formats (``Sdf.Layer.Export`` picks the format from the extension).
 OUTPUT_EXTENSIONS = (".usda", ".usdc", ".usd")
-#: ``--units``: metres per unit of the input's coordinates (and of the output stage).
+#: Metres per unit of each length unit the input's coordinates may be in (kept in the output stage).
 UNITS = {"mm": 0.001, "cm": 0.01, "m": 1.0}
 STEPS = ("load", "clean", "remesh", "uv", "write")
 
