@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 from subedit import capture, fit
+from subedit.errors import OptionError
 from subedit.fit import reference as reference
 from subedit.fit import solver
 from subedit.model import analytic, profile
@@ -144,7 +146,7 @@ def test_points_without_pairs_are_filled_from_neighbours(exact):
             p = (-dy) * tensor.width + (-dx)
             if p < tensor.num_points:
                 cut[p, k] = False
-    tensor.valid = cut
+    tensor = dataclasses.replace(tensor, valid=cut)
     result = fit.fit_tensor(tensor)
     assert result.filled == 1
     assert np.array_equal(result.material.shape[0, 0], result.material.shape[0, 1]) or np.array_equal(
@@ -197,6 +199,21 @@ def test_cli_rejects_bad_options(tmp_path, truth, args, message):
     assert not (tmp_path / "x.usda").exists()
 
 
+@pytest.mark.parametrize("options,field", [
+    ({"segments": 1}, "segments"), ({"lam": -1.0}, "lam"), ({"max_radius": 0.0}, "max_radius"),
+    ({"weights": "poisson"}, "weights"), ({"tol": 1.0}, "tol"), ({"max_iters": -1}, "max_iters"),
+])
+def test_options_name_the_field_not_a_flag(options, field):
+    with pytest.raises(OptionError) as info:
+        fit.FitOptions(**options).check()
+    assert info.value.option == field and str(info.value).startswith(f"{field} ") and "--" not in str(info.value)
+
+
+def test_a_radius_beyond_the_capture_names_the_option(exact):
+    with pytest.raises(OptionError, match=r"max_radius 99.0: exceeds the capture's"):
+        fit.restrict_radius(exact, 99.0)
+
+
 def test_cli_missing_capture(tmp_path):
     result = run_subedit("fit", tmp_path / "nothing", "-o", tmp_path / "x.usda")
     assert result.returncode == 2 and "nothing" in result.stderr
@@ -210,7 +227,7 @@ def test_tails_beyond_the_measured_radius_decay(exact, model_truth):
     never gains, and the fitted profiles fall monotonically beyond the cut.
     """
     tensor = fit.restrict_radius(exact, RS)
-    tensor.valid = tensor.valid & (tensor.radii_mm <= 1.2)[None, :, None]
+    tensor = dataclasses.replace(tensor, valid=tensor.valid & (tensor.radii_mm <= 1.2)[None, :, None])
     result = fit.fit_tensor(tensor, fit.FitOptions(segments=SEGMENTS))
     cut = int(np.floor(1.2 / (RS / SEGMENTS))) + 1
     assert np.all(np.diff(result.phat[..., cut:], axis=-1) < 0)

@@ -1,8 +1,15 @@
-"""What every verb shares: the error convention, exit codes and JSON output."""
+"""What every verb shares: the error convention, exit codes, JSON output, option flags, and the
+process-wide settings (native output, Warp's log level) that keep ``--json`` stdout clean."""
 
 from __future__ import annotations
 
+import argparse
+import ctypes
+import dataclasses
+import functools
+import inspect
 import json
+import os
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -26,6 +33,54 @@ def fail(verb: str, message: str) -> int:
     """Print the one-line error for unusable input and return exit code 2."""
     print(f"subedit {verb}: error: {message}", file=sys.stderr)
     return EXIT_BAD_INPUT
+
+
+def option_defaults(source: type | Callable) -> dict[str, object]:
+    """The defaults written in ``source``: an options dataclass's fields, or a function's keywords."""
+    if dataclasses.is_dataclass(source):
+        return {f.name: f.default for f in dataclasses.fields(source) if f.default is not dataclasses.MISSING}
+    return {name: p.default for name, p in inspect.signature(source).parameters.items() if p.default is not p.empty}
+
+
+def shown(value: object) -> str:
+    """A default as help text writes it: ``24``, ``0.01``, ``1e-4``, ``cpu``."""
+    if not isinstance(value, float):
+        return str(value)
+    fixed = f"{value:.15g}"
+    mantissa, _, exponent = f"{value:.14e}".partition("e")
+    scientific = f"{mantissa.rstrip('0').rstrip('.')}e{int(exponent)}"
+    return min(fixed, scientific, key=len)  # the first, fixed, on a tie
+
+
+def add_option(parser: argparse.ArgumentParser, source: type | Callable, name: str, help: str, *,
+               flag: str | None = None, **kwargs) -> argparse.Action:
+    """Add the flag of option ``name`` of ``source`` (see :func:`option_defaults`), usdrecord-style.
+
+    The flag is ``--name`` with dashes unless ``flag`` is given, its dest ``name`` unless given; its
+    default is the one ``source`` writes and, unless given, so is its type; ``{default}`` in
+    ``help`` shows the default. The library stays the one place a default is written.
+    """
+    default = option_defaults(source)[name]
+    if default is not None and not isinstance(default, bool):
+        kwargs.setdefault("type", type(default))
+    kwargs.setdefault("dest", name)
+    return parser.add_argument(flag or "--" + name.replace("_", "-"), default=default,
+                               help=help.format(default=shown(default)), **kwargs)
+
+
+def option_flags(parser: argparse.ArgumentParser) -> dict[str, str]:
+    """Each optional argument's ``dest`` and its long flag (``lam``: ``--lambda``), to name options in errors."""
+    # argparse has no public accessor for a parser's arguments; _actions is what its help formatter reads.
+    return {action.dest: max(action.option_strings, key=len) for action in parser._actions if action.option_strings}
+
+
+def error_message(exc: Exception, flags: dict[str, str]) -> str:
+    """The library's message for the user: an option the library names by its field is named by its flag."""
+    from subedit.errors import OptionError
+
+    if isinstance(exc, OptionError) and exc.option in flags:
+        return exc.renamed(flags[exc.option])
+    return str(exc)
 
 
 def print_json(value) -> None:
@@ -52,3 +107,65 @@ def progress_bar(description: str, unit: str, enabled: bool = True) -> Iterator[
         yield update
     finally:
         bar.close()
+
+
+@contextmanager
+def native_output_to(fd: int, target: int) -> Iterator[None]:
+    """Point file descriptor ``fd`` at ``target`` for the block: what native code writes there moves too.
+
+    Python's and C's stdio buffers are flushed on both sides of the switch, so output written
+    before the block does not land inside it, nor the block's after it.
+    """
+    libc = ctypes.CDLL(None)
+
+    def flush() -> None:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        libc.fflush(None)
+
+    flush()
+    saved = os.dup(fd)
+    try:
+        os.dup2(target, fd)
+        yield
+    finally:
+        flush()
+        os.dup2(saved, fd)
+        os.close(saved)
+
+
+@contextmanager
+def native_stdout_to_stderr() -> Iterator[None]:
+    """What native code prints to stdout (MeshLab's filters: "Non Manifold Vertices") goes to stderr,
+    so stdout holds only the verb's own output (``--json``)."""
+    with native_output_to(1, 2):
+        yield
+
+
+@contextmanager
+def quiet_warp(device: str) -> Iterator[None]:
+    """Warp initialised for a verb: its info lines (init banner, module loads) off stdout, which
+    ``--json`` owns, and on ``cpu`` the "no CUDA driver" notice of GPU-less nodes discarded (a
+    ``cuda`` request keeps it: it says why that device is missing)."""
+    import warp as wp
+
+    level = wp.config.log_level
+    wp.config.log_level = wp.LOG_WARNING
+    try:
+        if device == "cpu":
+            with open(os.devnull, "w") as null, native_output_to(2, null.fileno()):
+                wp.init()
+        else:
+            wp.init()
+        yield
+    finally:
+        wp.config.log_level = level
+
+
+def uses_warp(run: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """A verb's ``run`` inside :func:`quiet_warp` for its ``--device``."""
+    @functools.wraps(run)
+    def quiet_run(args: argparse.Namespace) -> int:
+        with quiet_warp(args.device):
+            return run(args)
+    return quiet_run

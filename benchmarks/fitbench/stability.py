@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import shutil
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -77,9 +78,7 @@ def drop_pairs(tensor: stencil.StencilTensor, fraction: float, seed: int, spare_
     keep = rng.random(tensor.valid.shape[:2]) >= fraction
     if spare_self:
         keep[:, np.flatnonzero((tensor.offsets == 0).all(axis=1))] = True
-    return stencil.StencilTensor(tensor.width, tensor.height, tensor.pixel_pitch_mm, tensor.max_radius_mm,
-                                 tensor.offsets, tensor.radii_mm, tensor.rd, tensor.valid & keep[..., None],
-                                 tensor.captured, tensor.invalid_counts)
+    return replace(tensor, valid=tensor.valid & keep[..., None])
 
 
 def variant_label(lam: float, spare_self: bool) -> str:

@@ -234,9 +234,9 @@ class SlabSimulator:
             int(photons), self.sigma_t, self.albedo, self.majorant,
             wp.vec3(*vol.voxel_size), float(vol.g), float(vol.ior), self.pitch, self.width, self.height,
             self.max_radius, self.lateral_limit, self.max_steps, counts, outcomes, steps])
-        result = BeamTallies(counts.numpy(), outcomes.numpy(), int(steps.numpy()[0]), 0.0)
-        result.seconds = time.perf_counter() - start
-        return result
+        # numpy() waits for the launch, so the time is the kernel's, not just its queueing.
+        counts, outcomes, steps = counts.numpy(), outcomes.numpy(), int(steps.numpy()[0])
+        return BeamTallies(counts=counts, outcomes=outcomes, steps=steps, seconds=time.perf_counter() - start)
 
 
 def stream_seeds(seed: int, streams: np.ndarray) -> np.ndarray:
@@ -296,7 +296,8 @@ def simulate_images(simulator: SlabSimulator, groups: list[np.ndarray], photons:
 
 
 def simulate_capture(volume: Volume, folder, width: int, height: int, pixel_pitch: float, max_radius: float,
-                     photons: int, beams: str | np.ndarray = "all", seed: int = 0, device: str = "cpu",
+                     photons: int = 10_000, beams: str | np.ndarray = capture.DEFAULT_BEAMS, seed: int = 0,
+                     device: str = "cpu",
                      provenance: dict | None = None, progress: Callable[[int, int], None] | None = None
                      ) -> SimulationStats:
     """Simulate a capture of ``volume`` and write it to ``folder`` in the capture format.
