@@ -16,8 +16,9 @@ $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 
 # A regular (non-editable) install, so tests exercise the package as users get it,
-# schema plugin files included; it is redone whenever a source file changes.
+# schema plugin files included; it is redone whenever a source file changes, from a fresh build tree.
 $(STAMP): $(BIN)/python $(SOURCES)
+	rm -rf $(VENV)/setuptools-build  # a stale build tree would reinstall deleted modules
 	$(BIN)/python -m pip install --quiet --disable-pip-version-check '.[dev]'
 	@touch $@
 

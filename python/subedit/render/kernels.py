@@ -9,6 +9,8 @@ mirror and missed rays see). Each record is a **struct of arrays**: threads of a
 same field of neighbouring points, which keeps loads coalesced on CUDA, each field is filled
 directly from numpy or by one kernel, and the profiles' log shapes (a variable number of knots
 per material) stay one flat pool the per-point ``base`` indexes.
+The scatter loop gathers each point's :class:`Profiles` fields once into a
+:class:`PointProfile` value, since a near pair evaluates both profiles up to five times.
 
 Kernels, in the order a frame runs them:
 
@@ -59,6 +61,17 @@ class Profiles:
     segments: wp.array(dtype=wp.int32)
     base: wp.array(dtype=wp.int32)
     log_shape: wp.array(dtype=wp.float32)
+
+
+@wp.struct
+class PointProfile:
+    """One point's fields of :class:`Profiles` as values: gathered once per point, so the scatter
+    loop's many profile evaluations (up to ten per near pair) read them from registers, not memory."""
+
+    log_norm: wp.vec3
+    inv_alpha: wp.vec3
+    segments: int
+    base: int
 
 
 @wp.struct
@@ -166,16 +179,27 @@ def log_profile_value(log_norm: float, inv_alpha: float, log_shape: wp.array(dty
 
 
 @wp.func
-def log_profile_rgb(prof: Profiles, i: int, r_mm: float) -> wp.vec3:
-    """The three channels' ln P of point ``i`` at real distance ``r_mm`` (the scale already in
+def point_profile(prof: Profiles, i: int) -> PointProfile:
+    """Point ``i``'s profile fields."""
+    point = PointProfile()
+    point.log_norm = prof.log_norm[i]
+    point.inv_alpha = prof.inv_alpha[i]
+    point.segments = prof.segments[i]
+    point.base = prof.base[i]
+    return point
+
+
+@wp.func
+def log_profile_rgb(point: PointProfile, log_shape: wp.array(dtype=float), r_mm: float) -> wp.vec3:
+    """The three channels' ln P of a point at real distance ``r_mm`` (the scale already in
     ``log_norm`` and ``inv_alpha``: ln(C / (scale alpha)^2), 1 / (scale alpha))."""
-    a = prof.inv_alpha[i]
-    c = prof.log_norm[i]
-    n = prof.segments[i]
-    base = prof.base[i]
-    return wp.vec3(log_profile_value(c[0], a[0], prof.log_shape, base, n, r_mm),
-                   log_profile_value(c[1], a[1], prof.log_shape, base + (n + 1), n, r_mm),
-                   log_profile_value(c[2], a[2], prof.log_shape, base + 2 * (n + 1), n, r_mm))
+    a = point.inv_alpha
+    c = point.log_norm
+    n = point.segments
+    base = point.base
+    return wp.vec3(log_profile_value(c[0], a[0], log_shape, base, n, r_mm),
+                   log_profile_value(c[1], a[1], log_shape, base + (n + 1), n, r_mm),
+                   log_profile_value(c[2], a[2], log_shape, base + 2 * (n + 1), n, r_mm))
 
 
 @wp.func
@@ -277,24 +301,25 @@ def irradiance_kernel(surface: Surface, em: EmitterArrays, far: float, out: wp.a
 
 # --------------------------------------------------------------------------- scattering
 @wp.func
-def pair_rd(prof: Profiles, o: int, j: int, r_mm: float) -> wp.vec3:
+def pair_rd(po: PointProfile, pj: PointProfile, log_shape: wp.array(dtype=float), r_mm: float) -> wp.vec3:
     """Rd = sqrt(P_o(r) P_j(r)) = exp((ln P_o + ln P_j) / 2) per channel (paper eq. 4)."""
-    lo = log_profile_rgb(prof, o, r_mm)
-    lj = log_profile_rgb(prof, j, r_mm)
+    lo = log_profile_rgb(po, log_shape, r_mm)
+    lj = log_profile_rgb(pj, log_shape, r_mm)
     return wp.vec3(wp.exp(0.5 * (lo[0] + lj[0])), wp.exp(0.5 * (lo[1] + lj[1])), wp.exp(0.5 * (lo[2] + lj[2])))
 
 
 @wp.func
-def disc_rule_rd(prof: Profiles, o: int, j: int, r_mm: float, rho: float) -> wp.vec3:
+def disc_rule_rd(po: PointProfile, pj: PointProfile, log_shape: wp.array(dtype=float), r_mm: float,
+                 rho: float) -> wp.vec3:
     """Rd averaged over j's disc of radius rho by the seven-point degree-5 disc rule: its centre (1/4)
     and six points at q = rho sqrt(2/3) (1/8 each), whose distances from o are r +- q and
     sqrt(r^2 + q^2 +- r q) (twice each) (module notes of subedit.render.quadrature)."""
     q = rho * DISC_RULE_RADIUS
     across_far = wp.sqrt(r_mm * r_mm + q * q + r_mm * q)
     across_near = wp.sqrt(r_mm * r_mm + q * q - r_mm * q)
-    return 0.25 * pair_rd(prof, o, j, r_mm) + 0.125 * (
-        pair_rd(prof, o, j, r_mm + q) + pair_rd(prof, o, j, wp.abs(r_mm - q))) + 0.25 * (
-        pair_rd(prof, o, j, across_far) + pair_rd(prof, o, j, across_near))
+    return 0.25 * pair_rd(po, pj, log_shape, r_mm) + 0.125 * (
+        pair_rd(po, pj, log_shape, r_mm + q) + pair_rd(po, pj, log_shape, wp.abs(r_mm - q))) + 0.25 * (
+        pair_rd(po, pj, log_shape, across_far) + pair_rd(po, pj, log_shape, across_near))
 
 
 @wp.kernel
@@ -307,7 +332,13 @@ def scatter_kernel(grid: wp.uint64, surface: Surface, prof: Profiles, radius: wp
     nearer than NEAR_DISCS disc radii (subedit.render.quadrature); r and A in mm, mm^2."""
     tid = wp.tid()
     o = wp.hash_grid_point_id(grid, tid)
-    p = surface.position[o]
+    # The record's arrays as locals: the loop below reads them for every neighbour.
+    position = surface.position
+    area = surface.area
+    log_shape = prof.log_shape
+    p = position[o]
+    area_o = area[o]
+    po = point_profile(prof, o)
     query_r = radius[o]
     area_scale = mm_per_unit * mm_per_unit
     acc = wp.vec3(0.0)
@@ -319,16 +350,17 @@ def scatter_kernel(grid: wp.uint64, surface: Surface, prof: Profiles, radius: wp
             acc = acc + wp.cw_mul(self_energy[o], e[o])
             count += 1
             continue
-        d = wp.length(surface.position[j] - p)
+        d = wp.length(position[j] - p)
         if d <= query_r:
             r_mm = d * mm_per_unit
-            rho = wp.sqrt((surface.area[o] + surface.area[j]) / (2.0 * wp.pi)) * mm_per_unit
+            rho = wp.sqrt((area_o + area[j]) / (2.0 * wp.pi)) * mm_per_unit
+            pj = point_profile(prof, j)
             rd = wp.vec3(0.0)
             if r_mm < NEAR_DISCS * rho:
-                rd = disc_rule_rd(prof, o, j, r_mm, rho)
+                rd = disc_rule_rd(po, pj, log_shape, r_mm, rho)
             else:
-                rd = pair_rd(prof, o, j, r_mm)
-            acc = acc + wp.cw_mul(rd, e[j]) * (surface.area[j] * area_scale)
+                rd = pair_rd(po, pj, log_shape, r_mm)
+            acc = acc + wp.cw_mul(rd, e[j]) * (area[j] * area_scale)
             count += 1
     out[o] = acc / wp.pi
     pairs[o] = count

@@ -22,7 +22,7 @@ from ..usd.scene import Camera
 def profile_kernel(prof: kernels.Profiles, r_mm: wp.array(dtype=float), out: wp.array(dtype=wp.vec3)):
     """P_i(r_i) of each point's nearest texel: exp of the scatter kernel's ln P (kernels.log_profile_rgb)."""
     i = wp.tid()
-    lp = kernels.log_profile_rgb(prof, i, r_mm[i])
+    lp = kernels.log_profile_rgb(kernels.point_profile(prof, i), prof.log_shape, r_mm[i])
     out[i] = wp.vec3(wp.exp(lp[0]), wp.exp(lp[1]), wp.exp(lp[2]))
 
 
