@@ -1,6 +1,6 @@
-"""Soft-selection benchmark: wall time and memory of subedit.selection.soft_selection by size and rank.
+"""Soft-selection benchmark: wall time and memory of subedit.edit.selection.soft_selection by size and rank.
 
-On the embedded demo material (veined wax, ``subedit.analytic.demo_material``) of N x N texels,
+On the embedded demo material (veined wax, ``subedit.model.analytic.demo_material``) of N x N texels,
 N in ``--sizes`` (default 64, 128, 192, 256), and Nystrom ranks in ``--ranks`` (default 16, 32,
 64, 128), it times one :func:`soft_selection` from eight scribbles (four on the veins, four on
 the wax), split into its stages: profile features (``log_profiles`` plus the quadrature

@@ -170,7 +170,6 @@ def test_every_cited_section_exists():
     assert missing_sections(REPO, sections) == []
 
 
-@pytest.mark.xfail(strict=True, reason="citations are rewritten at integration")
 def test_the_design_page_is_cited_by_its_path():
     problems = misnamed_references(REPO)
     assert problems == [], "\n".join(problems)

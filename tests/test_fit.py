@@ -50,7 +50,7 @@ def test_in_model_round_trip_recovers_the_maps(tmp_path, truth, model_truth):
     assert np.abs(result.material.albedo / model_truth.albedo - 1).max() < 0.01
     assert np.abs(result.material.range / model_truth.range - 1).max() < 0.01
     assert result.model_error[1] < 0.005
-    # The stored material adds only the re-parameterisation's own resampling (DESIGN.md section 3).
+    # The stored material adds only the re-parameterisation's own resampling (docs/design.md section 3).
     _, conversion = fit.fit_errors(solver_for(capture.exact_stencil(truth)), model_truth.log_profiles(),
                                    capture.exact_stencil(truth).valid)
     assert result.error[1] <= conversion[1] + 0.001

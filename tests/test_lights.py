@@ -1,4 +1,4 @@
-"""Lights as emitters (subedit.lights) through the irradiance kernel, against closed forms."""
+"""Lights as emitters (subedit.render.lights) through the irradiance kernel, against closed forms."""
 
 from __future__ import annotations
 

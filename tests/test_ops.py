@@ -1,4 +1,4 @@
-"""The edit ops' math (DESIGN.md section 4): adjust, paint, paste, filter and the finishing pass.
+"""The edit ops' math (docs/design.md section 4): adjust, paint, paste, filter and the finishing pass.
 
 Tolerances. Materials store float32, so a value computed in float64 and stored is off by half
 an ulp, 6e-8 relative; comparisons of stored results with float64 expectations use rtol 1e-6

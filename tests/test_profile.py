@@ -1,4 +1,4 @@
-"""Property tests of the profile math (DESIGN.md sections 2-3).
+"""Property tests of the profile math (docs/design.md sections 2-3).
 
 Tolerances: closed-form integrals agree with adaptive quadrature to its own accuracy (1e-9
 relative); identities that hold exactly in real arithmetic are held to float64 rounding

@@ -1,4 +1,4 @@
-"""Scene extraction from USD (subedit.scene): meshes, lights, cameras, render settings, masking."""
+"""Scene extraction from USD (subedit.usd.scene): meshes, lights, cameras, render settings, masking."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Rendering USD shots (subedit.shot): against a capture's measured transport, edit stacks, frames
+"""Rendering USD shots (subedit.render.shot): against a capture's measured transport, edit stacks, frames
 and bad input, on ``cpu``."""
 
 from __future__ import annotations
@@ -105,7 +105,7 @@ def test_render_matches_the_captures_measured_transport(tmp_path):
     pixel.) Tolerance per pixel: 3 sigma of the noise in the measured sum (its relative std is
     0.05 sqrt(sum t_j^2) / sum t_j, from the capture's own terms t_j) plus the fit's reported
     average stored-material error (the model's systematic part), where B is at least 1 % of its
-    maximum (below that, B is the far tails the range cut-off drops, DESIGN.md section 3). The
+    maximum (below that, B is the far tails the range cut-off drops, docs/design.md section 3). The
     energy carried into the shadow, the pattern's signature, is within the average error."""
     truth = analytic.blended_material(analytic.marble_pattern(H, W, seed=2), DENSE_A, DENSE_B, max_radius=RS,
                                       pixel_pitch=PITCH, segments=SEGMENTS)

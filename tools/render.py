@@ -11,7 +11,7 @@ from .cli import EXIT_OK, add_option, print_json, progress_bar, uses_warp
 NAME = "render"
 HELP = "render a stage with its SubEdit materials (EXR, PNG or JPEG per frame)"
 DESCRIPTION = """Render the stage's meshes with their bound SubEdit materials (edit stacks baked in memory)
-under its UsdLux lights, through its camera, with the two-pass subsurface renderer (DESIGN.md
+under its UsdLux lights, through its camera, with the two-pass subsurface renderer (docs/design.md
 section 5), on the CPU or a CUDA GPU.
 
 Outputs: OUT may be given several times (e.g. an EXR and a PNG of the same render). .exr files are

@@ -131,7 +131,7 @@ def simulate(ctx: Context, name: str, scale: float, photons: int) -> Capture:
 def analytic_truth(name: str, scale: float, seed: int, segments: int = 24) -> SubEditMaterial:
     """In-model ground truth at library material ``name``'s geometry: dipole yellow wax with blue-wax veins.
 
-    Like :func:`subedit.analytic.demo_material`, but at the material's (scaled) size, pitch and
+    Like :func:`subedit.model.analytic.demo_material`, but at the material's (scaled) size, pitch and
     maximum radius, so in-model and Monte Carlo runs share the stencil.
     """
     entry = volumes.library_entry(name)

@@ -1,7 +1,7 @@
 """Beam layouts of a capture: named patterns, and images whose beams are more than ``2 rs`` apart.
 
 Beams in one image must be farther apart than ``2 rs`` so that each beam's window of radius
-``rs`` is that beam's slice of ``Rd`` alone (DESIGN.md section 6); :func:`plan_images` groups any
+``rs`` is that beam's slice of ``Rd`` alone (docs/design.md section 6); :func:`plan_images` groups any
 set of beam pixels into as few such images as the lattice allows.
 """
 

@@ -32,7 +32,7 @@ class _WindowModel:
     """A material's log profiles tabulated at the stencil radii, for fast beam windows.
 
     ``table[i, u, c] = Phat_i(rho_u)`` over the distinct stencil radii ``rho_u`` (far fewer than
-    ``K``), by :func:`subedit.profile.eval_log_profile`; ``Rd(b, b + d_k)`` then needs two
+    ``K``), by :func:`subedit.model.profile.eval_log_profile`; ``Rd(b, b + d_k)`` then needs two
     gathers and an exponential, and is bit-for-bit symmetric since the sum commutes.
     """
 

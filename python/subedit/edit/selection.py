@@ -1,6 +1,6 @@
 """Soft selection by scribbles: AppProp edit propagation (An and Pellacini 2008) with the SubEdit profile distance.
 
-DESIGN.md section 4, paper section 5.2. A user marks a few texels with values in [0, 1] (1:
+docs/design.md section 4, paper section 5.2. A user marks a few texels with values in [0, 1] (1:
 "select this", 0: "not this"); every texel gets a soft mask value by minimising AppProp's energy
 
     E(e) = sum_i sum_j w_j z_ij (e_i - g_j)^2  +  lam sum_i sum_j z_ij (e_i - e_j)^2,
@@ -9,13 +9,13 @@ DESIGN.md section 4, paper section 5.2. A user marks a few texels with values in
 with ``w_j`` the number of scribbles on texel ``j`` (0 for most texels), ``g_j`` their mean
 value, ``d^2`` an appearance distance and ``x`` texel positions. Both sigmas are variance-like
 scales: each divides a *squared* distance directly (``sigma_a`` in the units of ``d^2``,
-``sigma_s`` in texels^2), exactly as DESIGN.md writes the affinity.
+``sigma_s`` in texels^2), exactly as docs/design.md section 4.1 writes the affinity.
 
 Appearance enters only through a feature embedding whose squared Euclidean distances are the
 appearance distance, so one solver serves both metrics the paper compares in Figure 7:
 
 * :func:`profile_features`: the SubEdit profile distance ``d^2(x, y) = int ||P_x(r) - P_y(r)||^2
-  r dr`` (channels summed; :func:`subedit.profile.profile_distance2` is its exact closed form),
+  r dr`` (channels summed; :func:`subedit.model.profile.profile_distance2` is its exact closed form),
   by Gauss-Legendre quadrature on each radial segment;
 * :func:`bssrdf_features`: the raw-BSSRDF distance ``d_b^2(x, y) = sum_d ||Rd(x, x + d) -
   Rd(y, y + d)||^2`` over the capture stencil, the measured slice of each point.
@@ -89,7 +89,7 @@ def log_profile_features(phat: np.ndarray, max_radius: float, order: int = DEFAU
     """Embedding ``(..., 3 n order)`` of log profiles ``(..., 3, n + 1)``: ``P_c(r_g) sqrt(w_g r_g)`` per channel.
 
     Squared Euclidean distances between embeddings are the Gauss-Legendre estimate of
-    ``int_0^rs ||P_x - P_y||^2 r dr``, i.e. of :func:`subedit.profile.profile_distance2`. The
+    ``int_0^rs ||P_x - P_y||^2 r dr``, i.e. of :func:`subedit.model.profile.profile_distance2`. The
     rule is exact for polynomials of degree ``2 order - 1``. Expanding the square, each segment
     integrates ``P_x^2 r``, ``P_x P_y r`` and ``P_y^2 r``; where ``ln P`` drops by ``delta`` over the
     segment, each carries a relative error of about ``c (2 delta)^(2 order)``, ``c = (order!)^4 /
@@ -117,8 +117,8 @@ def profile_features(material: SubEditMaterial, order: int = DEFAULT_ORDER) -> n
     """Profile-distance embedding ``(m, 3 n order)`` of a material's texels in point order ``i = y W + x``.
 
     Uses ``material.log_profiles()`` on the radial knots rather than ``(C, alpha, S)`` through
-    :func:`subedit.profile.eval_params_profile`: the log profiles are what
-    :func:`subedit.profile.profile_distance2` integrates, they are log-linear on a grid shared by
+    :func:`subedit.model.profile.eval_params_profile`: the log profiles are what
+    :func:`subedit.model.profile.profile_distance2` integrates, they are log-linear on a grid shared by
     all texels (so per-segment quadrature is accurate, see :func:`log_profile_features`), while the
     parametric form has kinks on each texel's own grid ``k alpha / n`` and a jump to 0 at ``alpha``.
     """

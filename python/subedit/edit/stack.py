@@ -2,7 +2,7 @@
 
 Edit ops are typed prims (``SubEditAdjustOp``, ``SubEditPaintOp``, ``SubEditPasteOp``,
 ``SubEditFilterOp``) under the material they edit, ordered by the material's ``subedit:edits``
-relationship (DESIGN.md section 7). Each department authors its ops in its own layer with
+relationship (docs/design.md section 7). Each department authors its ops in its own layer with
 ``append``/``prepend``/``delete`` list ops only, never an explicit list and never in the layer
 that defines the material, so stronger layers add, remove or switch off ops (``active = false``
 or ``subedit:enabled = false``) without erasing anyone's work, and variant sets hold

@@ -1,8 +1,8 @@
-"""Fitting captures into SubEdit materials (DESIGN.md sections 2-3, paper section 4.3).
+"""Fitting captures into SubEdit materials (docs/design.md sections 2-3, paper section 4.3).
 
 :func:`fit_tensor` takes a stencil tensor (from :func:`subedit.capture.ingest`), sets up the
 weighted regularised least squares of the log profiles, solves it with the Warp PCG solver
-(:mod:`subedit.solver`), makes profile tails beyond the last measured radius decay, fills
+(:mod:`subedit.fit.solver`), makes profile tails beyond the last measured radius decay, fills
 points the data does not reach from their nearest supported neighbour, re-parameterises to
 albedo, range and shape, and measures the relative error of what is stored, per point (the
 error map) and over the sample (min / avg / max).
@@ -246,7 +246,7 @@ def fit_errors(system: solver.NormalSystem, phat: np.ndarray, valid: np.ndarray
     """Relative Rd error per point of log profiles ``(H, W, 3, n + 1)``, and its (min, avg, max) over measured points.
 
     Applied to the fitted profiles it is the paper's metric; applied to the stored material's it
-    adds the re-parameterisation's resampling between radial and shape knots (DESIGN.md section 3).
+    adds the re-parameterisation's resampling between radial and shape knots (docs/design.md section 3).
     """
     phat = phat.transpose(0, 1, 3, 2).reshape(-1, phat.shape[-1], 3)
     errors = system.errors(solver.wp.array(np.ascontiguousarray(phat, np.float32), dtype=solver.wp.vec3,

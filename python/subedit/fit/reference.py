@@ -1,6 +1,6 @@
 """Reference solution of the SubEdit fit with an explicit sparse matrix and ``scipy.sparse.linalg.lsqr``.
 
-The same weighted, regularised least squares as :mod:`subedit.solver` (same stencil, weights,
+The same weighted, regularised least squares as :mod:`subedit.fit.solver` (same stencil, weights,
 ``lambda`` and ridge), assembled row by row: one row per valid pair scaled by ``sqrt(omega)``,
 ``n - 1`` second-difference rows per point scaled by ``lambda``, and the ridge rows. Used by the
 tests on small inputs and as the baseline of the fitting benchmark.

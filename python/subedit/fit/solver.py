@@ -3,7 +3,7 @@
 The unknowns are the log-profile knots ``x_i[q] = Phat_i^q`` of every point ``i`` and knot
 ``q = 0..n``, for the three colour channels at once (``wp.vec3`` lanes, three independent
 systems). For stencil entry ``k`` (offset ``d_k``, radius ``r_k``, segment ``s_k``, weight ``w_k``)
-the pair ``(i, j = i + d_k)`` models ``2 ln Rd(i, j)`` as (DESIGN.md section 2, paper eq. 8)
+the pair ``(i, j = i + d_k)`` models ``2 ln Rd(i, j)`` as (docs/design.md section 2, paper eq. 8)
 
     (A x)_ik = (1 - w_k) x_i[s_k] + w_k x_i[s_k + 1] + (1 - w_k) x_j[s_k] + w_k x_j[s_k + 1],
 
@@ -293,7 +293,7 @@ def relative_error(y: wp.array2d(dtype=wp.vec3), valid: wp.array2d(dtype=wp.vec3
                    weight: wp.array(dtype=float), width: int, height: int, err: wp.array(dtype=float)):
     """e_i = ||Rd_meas(i, .) - Rd_fit(i, .)|| / ||Rd_meas(i, .)|| over i's valid stencil, channels summed.
 
-    ``y`` holds 2 ln Rd_meas; the fit is Rd = exp((A x) / 2) (DESIGN.md section 2, error metric).
+    ``y`` holds 2 ln Rd_meas; the fit is Rd = exp((A x) / 2) (docs/design.md section 2, error metric).
     """
     i = wp.tid()
     px = i % width

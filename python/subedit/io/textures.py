@@ -1,4 +1,4 @@
-"""EXR texture I/O through OpenImageIO: the albedo, range and shape textures of DESIGN.md section 6.
+"""EXR texture I/O through OpenImageIO: the albedo, range and shape textures of docs/design.md section 6.
 
 Writes are atomic (a temporary file beside the target, renamed into place), and channels are
 always looked up by name on read, since EXR stores them in its own order.

@@ -1,4 +1,4 @@
-"""Mesh preparation for the renderer (DESIGN.md sections 5 and 8): an OBJ, PLY or STL file made
+"""Mesh preparation for the renderer (docs/design.md sections 5 and 8): an OBJ, PLY or STL file made
 into a clean, isotropically tessellated ``UsdGeom.Mesh`` layer with texture coordinates.
 
 :func:`prepare_mesh` runs five steps, all geometry work in pymeshlab filters:

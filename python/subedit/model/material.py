@@ -1,6 +1,6 @@
 """The SubEdit material value: appearance-parameter textures plus the sample's scalars.
 
-Texel conventions (DESIGN.md, README): arrays are indexed ``[y, x]`` with ``x`` right and
+Texel conventions (docs/design.md, notation; README): arrays are indexed ``[y, x]`` with ``x`` right and
 ``y`` down, as in the EXR files; texel ``(x, y)`` sits at ``st = ((x + 0.5) / W, 1 - (y + 0.5) / H)``.
 """
 

@@ -1,4 +1,4 @@
-"""Scattering-profile math of the SubEdit representation (DESIGN.md section 2 and 3).
+"""Scattering-profile math of the SubEdit representation (docs/design.md section 2 and 3).
 
 Every function works on arrays of profiles whose last axis holds the ``n + 1`` knots of one
 channel's profile, ``(..., n + 1)``; any leading axes (texels, channels) broadcast. Radii are
@@ -37,7 +37,7 @@ def knots(max_radius: float, segments: int) -> np.ndarray:
 
 
 def segment_weights(r: np.ndarray, max_radius: float, segments: int) -> tuple[np.ndarray, np.ndarray]:
-    """Segment index ``k = floor(r n / rs)`` and weight ``w = r n / rs - k`` (DESIGN.md section 2).
+    """Segment index ``k = floor(r n / rs)`` and weight ``w = r n / rs - k`` (docs/design.md section 2).
 
     ``k`` is clamped to ``n - 1`` so that ``r = rs`` falls on the last knot with ``w = 1``.
     """
@@ -113,7 +113,7 @@ def segment_moments(log_values: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 def albedo(phat: np.ndarray, max_radius: float) -> np.ndarray:
-    """Albedo ``C = 2 pi int_0^rs P(r) r dr`` of log profiles (DESIGN.md section 3, 2 pi convention)."""
+    """Albedo ``C = 2 pi int_0^rs P(r) r dr`` of log profiles (docs/design.md section 3, 2 pi convention)."""
     n = np.shape(phat)[-1] - 1
     return 2.0 * np.pi * segment_moments(phat, knots(max_radius, n)).sum(axis=-1)
 
@@ -155,7 +155,7 @@ def shape_integral(shape: np.ndarray) -> np.ndarray:
 def disc_energy(shape: np.ndarray, u: np.ndarray) -> np.ndarray:
     """``G(u) = 2 pi int_0^u S(v) v dv``: the fraction of a normalised shape's energy within ``u``
     ranges of the entry point (``u`` clipped to [0, 1]): :func:`segment_moments` over the knots
-    clipped to ``u``, so the segment holding ``u`` is cut there (``render.disc_energy``)."""
+    clipped to ``u``, so the segment holding ``u`` is cut there (``render.kernels.disc_energy``)."""
     shape = np.asarray(shape, dtype=np.float64)
     n = shape.shape[-1] - 1
     u = np.clip(np.asarray(u, dtype=np.float64), 0.0, 1.0)[..., None]
@@ -177,7 +177,7 @@ def monotonize_shape(shape: np.ndarray) -> np.ndarray:
 
 
 def consistent_shape(shape: np.ndarray) -> np.ndarray:
-    """Make an edited shape valid again: positive, non-increasing, normalised (DESIGN.md section 3).
+    """Make an edited shape valid again: positive, non-increasing, normalised (docs/design.md section 3).
 
     Knots are taken relative to the shape's peak and floored at :data:`SHAPE_FLOOR` of it; a
     shape edited to nothing (no positive, normal-range peak) carries no information and

@@ -1,4 +1,4 @@
-"""The fit's fixed stencil and the measured tensor over it (DESIGN.md section 6).
+"""The fit's fixed stencil and the measured tensor over it (docs/design.md section 6).
 
 A pair of surface points ``(x_i, x_o)`` is measured when ``|x_o - x_i| <= rs``; on a pixel
 lattice of pitch ``h`` those offsets ``d_k`` form one symmetric stencil, the same for every

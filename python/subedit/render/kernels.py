@@ -1,4 +1,4 @@
-"""The renderer's Warp records and kernels (DESIGN.md section 5; Jensen and Buhler 2002), in one
+"""The renderer's Warp records and kernels (docs/design.md section 5; Jensen and Buhler 2002), in one
 module so that a fresh machine compiles them once.
 
 Records (``@wp.struct``) group what the kernels read, so each kernel takes a handful of
@@ -267,7 +267,7 @@ def point_radius(prof: Profiles, cutoff: float, mm_per_unit: float, out: wp.arra
 @wp.kernel
 def irradiance_kernel(surface: Surface, em: EmitterArrays, far: float, out: wp.array(dtype=wp.vec3)):
     """E_j = sum_emitters V emission max(0, n . l) Ft(theta) / Ft(0), times 1 / d^2 for a point and
-    max(0, n_l . -l) / d^2 for an area emitter (DESIGN.md section 5 step 2; lights.py); V = 0 when
+    max(0, n_l . -l) / d^2 for an area emitter (docs/design.md section 5 step 2; lights.py); V = 0 when
     the shadow ray from x_j + eps n hits the mesh."""
     i = wp.tid()
     p = surface.position[i]
@@ -328,7 +328,7 @@ def scatter_kernel(grid: wp.uint64, surface: Surface, prof: Profiles, radius: wp
                    self_energy: wp.array(dtype=wp.vec3), mm_per_unit: float, e: wp.array(dtype=wp.vec3),
                    out: wp.array(dtype=wp.vec3), pairs: wp.array(dtype=wp.int32)):
     """B(x_o) = 1/pi [sum_{j != o} Rd(o, j) E_j A_j + E_o int_disc P_o dA] over j within x_o's range,
-    Rd = sqrt(P_j(r) P_o(r)) (DESIGN.md section 5 step 3; paper eq. 3-4; Jensen and Buhler 2002),
+    Rd = sqrt(P_j(r) P_o(r)) (docs/design.md section 5 step 3; paper eq. 3-4; Jensen and Buhler 2002),
     averaged over j's disc (of the pair's mean area, so the weight stays symmetric) for neighbours
     nearer than NEAR_DISCS disc radii (subedit.render.quadrature); r and A in mm, mm^2."""
     tid = wp.tid()
@@ -443,7 +443,7 @@ def pixel_ray(cam: CameraView, tid: int):
 def shade_hit(surface: Surface, b: wp.array(dtype=wp.vec3), targets: TargetArrays, dome: DomeMap,
               face: int, bu: float, bv: float, face_normal: wp.vec3, p: wp.vec3, d: wp.vec3) -> wp.vec3:
     """Ft(theta_o)/Ft(0) B + Fr(theta_o) L(reflected) where ray direction d hits ``face`` at p, barycentrics
-    (bu, bv) (DESIGN.md section 5 step 4): B and the shading normal interpolated; the mirror ray sees
+    (bu, bv) (docs/design.md section 5 step 4): B and the shading normal interpolated; the mirror ray sees
     the targets and the dome unless the mesh blocks it."""
     i0 = surface.indices[face * 3 + 0]
     i1 = surface.indices[face * 3 + 1]
@@ -472,7 +472,7 @@ def shade_hit(surface: Surface, b: wp.array(dtype=wp.vec3), targets: TargetArray
 @wp.kernel
 def camera_kernel(surface: Surface, b: wp.array(dtype=wp.vec3), cam: CameraView, targets: TargetArrays,
                   dome: DomeMap, out: wp.array(dtype=wp.vec3), alpha: wp.array(dtype=float)):
-    """Pixel = Ft(theta_o)/Ft(0) B(hit) + Fr(theta_o) L(reflected) (DESIGN.md section 5 step 4) for the
+    """Pixel = Ft(theta_o)/Ft(0) B(hit) + Fr(theta_o) L(reflected) (docs/design.md section 5 step 4) for the
     ray through the pixel's centre, clipped to [near, far] in view depth t (d . forward); rays that
     miss show the dome (background on) or black, with alpha 0."""
     tid = wp.tid()

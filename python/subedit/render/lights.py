@@ -1,6 +1,6 @@
 """UsdLux lights (:class:`subedit.usd.scene.Light`) as what the renderer's kernels evaluate.
 
-Irradiance (DESIGN.md section 5 step 2) needs ``E = int L V cos`` at every shading point. Each
+Irradiance (docs/design.md section 5 step 2) needs ``E = int L V cos`` at every shading point. Each
 light becomes a fixed, deterministic set of **emitters**, so the irradiance kernel is one loop
 of shadow rays and the same scene always renders the same image:
 

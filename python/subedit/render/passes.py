@@ -1,4 +1,4 @@
-"""The renderer's passes (DESIGN.md section 5; Jensen and Buhler 2002) on a device-resident scene.
+"""The renderer's passes (docs/design.md section 5; Jensen and Buhler 2002) on a device-resident scene.
 
 A :class:`DeviceScene` uploads the shading points (:mod:`subedit.render.points`), their materials'
 profiles and the acceleration structures once; its passes launch the kernels of

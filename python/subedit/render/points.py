@@ -1,4 +1,4 @@
-"""Shading points (DESIGN.md section 5 step 1): every mesh vertex of a scene, with its area.
+"""Shading points (docs/design.md section 5 step 1): every mesh vertex of a scene, with its area.
 
 Every vertex is a shading point with its world position, normal, ``st``, area ``A_j`` (one third
 of the adjacent triangles' areas, so the areas sum to the surface area) and material index; all

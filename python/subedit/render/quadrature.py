@@ -1,4 +1,4 @@
-"""The scattering sum's quadrature and its error on a flat lattice (DESIGN.md section 5 step 3).
+"""The scattering sum's quadrature and its error on a flat lattice (docs/design.md section 5 step 3).
 
 Each shading point stands for a disc of its area ``A`` (radius ``rho = sqrt(A / pi)``). Sampling
 peaked profiles (dipole-like, most energy within a fraction of a millimetre) at the vertices alone

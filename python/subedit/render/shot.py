@@ -1,7 +1,7 @@
 """Rendering a USD shot: per frame, the scene at that time, its SubEdit materials with their edit
 stacks baked, the lights' emitters and the renderer's passes (:mod:`subedit.render`).
 
-A frame is rendered as DESIGN.md section 5 describes: shading points at the mesh vertices,
+A frame is rendered as docs/design.md section 5 describes: shading points at the mesh vertices,
 irradiance, the scattering sum, then camera rays. Materials are read from the composed stage;
 a material with an edit stack is baked in memory (:func:`subedit.edit.bake.evaluate_stack`) once
 and kept for later frames.

@@ -1,4 +1,4 @@
-"""SubEdit materials in USD: authoring and reading ``SubEditMaterialAPI`` Material prims (DESIGN.md section 7).
+"""SubEdit materials in USD: authoring and reading ``SubEditMaterialAPI`` Material prims (docs/design.md section 7).
 
 A material layer holds one ``UsdShade.Material`` (the default prim) with the API applied, its
 three textures referenced by paths relative to the layer, and a ``UsdPreviewSurface`` fallback

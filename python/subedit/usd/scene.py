@@ -1,4 +1,4 @@
-"""Scene extraction for the renderer (DESIGN.md section 5): a composed USD stage at one time code
+"""Scene extraction for the renderer (docs/design.md section 5): a composed USD stage at one time code
 turned into plain numpy data (meshes, lights, a camera, render settings). No rendering here.
 
 Conventions

@@ -1,4 +1,4 @@
-"""The edit ops (DESIGN.md section 4, paper sections 5.2 and 7.1): their math, and each op prim applied.
+"""The edit ops (docs/design.md section 4, paper sections 5.2 and 7.1): their math, and each op prim applied.
 
 One private module per op kind (``_adjust``, ``_paint``, ``_paste``, ``_filter``) holds the op's math
 and an ``apply`` function that reads its parameters from the op prim, and registers its schema type
@@ -13,7 +13,7 @@ and the effective weight is ``m = clip(strength * mask, 0, 1)``. Where ``m = 0``
 its values bit for bit.
 
 Every result passes through :func:`finish`, which restores the representation's invariants
-(DESIGN.md section 3): shapes positive, non-increasing and normalised; range in
+(docs/design.md section 3): shapes positive, non-increasing and normalised; range in
 ``[MIN_RANGE_PITCH_FRACTION * pixelPitch, maxRadius]``; albedo ``>= 0`` (and ``<= 1`` on request).
 
 Domains, and why:

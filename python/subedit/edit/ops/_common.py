@@ -95,7 +95,7 @@ def min_range(material: SubEditMaterial) -> float:
 
 
 def finish(material: SubEditMaterial, conserve_energy: bool = False) -> SubEditMaterial:
-    """Restore the representation's invariants after an edit (DESIGN.md section 3).
+    """Restore the representation's invariants after an edit (docs/design.md section 3).
 
     Shapes are made consistent by :func:`subedit.model.profile.consistent_shape` (positive, running
     minimum outward, renormalised); a shape that already is consistent to float32 storage

@@ -1,4 +1,4 @@
-"""The paint op (``SubEditPaintOp``): a source profile blended into the selection (DESIGN.md section 4)."""
+"""The paint op (``SubEditPaintOp``): a source profile blended into the selection (docs/design.md section 4)."""
 
 from __future__ import annotations
 
