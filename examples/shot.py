@@ -46,14 +46,14 @@ def model_bounds(model: Path) -> Gf.Range3d:
 
 
 def build_shot(out: Path, model: Path, material: Path, resolution: tuple[int, int] = (480, 360),
-               frames: tuple[int, int] = (1, 3)) -> Path:
+               frames: tuple[int, int] = (1, 3), embed_config: bool = False) -> Path:
     """Write the assembly (module notes) as ``OUT_assembly.usda`` and the shot ``out``: a root layer
     with the same stage metadata whose only sublayer is the assembly, so department layers can be
     inserted above it (``subedit edit --add-sublayer``) without rewriting the layer that defines
     the material. Returns ``out``."""
     out = Path(out)
     assembly = out.with_name(f"{out.stem}_assembly{out.suffix}")
-    _write(assembly, lambda stage: _author_shot(stage, assembly, model, material, resolution, frames))
+    _write(assembly, lambda stage: _author_shot(stage, assembly, model, material, resolution, frames, embed_config))
 
     def root(stage: Usd.Stage) -> None:
         source = Usd.Stage.Open(str(assembly))
@@ -77,14 +77,16 @@ def _write(out: Path, author) -> Path:
 
 
 def _author_shot(stage: Usd.Stage, out: Path, model: Path, material: Path, resolution: tuple[int, int],
-                 frames: tuple[int, int]) -> None:
+                 frames: tuple[int, int], embed_config: bool = False) -> None:
     model_stage = Usd.Stage.Open(str(model))
     mpu = UsdGeom.GetStageMetersPerUnit(model_stage)
     bounds = model_bounds(model)
     centre, size = bounds.GetMidpoint(), bounds.GetSize()
     shot = UsdGeom.Xform.Define(stage, "/Shot")
-    stage_io.set_stage_metadata(stage, "Shot", mpu, color_config=_relative(colour.write_color_config(out.parent), out),
-                              up_axis=UsdGeom.GetStageUpAxis(model_stage))
+    # OCIO is named as the colour management system; a config file (a copy of the one in use:
+    # $OCIO, else the built-in) only on request, so the studio's $OCIO governs by default.
+    config = _relative(colour.write_color_config(out.parent), out) if embed_config else None
+    stage_io.set_stage_metadata(stage, "Shot", mpu, color_config=config, up_axis=UsdGeom.GetStageUpAxis(model_stage))
     stage.SetStartTimeCode(frames[0])
     stage.SetEndTimeCode(frames[1])
     shot.GetPrim().SetKind("assembly")
@@ -144,10 +146,12 @@ def main() -> int:
     parser.add_argument("--material", type=Path, required=True, help="material layer from subedit fit")
     parser.add_argument("--resolution", default="480x360", help="render settings resolution WxH")
     parser.add_argument("--frames", default="1:3", help="frame range START:END")
+    parser.add_argument("--embed-config", action="store_true",
+                        help="copy the OCIO config in use beside the layer and name it as its colorConfiguration")
     args = parser.parse_args()
     w, h = (int(v) for v in args.resolution.split("x"))
     start, end = (int(v) for v in args.frames.split(":"))
-    print(f"wrote {build_shot(args.out, args.model, args.material, (w, h), (start, end))}")
+    print(f"wrote {build_shot(args.out, args.model, args.material, (w, h), (start, end), args.embed_config)}")
     return 0
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -20,6 +21,12 @@ settings.register_profile("subedit", deadline=None, max_examples=50, derandomize
 settings.load_profile("subedit")
 
 
+@pytest.fixture(autouse=True)
+def _no_studio_ocio(monkeypatch):
+    """Tests run without the caller's ``$OCIO`` (the built-in config), unless a test sets one."""
+    monkeypatch.delenv("OCIO", raising=False)
+
+
 @pytest.fixture(scope="session")
 def small_material():
     """An 8 x 6 veined-wax material from dipole profiles (analytic ground truth)."""
@@ -32,7 +39,9 @@ def material_stage(tmp_path, small_material) -> Path:
     return material_io.write_material(small_material, tmp_path / "wax.usda", name="Wax")
 
 
-def run_subedit(*args: str, check: bool = False) -> subprocess.CompletedProcess:
-    """Run the installed ``subedit`` command in a fresh process (real exit codes and stderr)."""
+def run_subedit(*args: str, check: bool = False, env: dict | None = None) -> subprocess.CompletedProcess:
+    """Run the installed ``subedit`` command in a fresh process (real exit codes and stderr);
+    ``env`` entries are added to this process's environment."""
     return subprocess.run([sys.executable, "-m", "subedit_tools.main", *map(str, args)],
-                          capture_output=True, text=True, check=check)
+                          capture_output=True, text=True, check=check,
+                          env={**os.environ, **env} if env is not None else None)

@@ -156,7 +156,7 @@ def test_cli_exit_codes_and_json(material_stage, tmp_path):
     (material_stage.parent / "textures" / "Wax_shape.exr").unlink()
     result = run_subedit("check", material_stage, "--json")
     assert result.returncode == 1
-    report = json.loads(result.stdout)
+    report = json.loads(result.stdout)["findings"]
     assert isinstance(report, list) and report
     assert {"validator", "name", "severity", "message", "sites"} <= set(report[0])
     assert any(item["name"] == "MissingTexture" and item["severity"] == "error" for item in report)

@@ -62,6 +62,16 @@ def test_channels_are_looked_up_by_name(tmp_path, small_material):
     assert np.array_equal(textures.read_rgb(tmp_path / "bgr.exr"), rgb)
 
 
+def test_embed_config_writes_a_copy_named_by_the_layer(small_material, tmp_path):
+    layer = material_io.write_material(small_material, tmp_path / "m.usda", name="Wax", embed_config=True)
+    stage = stage_io.open_stage(layer)
+    assert stage.GetColorConfiguration().path == "./studio-config.ocio"
+    assert material_io.resolved_color_configuration(stage) == str(tmp_path / "studio-config.ocio")
+    config = material_io.stage_colour_config(stage)
+    assert config.source == "stage" and config.is_builtin  # a copy of the built-in keeps its names
+    assert stage.GetPrimAtPath("/Wax").GetAttribute("subedit:albedo").GetColorSpace() == "lin_rec709_scene"
+
+
 def test_layer_conventions(material_stage):
     stage = stage_io.open_stage(material_stage)
     prim = stage.GetPrimAtPath("/Wax")
@@ -69,8 +79,8 @@ def test_layer_conventions(material_stage):
     assert UsdGeom.GetStageMetersPerUnit(stage) == pytest.approx(0.001)
     assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y
     assert stage.GetColorManagementSystem() == "OCIO"
-    assert stage.GetColorConfiguration().path == "./studio-config.ocio"
-    assert stage.GetColorConfiguration().resolvedPath
+    assert not stage.HasAuthoredMetadata("colorConfiguration")  # no config copy unless asked
+    assert not (material_stage.parent / "studio-config.ocio").exists()
     layer = stage.GetRootLayer()
     spec = layer.GetAttributeAtPath("/Wax.subedit:albedo")
     assert spec.default.path == "./textures/Wax_albedo.exr"  # relative to the layer

@@ -11,24 +11,39 @@ HELP = "validate a stage's SubEdit materials and USD structure"
 DESCRIPTION = """Validate STAGE with the SubEdit validators (keyword SubEditValidators: schema
 registered, SubEditMaterialAPI only on Materials, textures present and readable, shape channels
 matching subedit:segments, texture sizes agreeing, finite non-negative albedo and positive range,
-positive maxRadius and pixelPitch) and USD's own core, shading, geometry and missing-reference
-validators. Exit code 0 when clean, 1 when there are findings, 2 when the stage is unusable."""
+positive maxRadius and pixelPitch, an authored colorConfiguration that resolves and parses, texture
+colour spaces known to the config in use) and USD's own core, shading, geometry and missing-reference
+validators. The report names the OpenColorIO config in use: the stage's colorConfiguration when it
+resolves, else $OCIO, else OCIO's built-in studio config. --json prints {"stage", "color_config",
+"findings"}. Exit code 0 when clean, 1 when there are findings, 2 when the stage is unusable."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("stage", help="USD stage to validate (.usd, .usda, .usdc)")
-    parser.add_argument("--json", action="store_true", help="print the findings as a JSON list")
+    parser.add_argument("--json", action="store_true",
+                        help="print the colour config in use and the findings as a JSON object")
     parser.add_argument("--subedit-only", action="store_true", help="run only the SubEdit validators")
 
 
 def run(args: argparse.Namespace) -> int:
+    from subedit.errors import InputError
+    from subedit.io import colour
     from subedit.usd import material_io, stage_io, validation
 
     stage = stage_io.open_stage(args.stage)
     findings = validation.validate_stage(stage, include_builtin=not args.subedit_only)
+    try:
+        config = material_io.stage_colour_config(stage)
+    except InputError:
+        if material_io.resolved_color_configuration(stage) is None:
+            raise  # $OCIO is unusable: nothing to report against
+        config = colour.resolve_config()  # the stage's config is a finding; report what applies without it
     if args.json:
-        print_json([f.as_dict() for f in findings])
-    elif not findings:
+        print_json({"stage": args.stage, "color_config": config.describe(),
+                    "findings": [f.as_dict() for f in findings]})
+        return EXIT_FINDINGS if findings else EXIT_OK
+    print(f"{args.stage}: colour config {config}")
+    if not findings:
         count = len(material_io.material_prims(stage))
         print(f"{args.stage}: clean ({count} SubEdit material{'s' if count != 1 else ''})")
     else:

@@ -16,7 +16,12 @@ log-linear radial profile per pixel from the weighted, regularised least squares
 solved by block-Jacobi preconditioned conjugate gradients in Warp kernels, then re-parameterised as
 albedo, range and shape. Writes OUT.usda with textures beside it, including a per-texel relative-error
 map (subedit:fitErrorMap) showing where the model fails. --lambda weights the second difference of
-ln P along r against the pairs' 2 ln Rd residuals (paper default 0.01)."""
+ln P along r against the pairs' 2 ln Rd residuals (paper default 0.01).
+
+Colour: the textures are tagged with the colour-space names of the OpenColorIO config in use ($OCIO,
+else OCIO's built-in studio config): albedo by the role scene_linear, range, shape and the error map
+by the role data. The layer names OCIO as its colour management system but no config file unless
+--embed-config copies the config in use beside it and names it as the layer's colorConfiguration."""
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,14 +41,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_option(parser, material_io.write_material, "name", "material prim name (default {default})",
                flag="--material-name", dest="material_name")
     parser.add_argument("--half", action="store_true", help="write half-float textures")
+    parser.add_argument("--embed-config", action="store_true",
+                        help="copy the OCIO config in use beside the layer and name it as its colorConfiguration")
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
 
 
 @uses_warp
 def run(args: argparse.Namespace) -> int:
     from subedit import fit
+    from subedit.io import colour
     from subedit.usd import material_io
 
+    config = colour.resolve_config()  # before the fit: an unusable $OCIO fails at once
     options = fit.FitOptions(segments=args.segments, lam=args.lam, max_radius=args.max_radius, weights=args.weights,
                              tol=args.tol, max_iters=args.max_iters, device=args.device)
     options.check()
@@ -53,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
         result, ingest_seconds = fit.fit_capture(args.capture, options, ingest_progress, iteration)
     start = time.perf_counter()
     material_io.write_material(result.material, args.output, name=args.material_name, half=args.half,
-                          error_map=result.error_map)
+                               error_map=result.error_map, config=config, embed_config=args.embed_config)
     output_seconds = time.perf_counter() - start
     for note in result.warnings:
         print(f"subedit fit: warning: {note}", file=sys.stderr)
@@ -65,7 +74,9 @@ def run(args: argparse.Namespace) -> int:
               f"{result.residual:.2e} > --tol {args.tol:g}", file=sys.stderr)
     if args.json:
         print_json({**result.summary(), "ingest_seconds": ingest_seconds, "output_seconds": output_seconds,
-                    "output": str(args.output)})
+                    "output": str(args.output),
+                    "color_config": {**config.describe(), "color_spaces": material_io.color_spaces(config),
+                                     "embedded": bool(args.embed_config)}})
     else:
         lo, avg, hi = result.error
         print(f"wrote {args.output}: {result.points} points, stencil {result.stencil}, "

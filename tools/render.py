@@ -15,9 +15,11 @@ under its UsdLux lights, through its camera, with the two-pass subsurface render
 section 5), on the CPU or a CUDA GPU.
 
 Outputs: OUT may be given several times (e.g. an EXR and a PNG of the same render). .exr files are
-linear, scene-referred lin_rec709_scene with the camera, frame and stage in the header; .png and
-.jpg files are display images through the OpenColorIO studio config's view transform (--display,
---view). Without -o the render settings' products' productName are used.
+linear, scene-referred, in the scene_linear colour space of the OpenColorIO config in use, with
+the camera, frame and stage in the header; .png and .jpg files are display images through the
+config's default display and view, or --display and --view. The config in use is the stage's
+colorConfiguration when it resolves, else $OCIO, else OCIO's built-in studio config (where
+scene_linear is lin_rec709_scene). Without -o the render settings' products' productName are used.
 
 Frames: --frames takes usdrecord's specs, comma-separated: 101, 101:110, 101:110x2, 1:2x0.25.
 OUT then needs one frame token: a run of # (####: zero-padded to 4; ####.##: two decimals) or
@@ -42,13 +44,22 @@ def resolution(text: str) -> tuple[int, int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from subedit.io import images
+    from subedit.errors import InputError
+    from subedit.io import colour
     from subedit.render.shot import RenderOptions
 
-    display, view = images.default_display_view()
-    choices = images.displays_and_views()
-    views = f"{display}'s views: {', '.join(choices[display])}; other displays: " + \
-        ", ".join(d for d in choices if d != display)
+    try:
+        config = colour.resolve_config()  # the stage's own config, if it names one, is known only at run time
+    except InputError:
+        config = None  # an unusable $OCIO fails the run with its one-line error, not the help text
+    if config is not None:
+        display, view = config.default_display_view()
+        choices = config.displays_and_views()
+        views = f"{display}'s views: {', '.join(choices[display])}; other displays: " + \
+            (", ".join(d for d in choices if d != display) or "none") + f"; from {config.name}"
+    else:
+        display = view = "the config's default"
+        views = "$OCIO is not a usable config"
     parser.add_argument("stage", help="the stage to render")
     parser.add_argument("-o", "--output", action="append", metavar="OUT",
                         help="image to write (.exr, .png, .jpg), with a frame token for several frames; repeatable")
@@ -59,7 +70,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--settings", metavar="PRIM", help="RenderSettings prim (default: renderSettingsPrimPath)")
     add_option(parser, RenderOptions, "resolution", "image size in pixels", type=resolution, metavar="WxH")
     add_option(parser, RenderOptions, "device", "Warp device: cpu or cuda (default {default})")
-    parser.add_argument("--display", help=f"OCIO display for PNG/JPEG (default {display!r})")
+    parser.add_argument("--display", help=f"OCIO display for PNG/JPEG (default {display!r}, unless the stage's "
+                        "colorConfiguration says otherwise)")
     parser.add_argument("--view", help=f"OCIO view for PNG/JPEG (default {view!r}; {views})")
     add_option(parser, RenderOptions, "cutoff",
                "gather radius in scattering ranges (default {default}: the whole profile; less is faster)")
@@ -111,15 +123,20 @@ def _outputs(args: argparse.Namespace, stage_path: str, frames: list[float]) -> 
     return [list(files) for files in zip(*per_pattern, strict=True)]
 
 
-def _check_options(args: argparse.Namespace) -> None:
+def _check_options(args: argparse.Namespace):
+    """Check the flags; return the colour config in use for the stage."""
+    from pxr import Usd
     from subedit.errors import InputError
     from subedit.io import images
+    from subedit.usd import material_io, stage_io
 
     if not args.cutoff > 0:
         raise InputError(f"--cutoff must be positive, not {args.cutoff}")
     if args.dome_samples < 1 or args.area_samples < 1:
         raise InputError("--dome-samples and --area-samples must be at least 1")
-    images.resolve_display_view(args.display, args.view)
+    config = material_io.stage_colour_config(stage_io.open_stage(args.stage, Usd.Stage.LoadNone))
+    images.resolve_display_view(args.display, args.view, config)
+    return config
 
 
 @uses_warp
@@ -128,7 +145,7 @@ def run(args: argparse.Namespace) -> int:
     from subedit.render import shot
     from subedit.usd import frames as frame_specs
 
-    _check_options(args)
+    config = _check_options(args)
     span = shot.stage_frame_range(args.stage) if args.frames is None else None
     frames = frame_specs.parse_frames(args.frames, span[0] if span else None)
     outputs = _outputs(args, args.stage, frames)
@@ -142,8 +159,8 @@ def run(args: argparse.Namespace) -> int:
         for frame, files in zip(shot.render_frames(args.stage, times, args.prims, args.camera, args.settings,
                                                    options, bars), outputs, strict=True):
             meta = frame.metadata(args.stage)
-            written = [str(images.write_frame(f, frame.image.rgb, meta, args.display, args.view, half=args.half))
-                       for f in files]
+            written = [str(images.write_frame(f, frame.image.rgb, meta, args.display, args.view, half=args.half,
+                                              config=config)) for f in files]
             for w in frame.warnings:
                 if w not in warned:
                     warned.add(w)
@@ -159,5 +176,9 @@ def run(args: argparse.Namespace) -> int:
     finally:
         bars.close()
     if args.json:
-        print_json({"stage": args.stage, "device": args.device, "frames": records})
+        display, view = images.resolve_display_view(args.display, args.view, config)
+        print_json({"stage": args.stage, "device": args.device,
+                    "color_config": {**config.describe(), "scene_linear": images.render_color_space(config),
+                                     "display": display, "view": view},
+                    "frames": records})
     return EXIT_OK

@@ -1,10 +1,12 @@
 """Rendered frames on disk: linear EXRs for compositing, display-referred PNG/JPEG previews.
 
-A frame from ``subedit render`` is scene-referred linear Rec.709 (the OCIO studio config's
-``lin_rec709_scene``, the colour space of the albedo textures). EXRs keep it as it is, tagged
-with that colour space and the Rec.709 chromaticities, with the render's camera, frame and stage
-as header attributes. PNG and JPEG previews go through an OCIO display/view transform of the
-built-in studio config (:data:`subedit.io.colour.BUILTIN_COLOR_CONFIG`) and are quantised to 8 bits.
+A frame from ``subedit render`` is scene-referred linear, in the ``scene_linear`` of the OCIO
+config in use (:func:`subedit.io.colour.resolve_config`: the stage's, ``$OCIO`` or the built-in
+studio config, whose ``scene_linear`` is taken as ``lin_rec709_scene``), the colour space of the
+albedo textures. EXRs keep it as it is, tagged with that colour space (and, for
+``lin_rec709_scene``, the Rec.709 chromaticities), with the render's camera, frame and stage as
+header attributes. PNG and JPEG previews go through the config's default display and view (or
+the ones asked for) and are quantised to 8 bits.
 
 With OCIO 2.6 the built-in ``studio-config-latest`` is ``studio-config-v5.0.0_aces-v2.1_ocio-v2.6``;
 its default display is ``sRGB - Display`` and that display's default view is
@@ -17,7 +19,6 @@ never sees a half-written frame and a failed write leaves no debris.
 
 from __future__ import annotations
 
-import functools
 import numbers
 import os
 from fractions import Fraction
@@ -25,15 +26,19 @@ from pathlib import Path
 
 import numpy as np
 import OpenImageIO as oiio
-import PyOpenColorIO as ocio
 
 from ..errors import InputError
 from . import colour, textures
 
-#: Colour space of rendered pixels: linear Rec.709 primaries, D65, scene-referred.
-RENDER_COLOR_SPACE = "lin_rec709_scene"
+#: Colour space of rendered pixels under the built-in config: linear Rec.709 primaries, D65,
+#: scene-referred. Another config's renders are in its ``scene_linear`` (:func:`render_color_space`).
+RENDER_COLOR_SPACE = colour.BUILTIN_ROLE_OVERRIDES[colour.SCENE_LINEAR]
 #: EXR ``chromaticities`` of Rec.709 / sRGB: red, green, blue and white (D65) as CIE xy.
 REC709_CHROMATICITIES = (0.64, 0.33, 0.30, 0.60, 0.15, 0.06, 0.3127, 0.3290)
+
+#: Header attributes of a render EXR naming its colour space as the config names it, and the config.
+COLOR_SPACE_ATTR = "ocio:colorSpace"
+COLOR_CONFIG_ATTR = "ocio:config"
 
 EXR_SUFFIXES = (".exr",)
 DISPLAY_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -46,49 +51,49 @@ _INT32 = (-(2**31), 2**31 - 1)
 
 # --- OCIO display transforms ---------------------------------------------------------------------
 
-def displays_and_views() -> dict[str, list[str]]:
+def _config(config: colour.ColourConfig | None) -> colour.ColourConfig:
+    return config if config is not None else colour.resolve_config()
+
+
+def render_color_space(config: colour.ColourConfig | None = None) -> str:
+    """Colour space of rendered pixels in ``config`` (default: the one in use): its ``scene_linear``."""
+    return _config(config).role(colour.SCENE_LINEAR)
+
+
+def displays_and_views(config: colour.ColourConfig | None = None) -> dict[str, list[str]]:
     """The config's displays, each with its views, in the config's order (for ``--help`` text)."""
-    config = colour.builtin_config()
-    return {display: list(config.getViews(display)) for display in config.getDisplays()}
+    return _config(config).displays_and_views()
 
 
-def default_display_view() -> tuple[str, str]:
+def default_display_view(config: colour.ColourConfig | None = None) -> tuple[str, str]:
     """The config's default display and that display's default view."""
-    config = colour.builtin_config()
-    display = config.getDefaultDisplay()
-    return display, config.getDefaultView(display)
+    return _config(config).default_display_view()
 
 
-def resolve_display_view(display: str | None = None, view: str | None = None) -> tuple[str, str]:
+def resolve_display_view(display: str | None = None, view: str | None = None,
+                         config: colour.ColourConfig | None = None) -> tuple[str, str]:
     """Fill in defaults and check names; an unknown display or view raises :class:`InputError`."""
-    choices = displays_and_views()
+    config = _config(config)
+    choices = config.displays_and_views()
     if display is None:
-        display = default_display_view()[0]
+        display = config.default_display_view()[0]
     if display not in choices:
-        raise InputError(f"unknown display {display!r} (choose from: {', '.join(choices)})")
+        raise InputError(f"unknown display {display!r} (choose from: {', '.join(choices)}; "
+                         f"OCIO config {config.name})")
     if view is None:
-        view = colour.builtin_config().getDefaultView(display)
+        view = config.config.getDefaultView(display)
     if view not in choices[display]:
         raise InputError(f"display {display!r} has no view {view!r} (choose from: {', '.join(choices[display])})")
     return display, view
 
 
-@functools.lru_cache(maxsize=32)
-def _cpu_processor(source: str, display: str, view: str) -> ocio.CPUProcessor:
-    # Building a processor compiles the ACES 2 output transform (tens of milliseconds): once per
-    # combination, not once per frame. CPU processors are safe to share between threads.
-    config = colour.builtin_config()
-    if config.getColorSpace(source) is None:
-        raise InputError(f"unknown colour space {source!r} in OCIO config {config.getName()}")
-    transform = ocio.DisplayViewTransform(src=source, display=display, view=view)
-    return config.getProcessor(transform).getDefaultCPUProcessor()
-
-
 def display_image(rgb: np.ndarray, display: str | None = None, view: str | None = None,
-                  source: str = RENDER_COLOR_SPACE) -> np.ndarray:
-    """Apply the OCIO display/view transform to ``rgb`` ``(..., 3)``; return a new float32 array."""
-    display, view = resolve_display_view(display, view)
-    processor = _cpu_processor(source, display, view)
+                  source: str | None = None, config: colour.ColourConfig | None = None) -> np.ndarray:
+    """Apply the OCIO display/view transform to ``rgb`` ``(..., 3)`` in colour space ``source``
+    (default: the config's ``scene_linear``); return a new float32 array."""
+    config = _config(config)
+    display, view = resolve_display_view(display, view, config)
+    processor = config.display_processor(source or render_color_space(config), display, view)
     # applyRGB works in place on a packed buffer: take a contiguous float32 copy of the input.
     pixels = np.array(rgb, dtype=np.float32, order="C", copy=True)
     if pixels.ndim == 0 or pixels.shape[-1] != 3:
@@ -98,9 +103,9 @@ def display_image(rgb: np.ndarray, display: str | None = None, view: str | None 
     return pixels
 
 
-def _display_interop_id(display: str, view: str) -> str | None:
+def _display_interop_id(display: str, view: str, config: colour.ColourConfig | None = None) -> str | None:
     """Colour Interop ID of the colour space a display/view produces, or None (e.g. ``Raw``)."""
-    config = colour.builtin_config()
+    config = _config(config).config
     name = config.getDisplayViewColorSpaceName(display, view)
     if name == "<USE_DISPLAY_NAME>":  # OCIO's placeholder: the display colour space shares the display's name
         name = display
@@ -156,9 +161,11 @@ def _set_attribute(spec: oiio.ImageSpec, key: str, value, text_only: bool = Fals
 
 
 def write_render_exr(path: str | os.PathLike, rgb: np.ndarray, metadata: dict | None = None,
-                     half: bool = False) -> Path:
-    """Write linear ``rgb`` ``(H, W, 3)`` as an R, G, B EXR tagged ``lin_rec709_scene``, atomically.
+                     half: bool = False, config: colour.ColourConfig | None = None) -> Path:
+    """Write linear ``rgb`` ``(H, W, 3)`` as an R, G, B EXR tagged with the config's ``scene_linear``, atomically.
 
+    The Rec.709 chromaticities are written only for ``lin_rec709_scene`` (another config's linear
+    space may have other primaries; its name is the tag).
     ``metadata`` maps attribute names to str, int, float or 4 x 4 matrix values (``worldToCamera``
     and ``worldToNDC`` are EXR's standard camera attributes; a float ``framesPerSecond`` is
     written as EXR's standard rational). Entries override the defaults set here.
@@ -172,15 +179,24 @@ def write_render_exr(path: str | os.PathLike, rgb: np.ndarray, metadata: dict | 
     spec.attribute("compression", "zip")
     # OIIO also writes this as the EXR ``colorInteropID`` attribute; chromaticities serve readers
     # that predate colour interop IDs.
-    spec.attribute("oiio:ColorSpace", RENDER_COLOR_SPACE)
-    spec.attribute("chromaticities", oiio.TypeDesc("float[8]"), REC709_CHROMATICITIES)
+    config = _config(config)
+    space = render_color_space(config)
+    # OIIO keeps oiio:ColorSpace only for Colour Interop IDs (as EXR's colorInteropID), so the
+    # config's own name, and the config, go in ocio:colorSpace and ocio:config as well.
+    interop = config.config.getColorSpace(space).getInteropID() or space
+    spec.attribute("oiio:ColorSpace", interop)
+    spec.attribute(COLOR_SPACE_ATTR, space)
+    spec.attribute(COLOR_CONFIG_ATTR, config.name)
+    if config.same_space(space, RENDER_COLOR_SPACE):
+        spec.attribute("chromaticities", oiio.TypeDesc("float[8]"), REC709_CHROMATICITIES)
     for key, value in (metadata or {}).items():
         _set_attribute(spec, key, value)
     return textures.write_image(path, spec, pixels, "EXR")
 
 
 def write_display_image(path: str | os.PathLike, rgb: np.ndarray, display: str | None = None,
-                        view: str | None = None, metadata: dict | None = None) -> Path:
+                        view: str | None = None, metadata: dict | None = None,
+                        config: colour.ColourConfig | None = None) -> Path:
     """Write ``rgb`` through the display/view transform as an 8-bit PNG or JPEG, atomically.
 
     The file is tagged with the display colour space (OIIO writes PNG's sRGB/gAMA/cICP chunks
@@ -189,11 +205,12 @@ def write_display_image(path: str | os.PathLike, rgb: np.ndarray, display: str |
     """
     path = Path(path)
     rgb = _check_rgb(path, rgb)
-    display, view = resolve_display_view(display, view)
-    pixels = quantize8(display_image(rgb, display, view))
+    config = _config(config)
+    display, view = resolve_display_view(display, view, config)
+    pixels = quantize8(display_image(rgb, display, view, config=config))
     height, width, _ = pixels.shape
     spec = oiio.ImageSpec(width, height, 3, oiio.UINT8)
-    interop = _display_interop_id(display, view)
+    interop = _display_interop_id(display, view, config)
     if interop is not None:
         spec.attribute("oiio:ColorSpace", interop)
     if path.suffix.lower() in (".jpg", ".jpeg"):
@@ -205,15 +222,17 @@ def write_display_image(path: str | os.PathLike, rgb: np.ndarray, display: str |
 
 
 def write_frame(path: str | os.PathLike, rgb: np.ndarray, metadata: dict | None = None,
-                display: str | None = None, view: str | None = None, half: bool = False) -> Path:
+                display: str | None = None, view: str | None = None, half: bool = False,
+                config: colour.ColourConfig | None = None) -> Path:
     """Write a rendered frame by extension: ``.exr`` linear, ``.png``/``.jpg``/``.jpeg`` for display."""
     path = Path(path)
     suffix = path.suffix.lower()
+    config = _config(config)
     if suffix in EXR_SUFFIXES:
         if display is not None or view is not None:
-            resolve_display_view(display, view)  # an EXR is not display-referred, but a typo is still an error
-        return write_render_exr(path, rgb, metadata, half=half)
+            resolve_display_view(display, view, config)  # an EXR is not display-referred, but a typo is still an error
+        return write_render_exr(path, rgb, metadata, half=half, config=config)
     if suffix in DISPLAY_SUFFIXES:
-        return write_display_image(path, rgb, display, view, metadata=metadata)
+        return write_display_image(path, rgb, display, view, metadata=metadata, config=config)
     found = f"'{path.suffix}'" if path.suffix else "(no extension)"
     raise InputError(f"{path}: unsupported image format {found} (use .exr, .png or .jpg)")

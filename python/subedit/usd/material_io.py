@@ -12,11 +12,10 @@ import os
 from pathlib import Path
 
 import numpy as np
-from pxr import Sdf, Usd, UsdShade
+from pxr import Ar, Sdf, Usd, UsdShade
 
 from ..errors import InputError
-from ..io import textures
-from ..io.colour import write_color_config
+from ..io import colour, textures
 from ..model.material import SubEditMaterial
 from .stage_io import save_stage, set_stage_metadata
 from .tokens import (  # SubEditMaterialAPI's property names; other modules import them from here
@@ -36,14 +35,52 @@ from .tokens import (  # SubEditMaterialAPI's property names; other modules impo
 
 TEXTURES = (ALBEDO, RANGE, SHAPE)
 
-#: OCIO colour spaces of the textures (Color Interop Forum names, known to the built-in configs).
-COLOR_SPACES = {ALBEDO: "lin_rec709_scene", RANGE: "data", SHAPE: "data", FIT_ERROR_MAP: "data"}
+#: OCIO roles of the textures: each is written as the name the config in use gives the role.
+TEXTURE_ROLES = {ALBEDO: colour.SCENE_LINEAR, RANGE: colour.DATA, SHAPE: colour.DATA, FIT_ERROR_MAP: colour.DATA}
+#: The textures' colour spaces under the built-in studio config (Color Interop Forum names).
+COLOR_SPACES = {name: colour.BUILTIN_ROLE_OVERRIDES[role] for name, role in TEXTURE_ROLES.items()}
+
+
+def color_spaces(config: colour.ColourConfig | None = None) -> dict[str, str]:
+    """Each texture attribute's colour-space name in ``config`` (default: the one in use), by role."""
+    config = config if config is not None else colour.resolve_config()
+    return {name: config.role(role) for name, role in TEXTURE_ROLES.items()}
+
+
+# --- the stage's colour configuration ------------------------------------------------------------
+
+def authored_color_configuration(stage: Usd.Stage) -> str | None:
+    """The root layer's authored ``colorConfiguration`` asset path, or None."""
+    if not stage.HasAuthoredMetadata("colorConfiguration"):
+        return None
+    value = stage.GetColorConfiguration()
+    return value.path or None
+
+
+def resolved_color_configuration(stage: Usd.Stage) -> str | None:
+    """The stage's authored ``colorConfiguration`` resolved with the stage's resolver, relative to its
+    root layer (an ``ocio://`` URI is passed as it is), or None when unauthored or not resolving."""
+    authored = authored_color_configuration(stage)
+    if authored is None:
+        return None
+    if authored.startswith("ocio://"):
+        return authored
+    layer = stage.GetRootLayer()
+    with Ar.ResolverContextBinder(stage.GetPathResolverContext()):
+        resolved = Ar.GetResolver().Resolve(Sdf.ComputeAssetPathRelativeToLayer(layer, authored))
+    return str(resolved) or None
+
+
+def stage_colour_config(stage: Usd.Stage) -> colour.ColourConfig:
+    """The config in use for ``stage``: its ``colorConfiguration`` when it resolves, else ``$OCIO``,
+    else the built-in studio config. A resolving config that does not parse raises :class:`InputError`."""
+    return colour.resolve_config(resolved_color_configuration(stage))
 
 #: Material layers are authored in millimetres, the unit of every SubEdit distance.
 MATERIAL_METERS_PER_UNIT = 0.001
 
 
-def _preview_surface(material: UsdShade.Material, albedo_asset: str, ior: float) -> None:
+def _preview_surface(material: UsdShade.Material, albedo_asset: str, ior: float, albedo_space: str) -> None:
     """A UsdPreviewSurface network showing the albedo texture, for viewers without SubEdit."""
     stage, root = material.GetPrim().GetStage(), material.GetPath()
     reader = UsdShade.Shader.Define(stage, root.AppendChild("stReader"))
@@ -55,7 +92,7 @@ def _preview_surface(material: UsdShade.Material, albedo_asset: str, ior: float)
     texture.CreateIdAttr("UsdUVTexture")
     file_input = texture.CreateInput("file", Sdf.ValueTypeNames.Asset)
     file_input.Set(Sdf.AssetPath(albedo_asset))
-    file_input.GetAttr().SetColorSpace(COLOR_SPACES[ALBEDO])
+    file_input.GetAttr().SetColorSpace(albedo_space)
     texture.CreateInput("sourceColorSpace", Sdf.ValueTypeNames.Token).Set("raw")
     texture.CreateInput("st", Sdf.ValueTypeNames.Float2).ConnectToSource(st)
     rgb = texture.CreateOutput("rgb", Sdf.ValueTypeNames.Float3)
@@ -68,13 +105,15 @@ def _preview_surface(material: UsdShade.Material, albedo_asset: str, ior: float)
 
 
 def author_material(stage: Usd.Stage, path: str | Sdf.Path, material: SubEditMaterial,
-                    assets: dict[str, str]) -> UsdShade.Material:
+                    assets: dict[str, str], config: colour.ColourConfig | None = None) -> UsdShade.Material:
     """Define a Material at ``path`` carrying ``material``'s scalars and the texture ``assets``.
 
     ``assets`` maps :data:`ALBEDO`, :data:`RANGE` and :data:`SHAPE` (and optionally
     :data:`FIT_ERROR_MAP`) to asset paths as they should be authored (relative to the layer
-    that will hold them).
+    that will hold them). Each texture's ``colorSpace`` is ``config``'s name for its role
+    (:data:`TEXTURE_ROLES`; default config: the one in use).
     """
+    spaces = color_spaces(config)
     shade = UsdShade.Material.Define(stage, Sdf.Path(str(path)))
     prim = shade.GetPrim()
     prim.ApplyAPI(MATERIAL_API)
@@ -82,7 +121,7 @@ def author_material(stage: Usd.Stage, path: str | Sdf.Path, material: SubEditMat
         if name in assets:
             attr = prim.GetAttribute(name)
             attr.Set(Sdf.AssetPath(assets[name]))
-            attr.SetColorSpace(COLOR_SPACES[name])
+            attr.SetColorSpace(spaces[name])
     prim.GetAttribute(SEGMENTS).Set(material.segments)
     prim.GetAttribute(MAX_RADIUS).Set(float(material.max_radius))
     prim.GetAttribute(PIXEL_PITCH).Set(float(material.pixel_pitch))
@@ -90,7 +129,7 @@ def author_material(stage: Usd.Stage, path: str | Sdf.Path, material: SubEditMat
     prim.GetAttribute(IOR).Set(float(material.ior))
     if material.fit_error is not None:
         prim.GetAttribute(FIT_ERROR).Set(tuple(float(e) for e in material.fit_error))
-    _preview_surface(shade, assets[ALBEDO], material.ior)
+    _preview_surface(shade, assets[ALBEDO], material.ior, spaces[ALBEDO])
     return shade
 
 
@@ -117,19 +156,25 @@ def relative_asset(target: Path, layer_path: Path) -> str:
 
 
 def write_material(material: SubEditMaterial, path: str | os.PathLike, name: str = "SubEditMaterial",
-                   texture_dir: str = "textures", half: bool = False, error_map: np.ndarray | None = None) -> Path:
+                   texture_dir: str = "textures", half: bool = False, error_map: np.ndarray | None = None,
+                   config: colour.ColourConfig | None = None, embed_config: bool = False) -> Path:
     """Write ``material`` as a new material layer at ``path`` with textures in ``texture_dir`` beside it.
 
-    ``error_map`` ``(H, W)``, when given, is written as the ``subedit:fitErrorMap`` texture.
+    ``error_map`` ``(H, W)``, when given, is written as the ``subedit:fitErrorMap`` texture. The
+    textures are tagged with ``config``'s names (default: the config in use). The layer names OCIO
+    as its colour management system; only with ``embed_config`` is a copy of the config written
+    beside it and named by its ``colorConfiguration`` (otherwise the reader's ``$OCIO`` applies).
     """
+    config = config if config is not None else colour.resolve_config()
     path = Path(path)
     if not Sdf.Path.IsValidIdentifier(name):
         raise InputError(f"material name {name!r} is not a valid USD prim name")
     files = write_textures(material, path.parent / texture_dir, name, half=half, error_map=error_map)
     stage = Usd.Stage.CreateInMemory(path.name)
-    author_material(stage, f"/{name}", material, {key: relative_asset(f, path) for key, f in files.items()})
-    config = relative_asset(write_color_config(path.parent), path)
-    set_stage_metadata(stage, name, MATERIAL_METERS_PER_UNIT, color_config=config)
+    author_material(stage, f"/{name}", material, {key: relative_asset(f, path) for key, f in files.items()},
+                    config)
+    embedded = relative_asset(colour.write_color_config(path.parent, config), path) if embed_config else None
+    set_stage_metadata(stage, name, MATERIAL_METERS_PER_UNIT, color_config=embedded)
     return save_stage(stage, path)
 
 
@@ -161,12 +206,33 @@ def _scalar(prim: Usd.Prim, name: str):
     return value
 
 
-def read_material(prim: Usd.Prim) -> SubEditMaterial:
-    """Read the SubEdit material of a prim (textures through OpenImageIO); errors name the prim or file."""
+def texture_color_space(prim: Usd.Prim, name: str, config: colour.ColourConfig) -> str:
+    """The config's name for the colour space authored on texture attribute ``name`` (aliases and
+    roles accepted), or the name of its role when none is authored; :class:`InputError` if unknown."""
+    authored = prim.GetAttribute(name).GetColorSpace()
+    if not authored:
+        return config.role(TEXTURE_ROLES[name])
+    found = config.color_space(authored)
+    if found is None:
+        raise InputError(f"{prim.GetPath()}.{name}: colour space {authored!r} is not in OCIO config {config.name}")
+    return found
+
+
+def read_material(prim: Usd.Prim, config: colour.ColourConfig | None = None) -> SubEditMaterial:
+    """Read the SubEdit material of a prim (textures through OpenImageIO); errors name the prim or file.
+
+    An albedo authored in another colour space than ``config``'s ``scene_linear`` (default config:
+    the stage's, see :func:`stage_colour_config`) is converted to it by OCIO.
+    """
     if not has_material_api(prim):
         raise InputError(f"{prim.GetPath()}: no {MATERIAL_API} applied")
+    config = config if config is not None else stage_colour_config(prim.GetStage())
+    spaces = {key: texture_color_space(prim, key, config) for key in (ALBEDO, RANGE, SHAPE)}
     segments = int(_scalar(prim, SEGMENTS))
     albedo = textures.read_rgb(resolved_asset(prim, ALBEDO))
+    linear = config.role(colour.SCENE_LINEAR)
+    if not config.same_space(spaces[ALBEDO], linear):
+        albedo = config.convert(albedo, spaces[ALBEDO], linear)
     rng = textures.read_rgb(resolved_asset(prim, RANGE))
     shape = textures.read_shape(resolved_asset(prim, SHAPE), segments)
     if not albedo.shape == rng.shape == shape.shape[:3]:

@@ -15,9 +15,15 @@ import numpy as np
 from pxr import Sdf, Tf, Usd, UsdShade, UsdValidation
 
 from ..errors import InputError
-from ..io import textures
+from ..io import colour, textures
 from . import schema
-from .material_io import has_material_api
+from .material_io import (
+    TEXTURE_ROLES,
+    authored_color_configuration,
+    has_material_api,
+    resolved_color_configuration,
+    stage_colour_config,
+)
 from .tokens import (
     ALBEDO,
     ALLOWED_TOKENS,
@@ -101,6 +107,51 @@ def check_schema_registered(stage: Usd.Stage, time_range=None) -> list:
                 "SchemaNotRegistered", prim,
                 f"{prim.GetPath()} uses {', '.join(unknown)}, which USD does not know: the SubEdit "
                 "schema plugin is missing, older than this stage, or was registered after the stage opened"))
+    return errors
+
+
+def check_color_configuration(stage: Usd.Stage, time_range=None) -> list:
+    """An authored ``colorConfiguration`` resolves to a file and parses as an OpenColorIO config."""
+    authored = authored_color_configuration(stage)
+    if authored is None:
+        return []
+    root = stage.GetPseudoRoot()
+    resolved = resolved_color_configuration(stage)
+    if resolved is None:
+        return [_error("ColorConfigurationNotFound", root,
+                       f"colorConfiguration @{authored}@ does not resolve to a file "
+                       f"(colour falls back to {'$OCIO' if colour.env_config_name() else 'the built-in config'})")]
+    try:
+        config = colour.resolve_config(resolved)
+    except InputError as exc:
+        return [_error("ColorConfigurationUnreadable", root, f"colorConfiguration @{authored}@: {exc}")]
+    missing = []
+    for role in colour.ROLES:
+        try:
+            config.role(role)
+        except InputError:
+            missing.append(role)
+    if missing:
+        return [_error("ColorConfigurationRoles", root, f"colorConfiguration @{authored}@ ({resolved}) defines no "
+                       f"colour space for role(s) {', '.join(missing)}")]
+    return []
+
+
+def check_texture_color_spaces(prim: Usd.Prim, time_range=None) -> list:
+    """Texture attributes' ``colorSpace`` metadata names colour spaces of the config in use."""
+    if not has_material_api(prim):
+        return []
+    try:
+        config = stage_colour_config(prim.GetStage())
+    except InputError:
+        return []  # reported once, by check_color_configuration
+    errors = []
+    for name in TEXTURE_ROLES:
+        attr = prim.GetAttribute(name)
+        authored = attr.GetColorSpace() if attr and attr.HasAuthoredValue() else ""
+        if authored and config.color_space(authored) is None:
+            errors.append(_error("UnknownColorSpace", prim, f"{prim.GetPath()}.{name}: colour space {authored!r} is "
+                                 f"not in OCIO config {config.name}", name))
     return errors
 
 
@@ -249,8 +300,10 @@ def check_op_parameters(prim: Usd.Prim, time_range=None) -> list:
     return errors
 
 
-_STAGE_VALIDATORS = {"subedit:SchemaRegistered": check_schema_registered}
+_STAGE_VALIDATORS = {"subedit:SchemaRegistered": check_schema_registered,
+                     "subedit:ColorConfiguration": check_color_configuration}
 _PRIM_VALIDATORS = {
+    "subedit:TextureColorSpaces": check_texture_color_spaces,
     "subedit:ApiOnMaterial": check_api_on_material,
     "subedit:MaterialParameters": check_material_parameters,
     "subedit:MaterialTextures": check_material_textures,
