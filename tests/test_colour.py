@@ -290,3 +290,52 @@ def test_builtin_render_is_unchanged_and_writes_no_config(small_material, tmp_pa
     assert not list(tmp_path.glob("*.ocio"))
     checked = run_subedit("check", shot, "--subedit-only")
     assert "ocio://studio-config-latest (OCIO's built-in config)" in checked.stdout
+
+
+# --- images read in (paste sources) ------------------------------------------------------------------
+
+def _png(path, codes: np.ndarray) -> None:
+    spec = oiio.ImageSpec(codes.shape[1], codes.shape[0], 3, oiio.UINT8)
+    out = oiio.ImageOutput.create(str(path))
+    assert out.open(str(path), spec) and out.write_image(codes)
+    out.close()
+
+
+def test_images_read_in_are_converted_from_their_tag_or_colorspace(tmp_path, studio_ocio):
+    codes = np.arange(6 * 8 * 3, dtype=np.uint8).reshape(6, 8, 3) * 3
+    _png(tmp_path / "src.png", codes)
+    builtin = colour.resolve_config()
+    expected = (codes / 255.0).astype(np.float32)  # OIIO tags an 8-bit PNG srgb_rec709_scene
+    builtin.config.getProcessor("srgb_rec709_scene", "lin_rec709_scene").getDefaultCPUProcessor().applyRGB(expected)
+    np.testing.assert_allclose(images.read_image_rgb(tmp_path / "src.png", builtin), expected, atol=1e-6)
+    as_linear = images.read_image_rgb(tmp_path / "src.png", builtin, "lin_rec709_scene")
+    np.testing.assert_allclose(as_linear, codes / 255.0, atol=1e-6)  # --colorspace overrides the file
+    studio = colour.resolve_config(studio_ocio)
+    with pytest.raises(InputError, match=r"src\.png: colour space 'srgb_rec709_scene' \(in the file's metadata\) "
+                       r"is not in OCIO config .*--colorspace"):
+        images.read_image_rgb(tmp_path / "src.png", studio)
+    np.testing.assert_allclose(images.read_image_rgb(tmp_path / "src.png", studio, "lin_studio"), codes / 255.0,
+                               atol=1e-6)
+
+
+def test_paste_source_image_colorspace_is_authored_and_applied(tmp_path, small_material):
+    from subedit.edit import bake
+    from subedit.edit.ops import paste
+
+    material_io.write_material(small_material, tmp_path / "wax.usda", name="Wax")
+    (tmp_path / "shot.usda").write_text('#usda 1.0\n(\n    defaultPrim = "Wax"\n    subLayers = [@./wax.usda@]\n)\n')
+    codes = (np.random.default_rng(1).random((6, 8, 3)) * 255).astype(np.uint8)
+    _png(tmp_path / "src.png", codes)
+    result = run_subedit("edit", tmp_path / "shot.usda", "--layer", tmp_path / "look.usda", "--add-sublayer",
+                         "--material", "/Wax", "--name", "Paste", "paste", "--source-image", "./src.png",
+                         "--colorspace", "lin_rec709_scene", "--source-region", "0,0,4,4", "--target-offset", "2,1")
+    assert result.returncode == 0, result.stderr
+    stage = Usd.Stage.Open(str(tmp_path / "shot.usda"))
+    op = stage.GetPrimAtPath("/Wax/Paste")
+    assert op.GetAttribute("subedit:sourceImage").GetColorSpace() == "lin_rec709_scene"
+    material = material_io.read_material(stage.GetPrimAtPath("/Wax"))
+    expected = paste(material, None, codes / 255.0, None, (0, 0, 4, 4), (2, 1))
+    np.testing.assert_allclose(bake.apply_op(op, material).albedo, expected.albedo, rtol=1e-5, atol=1e-6)
+    bad = run_subedit("edit", tmp_path / "shot.usda", "--layer", tmp_path / "look.usda", "--material", "/Wax",
+                      "paste", "--source-image", "./src.png", "--colorspace", "nope", "--source-region", "0,0,4,4")
+    assert bad.returncode == 2 and "unknown colour space 'nope'" in bad.stderr

@@ -111,6 +111,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     paste = ops.add_parser("paste", help="Poisson-paste a pattern's albedo and range gradients")
     paste.add_argument("--source-material", help="prim path of the source material")
     paste.add_argument("--source-image", help="RGB image whose gradients are pasted")
+    paste.add_argument("--colorspace", metavar="NAME",
+                       help="the source image's colour space in the OCIO config in use (default: the file's "
+                       "metadata, else scene_linear); it is converted to scene_linear")
     paste.add_argument("--source-region", type=ints(4), required=True, help="X0,Y0,X1,Y1 (half-open)")
     paste.add_argument("--target-offset", type=ints(2), default=(0, 0), help="X,Y in the target")
     filt = ops.add_parser("filter", help="gaussian, bilateral or unsharp filter on albedo and range")
@@ -143,6 +146,21 @@ def op_values(args: argparse.Namespace, schema_type: str) -> dict:
     return values
 
 
+def _author_colorspace(stage, layer, path, args: argparse.Namespace) -> None:
+    """``--colorspace``: the paste source image's colour space, as USD's ``colorSpace`` metadata on the asset."""
+    from pxr import Usd
+    from subedit.errors import InputError
+    from subedit.usd import material_io
+    from subedit.usd.tokens import SOURCE_IMAGE
+
+    if not args.source_image:
+        raise InputError("--colorspace names the colour space of --source-image; give one")
+    config = material_io.stage_colour_config(stage)
+    config.require(args.colorspace)  # any name the config knows, aliases included, authored as given
+    with Usd.EditContext(stage, Usd.EditTarget(layer)):
+        stage.GetPrimAtPath(path).GetAttribute(SOURCE_IMAGE).SetColorSpace(args.colorspace)
+
+
 def run(args: argparse.Namespace) -> int:
     from subedit.edit import bake, stack
     from subedit.errors import InputError
@@ -163,6 +181,8 @@ def run(args: argparse.Namespace) -> int:
     if args.op:
         values = op_values(args, stack.OP_TYPES[args.op])
         path = stack.add_op(stage, layer, material, args.op, values, name=args.name, prepend=args.prepend)
+        if getattr(args, "colorspace", None):
+            _author_colorspace(stage, layer, path, args)
         bake.apply_op(stage.GetPrimAtPath(path), material_io.read_material(material))  # check before writing
         record = {"authored": str(path), "type": stack.OP_TYPES[args.op]}
     elif args.disable:

@@ -5,6 +5,6 @@ OpenColorIO, never USD or Warp.
 
 * :mod:`~subedit.io.atomic` -- the one way outputs are written: aside, then renamed into place
 * :mod:`~subedit.io.textures` -- material textures as EXR (channels looked up by name)
-* :mod:`~subedit.io.images` -- rendered frames: linear EXR and OCIO display images
-* :mod:`~subedit.io.colour` -- the OCIO config every stage names
+* :mod:`~subedit.io.images` -- rendered frames (linear EXR, OCIO display images) and images read in
+* :mod:`~subedit.io.colour` -- which OCIO config is in use ($OCIO, the stage's, the built-in) and its roles
 """

@@ -236,3 +236,37 @@ def write_frame(path: str | os.PathLike, rgb: np.ndarray, metadata: dict | None 
         return write_display_image(path, rgb, display, view, metadata=metadata, config=config)
     found = f"'{path.suffix}'" if path.suffix else "(no extension)"
     raise InputError(f"{path}: unsupported image format {found} (use .exr, .png or .jpg)")
+
+
+# --- images read in ------------------------------------------------------------------------------
+
+def file_color_space(spec) -> str | None:
+    """The colour space an image file's header names: ``ocio:colorSpace`` (a config's own name,
+    as renders write it), else OIIO's ``oiio:ColorSpace`` (e.g. a PNG's sRGB chunk, an EXR's
+    ``colorInteropID``); None when the file says nothing."""
+    for key in (COLOR_SPACE_ATTR, "oiio:ColorSpace"):
+        value = spec.getattribute(key)
+        if isinstance(value, str) and value:
+            return value
+    return None
+
+
+def read_image_rgb(path: str | os.PathLike, config: colour.ColourConfig | None = None,
+                   color_space: str | None = None) -> np.ndarray:
+    """An RGB image (paste sources, photos) as ``(H, W, 3)`` float32 in the config's ``scene_linear``.
+
+    Its colour space is ``color_space`` when given (``--colorspace``), else the file's metadata
+    (:func:`file_color_space`), else the config's ``scene_linear`` (an EXR without a tag). Names are
+    looked up in the config (aliases accepted); an unknown one raises :class:`InputError` naming the file.
+    """
+    path = Path(path)
+    config = _config(config)
+    pixels, names, spec = textures.read_exr(path)
+    rgb = textures.select_channels(path, pixels, names, ["R", "G", "B"])
+    source = color_space or file_color_space(spec) or render_color_space(config)
+    known = config.color_space(source)
+    if known is None:
+        how = "given" if color_space else "in the file's metadata"
+        raise InputError(f"{path}: colour space {source!r} ({how}) is not in OCIO config {config.name}"
+                         f"{'' if color_space else '; name one with --colorspace'}")
+    return config.convert(rgb, known, render_color_space(config))

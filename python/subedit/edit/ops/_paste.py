@@ -8,8 +8,9 @@ from scipy import sparse
 from scipy.sparse import linalg as sparse_linalg
 
 from ...errors import InputError
-from ...io import textures
+from ...io import images
 from ...model.material import SubEditMaterial
+from ...usd import material_io
 from ...usd.tokens import PASTE_OP, SOURCE_IMAGE, SOURCE_MATERIAL, SOURCE_REGION, TARGET_OFFSET
 from ..params import OpParams
 from ..registry import register_op
@@ -131,7 +132,8 @@ def paste(material: SubEditMaterial, mask: np.ndarray | None, source_albedo: np.
 
 
 def apply(op: Usd.Prim, material: SubEditMaterial, mask: np.ndarray, strength: float) -> SubEditMaterial:
-    """A paste op prim applied to ``material``: the source material's albedo and range, else the image's RGB."""
+    """A paste op prim applied to ``material``: the source material's albedo and range, else the image's RGB
+    in the config's ``scene_linear`` (converted from ``subedit:sourceImage``'s ``colorSpace`` or the file's)."""
     params = OpParams(op, PASTE_OP)
     region = params.required(SOURCE_REGION)
     offset = params.value(TARGET_OFFSET)
@@ -143,7 +145,9 @@ def apply(op: Usd.Prim, material: SubEditMaterial, mask: np.ndarray, strength: f
         image = params.asset(SOURCE_IMAGE)
         if image is None:
             raise InputError(f"{op.GetPath()}: needs {SOURCE_MATERIAL} or {SOURCE_IMAGE}")
-        albedo, rng = textures.read_rgb(image), None
+        # Converted by the config in use from the attribute's colorSpace (--colorspace), else the file's own tag.
+        space = op.GetAttribute(SOURCE_IMAGE).GetColorSpace() or None
+        albedo, rng = images.read_image_rgb(image, material_io.stage_colour_config(op.GetStage()), space), None
     return paste(material, mask, albedo, rng, tuple(int(v) for v in region), tuple(int(v) for v in offset),
                  strength=strength)
 
