@@ -297,5 +297,6 @@ def test_op_flags_are_named_after_their_schema_properties():
     every = {edit_tool.flag_dest(p) for t in stack.OP_TYPES.values() for p in tokens.PROPERTIES[t]}
     assert not {a.dest for a in parser._actions} & every
     for name, sub in verbs.items():
-        dests = {a.dest for a in sub._actions} - {"help", "scribble"}
+        # --colorspace authors USD colorSpace metadata on subedit:sourceImage, not a property (tests/test_colour.py).
+        dests = {a.dest for a in sub._actions} - {"help", "scribble"} - ({"colorspace"} if name == "paste" else set())
         assert dests <= {edit_tool.flag_dest(p) for p in tokens.PROPERTIES[stack.OP_TYPES[name]]}, name

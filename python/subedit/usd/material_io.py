@@ -40,6 +40,9 @@ TEXTURE_ROLES = {ALBEDO: colour.SCENE_LINEAR, RANGE: colour.DATA, SHAPE: colour.
 #: The textures' colour spaces under the built-in studio config (Color Interop Forum names).
 COLOR_SPACES = {name: colour.BUILTIN_ROLE_OVERRIDES[role] for name, role in TEXTURE_ROLES.items()}
 
+#: Material layers are authored in millimetres, the unit of every SubEdit distance.
+MATERIAL_METERS_PER_UNIT = 0.001
+
 
 def color_spaces(config: colour.ColourConfig | None = None) -> dict[str, str]:
     """Each texture attribute's colour-space name in ``config`` (default: the one in use), by role."""
@@ -75,9 +78,6 @@ def stage_colour_config(stage: Usd.Stage) -> colour.ColourConfig:
     """The config in use for ``stage``: its ``colorConfiguration`` when it resolves, else ``$OCIO``,
     else the built-in studio config. A resolving config that does not parse raises :class:`InputError`."""
     return colour.resolve_config(resolved_color_configuration(stage))
-
-#: Material layers are authored in millimetres, the unit of every SubEdit distance.
-MATERIAL_METERS_PER_UNIT = 0.001
 
 
 def _preview_surface(material: UsdShade.Material, albedo_asset: str, ior: float, albedo_space: str) -> None:
