@@ -38,7 +38,15 @@ def replace_file(path: str | os.PathLike, what: str = "file") -> Iterator[Path]:
     except OSError as exc:
         raise InputError(f"{path}: cannot write {what} ({exc.strerror or exc})") from exc
     finally:
+        _remove(tmp)
+
+
+def _remove(tmp: Path) -> None:
+    """Delete a leftover temporary file; a folder that refuses (read-only) keeps the error that matters."""
+    try:
         tmp.unlink(missing_ok=True)
+    except OSError:
+        pass  # e.g. EROFS: nothing was written there, and the write's own error is being raised
 
 
 def copy_file(src: Path, dst: Path, what: str = "file") -> Path:
