@@ -86,11 +86,6 @@ class ColourConfig:
             raise InputError(f"unknown {what} {name!r} in OCIO config {self.name}")
         return found
 
-    def is_data(self, name: str) -> bool:
-        """Whether colour space ``name`` is a data space (passed through by every transform)."""
-        space = self.config.getColorSpace(name)
-        return space is not None and space.isData()
-
     def same_space(self, a: str, b: str) -> bool:
         """Whether two names denote one colour space of the config (aliases folded)."""
         return self.color_space(a) is not None and self.color_space(a) == self.color_space(b)
