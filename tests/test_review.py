@@ -169,6 +169,37 @@ def test_frames_follow_the_animated_light(reviewed):
     assert float(last.mean()) < float(first.mean())
 
 
+def test_an_animated_strength_is_reviewed_at_each_frames_time(tmp_path):
+    """An op whose strength goes 0 -> 1 over frames 1-3: at frame 1 it does nothing, so its toggle is
+    the final render and the final render is the base one (bit for bit: a strength of 0 blends
+    exactly), while at frame 3 it darkens the final render; each frame's entry records the strength."""
+    shot = shots.build_assembly(tmp_path / "shot")
+    shots.add_layer(shot, "lookdev")
+    shots.author(shot, "lookdev", [("Dim", "adjust", {"subedit:target": "albedo",
+                                                      "subedit:scale": Gf.Vec3f(0.5, 0.5, 0.5)})])
+    layer = Sdf.Layer.FindOrOpen(str(shot.with_name("lookdev.usda")))
+    stage = Usd.Stage.Open(str(shot))
+    with Usd.EditContext(stage, Usd.EditTarget(layer)):
+        strength = stage.GetPrimAtPath(f"{shots.MATERIAL}/Dim").GetAttribute("subedit:strength")
+        strength.Set(0.0, 1.0)
+        strength.Set(1.0, 3.0)
+    layer.Save()
+    out = tmp_path / "review"
+    result = report.review_stage(shot, out, report.ReviewOptions(frames=FRAMES, render=OPTIONS))
+    (op,) = _ops(result).values()
+    assert [f["parameters"]["subedit:strength"] for f in op["frames"]] == [0.0, 1.0]
+    base = [_exr(out / f["exr"]) for f in result["base"]["frames"]]
+    final = [_exr(out / f["exr"]) for f in result["final"]["frames"]]
+    without = [_exr(out / f["render_without_exr"]) for f in op["frames"]]
+    np.testing.assert_array_equal(final[0], base[0])
+    np.testing.assert_array_equal(without[0], final[0])
+    np.testing.assert_array_equal(without[1], base[1])  # the op alone switched off: the base material
+    lit = base[1][..., :3] > 1e-3
+    # Albedo x 0.5 everywhere: the final render is darker wherever light scatters (about half).
+    ratio = final[1][..., :3][lit] / base[1][..., :3][lit]
+    assert 0.3 < float(np.median(ratio)) < 0.7
+
+
 def test_states_name_the_layer_that_set_them(tmp_path):
     """Inactive (``active = false``), removed (a delete list op) and missing (a target with no prim) ops
     are listed with the layer whose opinion gives their state; no evaluation or render is needed."""

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from pxr import Usd
 
-from ..edit import stack
+from ..edit import bake, stack
 from ..errors import InputError
 from ..io import atomic, colour, images
 from ..model.material import SubEditMaterial
@@ -53,6 +53,10 @@ class ReviewOptions:
     against: str | None = None
     display: str | None = None
     view: str | None = None
+
+
+def _time_code(frame: float | None) -> Usd.TimeCode:
+    return Usd.TimeCode.Default() if frame is None else Usd.TimeCode(frame)
 
 
 def frame_label(frame: float | None) -> str:
@@ -174,13 +178,21 @@ def review_stage(stage_path: str | os.PathLike, out_dir: str | os.PathLike, opti
     stage, cam = scene.open_render_stage(stage_path, None, options.camera)
     first = options.frames[0]
     # The first frame's scene now, so a shot without camera or meshes fails before any evaluation.
-    loaded = scene.load_scene(stage, Usd.TimeCode.Default() if first is None else Usd.TimeCode(first), cam,
+    loaded = scene.load_scene(stage, _time_code(first), cam,
                               require_camera=True, refine=subdivision_hook(stage, MaterialCache()))
     config = material_io.stage_colour_config(stage)
     lab = DisplayLab(config, options.display, options.view)
     prims = reviewed_prims(stage, options.materials)
     memo: dict[str, SubEditMaterial] = {}
-    reviews = [variants.review_material(prim, memo) for prim in prims]
+    reviews = [variants.review_material(prim, memo, _time_code(first)) for prim in prims]
+    animated = [bake.is_animated(prim) for prim in prims]
+
+    def reviews_at(frame: float | None) -> list[variants.MaterialReview]:
+        """The reviews at ``frame``: animated materials evaluated again at its time, the others shared."""
+        if frame == first:
+            return reviews
+        return [variants.review_material(prim, memo, _time_code(frame)) if moving else review
+                for prim, moving, review in zip(prims, animated, reviews, strict=True)]
     against = None
     if options.against:
         other_stage, other_cam = scene.open_render_stage(options.against, None, options.camera)
@@ -198,7 +210,8 @@ def review_stage(stage_path: str | os.PathLike, out_dir: str | os.PathLike, opti
 
     built = atomic.temporary_folder(out_dir)
     try:
-        report = _build(built, stage_path, stage, cam, loaded, config, lab, reviews, options, against, step)
+        report = _build(built, stage_path, stage, cam, loaded, config, lab, reviews, reviews_at, options,
+                        against, step)
         report["seconds"]["evaluate"] = t_evaluated - t_start
         t_write = _time.perf_counter()
         page.write_index(built / INDEX_FILE, report)
@@ -215,10 +228,12 @@ def review_stage(stage_path: str | os.PathLike, out_dir: str | os.PathLike, opti
 
 def _build(root: Path, stage_path: Path, stage: Usd.Stage, cam: str | None, loaded: scene.Scene,
            config: colour.ColourConfig,
-           lab: DisplayLab, reviews: list[variants.MaterialReview], options: ReviewOptions, against,
+           lab: DisplayLab, reviews: list[variants.MaterialReview],
+           reviews_at: Callable[[float | None], list[variants.MaterialReview]], options: ReviewOptions, against,
            step: Callable[[Render], Render]) -> dict:
+    """Render and write every variant at every frame; ``reviews`` (the first frame's) give the report's
+    structure, ``reviews_at(frame)`` the materials rendered at that frame."""
     writer = _Writer(root, config, lab, {"subedit:stage": os.fspath(stage_path)})
-    finals = {r.prim: r.final for r in reviews}
     frames = options.frames
     several = len(frames) > 1
     base_frames, final_frames = [], []
@@ -226,7 +241,7 @@ def _build(root: Path, stage_path: Path, stage: Usd.Stage, cam: str | None, load
     op_frames = {r.prim: [[] for _ in r.ops] for r in reviews}
     renders: list[Render] = []
     warnings: list[str] = []
-    seconds = {"setup": [], "renders": [], "write": 0.0}
+    seconds = {"setup": [], "renders": [], "write": 0.0, "evaluate_frames": 0.0}
     first_scene = None
     final_image = None
 
@@ -246,6 +261,10 @@ def _build(root: Path, stage_path: Path, stage: Usd.Stage, cam: str | None, load
     for frame in frames:
         label = frame_label(frame)
         tag = f" @{label}" if several else ""
+        t_eval = _time.perf_counter()
+        current = reviews_at(frame)
+        seconds["evaluate_frames"] += _time.perf_counter() - t_eval
+        finals = {r.prim: r.final for r in current}
         renderer = ReviewRenderer(stage, frame, cam, options.render, finals,
                                   loaded=loaded if first_scene is None else None)
         seconds["setup"].append(renderer.seconds)
@@ -254,28 +273,29 @@ def _build(root: Path, stage_path: Path, stage: Usd.Stage, cam: str | None, load
             warnings += renderer.warnings
             warnings += [f"{r.prim}: not bound to a rendered mesh; its renders do not change" for r in reviews
                          if r.prim not in renderer.paths]
-        base = shoot(renderer, {r.prim: r.base for r in reviews})
+        base = shoot(renderer, {r.prim: r.base for r in current})
         final = shoot(renderer, {})
         final_image = final_image if final_image is not None else final
         base_frames.append({"frame": frame, **timed_write(writer.render, f"renders/base.{label}", base, "base" + tag,
                                                            frame)})
         final_frames.append({"frame": frame, **timed_write(writer.render, f"renders/final.{label}", final,
                                                             "final" + tag, frame)})
-        for review in reviews:
+        for review, now in zip(reviews, current, strict=True):
             folder = f"materials/{slug(review.prim)}"
-            previous = shoot(renderer, {review.prim: review.base})
-            for i, layer_step in enumerate(review.layers):
+            previous = shoot(renderer, {review.prim: now.base})
+            for i, layer_step in enumerate(now.layers):
                 image = shoot(renderer, {review.prim: layer_step.material})
                 rel = f"{folder}/layers/{i + 1:02d}_{slug(layer_step.name)}.{label}"
                 entry = {"frame": frame, **timed_write(writer.render, rel, image, f"{layer_step.name}{tag}", frame),
                          **timed_write(writer.difference, rel, previous, image)}
                 layer_frames[review.prim][i].append(entry)
                 previous = image
-            for k, op in enumerate(review.ops):
+            for k, op in enumerate(now.ops):
                 image = shoot(renderer, {review.prim: op.without})
                 rel = f"{folder}/ops/{k + 1:02d}_{slug(Path(op.path).name)}/without.{label}"
                 written = timed_write(writer.render, rel, image, f"without {Path(op.path).name}{tag}", frame)
-                entry = {"frame": frame, "render_without": written["render"], "render_without_exr": written["exr"],
+                entry = {"frame": frame, "state": op.state, "parameters": op.parameters,
+                         "render_without": written["render"], "render_without_exr": written["exr"],
                          **timed_write(writer.difference, rel, image, final)}
                 op_frames[review.prim][k].append(entry)
     materials = []
@@ -321,7 +341,7 @@ def _build(root: Path, stage_path: Path, stage: Usd.Stage, cam: str | None, load
         "seconds": {"frame_setup": seconds["setup"], "renders": ran,
                     "first_render": ran[0] if ran else 0.0,
                     "mean_render_after_first": float(np.mean(ran[1:])) if len(ran) > 1 else 0.0,
-                    "write": seconds["write"]},
+                    "write": seconds["write"], "evaluate_frames": seconds["evaluate_frames"]},
     }
 
 

@@ -29,6 +29,8 @@ from ..model.material import SubEditMaterial
 from ..usd import material_io
 from ..usd.tokens import EDITS, ENABLED
 
+DEFAULT_TIME = Usd.TimeCode.Default()
+
 #: Op states, as ``subedit edits`` names them, plus ``removed`` (deleted from the stack by a list op).
 STATES = ("applies", "disabled", "inactive", "missing", "removed")
 
@@ -111,22 +113,22 @@ def json_value(value):
         return str(value)
 
 
-def op_parameters(prim: Usd.Prim) -> dict:
-    """The op's authored attributes and relationship targets (the schema's fallbacks are not listed)."""
+def op_parameters(prim: Usd.Prim, time: Usd.TimeCode = DEFAULT_TIME) -> dict:
+    """The op's authored attributes at ``time`` and relationship targets (the schema's fallbacks are not listed)."""
     out = {}
     if not prim:
         return out
     for attr in prim.GetAttributes():
         if attr.HasAuthoredValue():
-            out[attr.GetName()] = json_value(attr.Get())
+            out[attr.GetName()] = json_value(attr.Get(time))
     for rel in prim.GetRelationships():
         if rel.HasAuthoredTargets():
             out[rel.GetName()] = [str(t) for t in rel.GetTargets()]
     return out
 
 
-def _state(entry: stack.StackEntry, prim: Usd.Prim) -> tuple[str, str | None]:
-    """The op's state and the layer whose opinion sets it."""
+def _state(entry: stack.StackEntry, prim: Usd.Prim, time: Usd.TimeCode = DEFAULT_TIME) -> tuple[str, str | None]:
+    """The op's state at ``time`` and the layer whose opinion sets it."""
     if entry.applies:
         return "applies", None
     if not entry.exists:
@@ -136,8 +138,8 @@ def _state(entry: stack.StackEntry, prim: Usd.Prim) -> tuple[str, str | None]:
             if spec.HasInfo("active") and not spec.active:
                 return "inactive", spec.layer.identifier
         return "inactive", None
-    for spec in prim.GetAttribute(ENABLED).GetPropertyStack(Usd.TimeCode.Default()):
-        if spec.HasDefaultValue():
+    for spec in prim.GetAttribute(ENABLED).GetPropertyStack(time):
+        if spec.HasDefaultValue() or spec.layer.GetNumTimeSamplesForPath(spec.path):
             return "disabled", spec.layer.identifier
     return "disabled", None
 
@@ -159,23 +161,25 @@ def removed_ops(material: Usd.Prim) -> list[tuple[str, str]]:
 
 # --------------------------------------------------------------------------- evaluation
 
-def _evaluate(chain: list[SubEditMaterial], op_prims: list[Usd.Prim], keep: tuple[bool, ...]) -> SubEditMaterial:
+def _evaluate(chain: list[SubEditMaterial], op_prims: list[Usd.Prim], keep: tuple[bool, ...],
+              time: Usd.TimeCode = DEFAULT_TIME) -> SubEditMaterial:
     """The stack with only the ops marked in ``keep``, restarting from the chain before the first one left out."""
     first = keep.index(False) if False in keep else len(keep)
     material = chain[first]
     for i in range(first, len(op_prims)):
         if keep[i]:
-            material = bake.apply_op(op_prims[i], material)
+            material = bake.apply_op(op_prims[i], material, time)
     return ops.finish(material)
 
 
-def _baked(prim: Usd.Prim, memo: dict[str, SubEditMaterial]) -> tuple[SubEditMaterial, list[str]]:
-    """The material of ``prim`` with its composed stack applied, memoised by the bake cache key."""
-    op_prims = stack.active_ops(prim)
-    key = bake.cache_key(prim, op_prims, False)
+def _baked(prim: Usd.Prim, memo: dict[str, SubEditMaterial], time: Usd.TimeCode = DEFAULT_TIME
+           ) -> tuple[SubEditMaterial, list[str]]:
+    """The material of ``prim`` with its composed stack applied at ``time``, memoised by the bake cache key."""
+    op_prims = stack.active_ops(prim, time)
+    key = bake.cache_key(prim, op_prims, False, time)
     if key not in memo:
-        base = material_io.read_material(prim)
-        memo[key] = bake.evaluate_stack(base, op_prims) if op_prims else base
+        base = material_io.read_material(prim, time=time)
+        memo[key] = bake.evaluate_stack(base, op_prims, time=time) if op_prims else base
     return memo[key], [str(op.GetPath()) for op in op_prims]
 
 
@@ -190,8 +194,9 @@ def _stand_in(stage: Usd.Stage) -> Usd.Stage:
     return Usd.Stage.Open(anon, Usd.Stage.LoadAll)
 
 
-def layer_steps(stage: Usd.Stage, path: str, memo: dict[str, SubEditMaterial]) -> list[LayerStep]:
-    """The material at ``path`` after each layer of the root layer stack that has an opinion on it."""
+def layer_steps(stage: Usd.Stage, path: str, memo: dict[str, SubEditMaterial],
+                time: Usd.TimeCode = DEFAULT_TIME) -> list[LayerStep]:
+    """The material at ``path`` at ``time`` after each layer of the root layer stack that has an opinion on it."""
     layers = list(reversed(stage.GetLayerStack(includeSessionLayers=False)))  # weakest first
     root = stage.GetRootLayer()
     sdf_path = Sdf.Path(path)
@@ -201,7 +206,7 @@ def layer_steps(stage: Usd.Stage, path: str, memo: dict[str, SubEditMaterial]) -
         if layer.GetPrimAtPath(sdf_path) is None:
             continue
         if layer.identifier == root.identifier:
-            material, applied = _baked(stage.GetPrimAtPath(path), memo)
+            material, applied = _baked(stage.GetPrimAtPath(path), memo, time)
         else:
             stand_in = stand_in or _stand_in(stage)
             stronger = [lay.identifier for lay in layers[i + 1:] if lay.identifier != root.identifier]
@@ -210,44 +215,48 @@ def layer_steps(stage: Usd.Stage, path: str, memo: dict[str, SubEditMaterial]) -
             prim = stand_in.GetPrimAtPath(path)
             if not prim or not material_io.has_material_api(prim):
                 continue  # the material is not yet a SubEdit material at this layer
-            material, applied = _baked(prim, memo)
+            material, applied = _baked(prim, memo, time)
         steps.append(LayerStep(layer.identifier, material, applied))
     return steps
 
 
-def describe_ops(prim: Usd.Prim) -> list[OpReview]:
-    """Every op of the material's stack, and those deleted from it, with state and parameters (no evaluation)."""
+def describe_ops(prim: Usd.Prim, time: Usd.TimeCode = DEFAULT_TIME) -> list[OpReview]:
+    """Every op of the material's stack, and those deleted from it, with state and parameters at ``time``
+    (no evaluation). The list and its order do not depend on ``time``; states and parameters may."""
     stage = prim.GetStage()
     out = []
-    for entry in stack.composed_stack(prim):
+    for entry in stack.composed_stack(prim, time):
         op = stage.GetPrimAtPath(entry.path)
-        state, state_layer = _state(entry, op)
-        out.append(OpReview(entry.path, entry.type_name, entry.layer, state, state_layer, op_parameters(op)))
+        state, state_layer = _state(entry, op, time)
+        out.append(OpReview(entry.path, entry.type_name, entry.layer, state, state_layer, op_parameters(op, time)))
     for path, layer in removed_ops(prim):
         op = stage.GetPrimAtPath(path)
         out.append(OpReview(path, op.GetTypeName() if op else "", stack.defining_layer(op) if op else "",
-                            "removed", layer, op_parameters(op)))
+                            "removed", layer, op_parameters(op, time)))
     return out
 
 
-def review_material(prim: Usd.Prim, memo: dict[str, SubEditMaterial] | None = None) -> MaterialReview:
-    """Every variant of the SubEdit material ``prim`` (module notes)."""
+def review_material(prim: Usd.Prim, memo: dict[str, SubEditMaterial] | None = None,
+                    time: Usd.TimeCode = DEFAULT_TIME) -> MaterialReview:
+    """Every variant of the SubEdit material ``prim`` at ``time`` (module notes): animated values
+    (op parameters, strengths, ``enabled``, textures) are read at that time, as the renderer bakes them."""
     memo = {} if memo is None else memo
     stage = prim.GetStage()
-    base = material_io.read_material(prim)
-    reviews = describe_ops(prim)
+    base = material_io.read_material(prim, time=time)
+    reviews = describe_ops(prim, time)
     applying = [op for op in reviews if op.state == "applies"]
     op_prims = [stage.GetPrimAtPath(op.path) for op in applying]
     chain = [base]
     for op, op_prim in zip(applying, op_prims, strict=True):
-        op.selection = bake.op_selection(op_prim, chain[-1])
+        op.selection = bake.op_selection(op_prim, chain[-1], time)
         op.before = chain[-1]
-        chain.append(bake.apply_op(op_prim, chain[-1], mask=op.selection))
+        chain.append(bake.apply_op(op_prim, chain[-1], time, mask=op.selection))
         op.after = chain[-1]
     final = ops.finish(chain[-1])
-    memo.setdefault(bake.cache_key(prim, op_prims, False), final)
+    memo.setdefault(bake.cache_key(prim, op_prims, False, time), final)
     for op in reviews:
         # The applying ops but this one (an op that does not apply leaves them all): the same rule for every op.
         keep = tuple(other is not op for other in applying)
-        op.without = _evaluate(chain, op_prims, keep)
-    return MaterialReview(str(prim.GetPath()), base, final, reviews, layer_steps(stage, str(prim.GetPath()), memo))
+        op.without = _evaluate(chain, op_prims, keep, time)
+    return MaterialReview(str(prim.GetPath()), base, final, reviews,
+                          layer_steps(stage, str(prim.GetPath()), memo, time))
