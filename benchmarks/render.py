@@ -6,7 +6,14 @@ smallest range), under a distant key light (and, second row, the key plus a 128-
 seen by a perspective camera that the plane fills at the given resolution. Geometry and
 materials are uploaded once (``setup``: BVH, hash grid, profile constants); a frame is the three
 passes on resident data: irradiance, scattering, camera rays (no file output), best of several
-runs after a warm-up (kernel compilation excluded).
+runs after two warm-up frames (kernel compilation excluded; the second stores the scatter pass's
+pair table, docs/design.md section 5.10, and is reported as ``table_frame``).
+
+``--compare`` also times, on the same scene and irradiance, the scatter pass without the table
+(``direct``: what every frame of an animated scene pays) and the kernel before issue 16
+(``legacy``: one thread per point reading every field from its own array, scene order), and
+reports the largest difference of their ``B`` from the table's. ``--threads 1 0`` repeats the CPU
+figures with tiling off (1 thread) and on (0: every core; docs/design.md section 5.11).
 
 Accuracy (``--accuracy``): a 48 mm plane of the same wax under an oblique key light, half of it
 shadowed by a card, 640 x 480 pixels. The reference is the finest tessellation (a twelfth of the
@@ -16,6 +23,8 @@ gather radii cut below the range (fine tessellation).
 
     python benchmarks/render.py --device cpu --points 1e5
     python benchmarks/render.py --device cuda --points 1e5 1e6
+    python benchmarks/render.py --device cuda --points 1e6 --compare
+    python benchmarks/render.py --device cpu --points 2e4 --compare --threads 1 0
     python benchmarks/render.py --device cpu --accuracy --points   # chart only
 """
 
@@ -24,6 +33,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -36,9 +46,10 @@ from pxr import Gf, Usd, UsdGeom, UsdLux  # noqa: E402
 from subedit.kernels.device import resolve_device, wp  # noqa: E402
 from subedit.model import analytic  # noqa: E402
 from subedit.model.material import EDGE_FRACTION  # noqa: E402
-from subedit.render import lights  # noqa: E402
+from subedit.render import kernels, lights  # noqa: E402
 from subedit.render.passes import DeviceScene  # noqa: E402
 from subedit.render.points import shading_points  # noqa: E402
+from subedit.render.scatter import ScatterPass  # noqa: E402
 from subedit.testing import scenes  # noqa: E402
 from subedit.usd import scene  # noqa: E402
 
@@ -98,6 +109,86 @@ def frame_passes(ds: DeviceScene, em, sc, width: int, height: int, env):
     return out, pairs, rgb, alpha
 
 
+# The scatter kernel before issue 16 (commit 33b2faa), kept to measure the new pass against
+# (--compare): one thread per point in the grid's order, every field read from its own array at
+# the point's scene index, each point queried with its own radius.
+@wp.kernel
+def legacy_scatter_kernel(grid: wp.uint64, surface: kernels.Surface, prof: kernels.Profiles,
+                          radius: wp.array(dtype=float), self_energy: wp.array(dtype=wp.vec3), mm_per_unit: float,
+                          e: wp.array(dtype=wp.vec3), subset: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.vec3)):
+    tid = wp.tid()
+    o = subset[wp.hash_grid_point_id(grid, tid)]
+    position = surface.position
+    area = surface.area
+    log_shape = prof.log_shape
+    p = position[o]
+    area_o = area[o]
+    po = kernels.point_profile(prof, o)
+    query_r = radius[o]
+    area_scale = mm_per_unit * mm_per_unit
+    acc = wp.vec3(0.0)
+    query = wp.hash_grid_query(grid, p, query_r)
+    g = int(0)
+    while wp.hash_grid_query_next(query, g):
+        j = subset[g]
+        if j == o:
+            acc = acc + wp.cw_mul(self_energy[o], e[o])
+            continue
+        d = wp.length(position[j] - p)
+        if d <= query_r:
+            r_mm = d * mm_per_unit
+            rho = wp.sqrt((area_o + area[j]) / (2.0 * wp.pi)) * mm_per_unit
+            pj = kernels.point_profile(prof, j)
+            rd = kernels.pair_rd(po, pj, log_shape, r_mm)
+            if r_mm < kernels.NEAR_DISCS * rho:
+                rd = kernels.disc_rule_rd(po, pj, log_shape, r_mm, rho, rd)
+            acc = acc + wp.cw_mul(rd, e[j]) * (area[j] * area_scale)
+    out[o] = acc / wp.pi
+
+
+class LegacyScatter:
+    """The pre-issue-16 pass on a DeviceScene's data: scene-order arrays, its own hash grid."""
+
+    def __init__(self, ds: DeviceScene, cutoff: float = 1.0):
+        self.ds = ds
+        n = len(ds.points)
+        with wp.ScopedDevice(ds.dev):
+            self.radius = wp.zeros(n, dtype=wp.float32)
+            wp.launch(kernels.point_radius, dim=n, inputs=[ds.profiles, cutoff, ds.mm_per_unit], outputs=[self.radius])
+            self.self_energy = wp.zeros(n, dtype=wp.vec3)
+            wp.launch(kernels.self_energy_kernel, dim=n, inputs=[ds.surface, ds.profiles, ds.mm_per_unit],
+                      outputs=[self.self_energy])
+            self.subset = wp.array(ds.subedit_points, dtype=wp.int32)
+            self.grid_points = wp.array(ds.points.position[ds.subedit_points], dtype=wp.vec3)
+            self.grid = wp.HashGrid(128, 128, 128)
+            self.grid.build(self.grid_points, cutoff * ds.max_range_mm / ds.mm_per_unit)
+
+    def run(self, e: wp.array) -> wp.array:
+        out = wp.zeros(len(self.ds.points), dtype=wp.vec3, device=self.ds.dev)
+        wp.launch(legacy_scatter_kernel, dim=len(self.ds.subedit_points),
+                  inputs=[self.grid.id, self.ds.surface, self.ds.profiles, self.radius, self.self_energy,
+                          self.ds.mm_per_unit, e, self.subset], outputs=[out], device=self.ds.dev)
+        return out
+
+
+def best_time(fn, dev, repeats: int):
+    """The fastest of ``repeats`` synchronised runs of ``fn`` (after one warm-up) and its last result."""
+    result = fn()
+    wp.synchronize_device(dev)
+    best = math.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        result = fn()
+        wp.synchronize_device(dev)
+        best = min(best, time.perf_counter() - t)
+    return best, result
+
+
+def difference(b: np.ndarray, ref: np.ndarray) -> float:
+    """Largest |b - ref| relative to ref's largest value (all channels)."""
+    return float(np.abs(b - ref).max() / max(float(np.abs(ref).max()), 1e-30))
+
+
 def setup(stage: Usd.Stage, device: str, cutoff: float = 1.0):
     sc = scene.load_scene(stage)
     t = time.perf_counter()
@@ -108,7 +199,7 @@ def setup(stage: Usd.Stage, device: str, cutoff: float = 1.0):
     return sc, pts, ds, time.perf_counter() - t
 
 
-def speed(points: int, device: str, width: int, height: int, repeats: int) -> list[dict]:
+def speed(points: int, device: str, width: int, height: int, repeats: int, compare: bool = False) -> list[dict]:
     material = wax()
     spacing = EDGE_FRACTION * float(material.range.min())
     count = int(round(math.sqrt(points)))
@@ -119,22 +210,62 @@ def speed(points: int, device: str, width: int, height: int, repeats: int) -> li
         em = lights.emitters(sc.lights)
         env = lights.environment(sc.lights)
         frame_passes(ds, em, sc, width, height, env)  # warm-up: compilation, allocations
+        table_frame = frame_passes(ds, em, sc, width, height, env)[0]  # stores the pair table
         runs = [frame_passes(ds, em, sc, width, height, env) for _ in range(repeats)]
         best = {k: min(r[0][k] for r in runs) for k in runs[0][0]}
         pairs = runs[-1][1]
         n = len(pts)
         row = {"device": str(ds.dev), "gpu": wp.get_device(ds.dev).name if ds.dev.is_cuda else "cpu",
+               "threads": os.environ.get("SUBEDIT_CPU_THREADS", "all") if not ds.dev.is_cuda else None,
+               "load": os.getloadavg()[0],
                "shading_points": n, "spacing_mm": spacing, "lights": "key + dome 128" if dome else "key",
                "emitters": len(em), "resolution": [width, height], "setup_s": t_setup,
+               "table_frame_s": table_frame["frame"], "table_mb": ds.scatter_pass.table_bytes / 2**20,
                "pairs_per_point": float(pairs.numpy().mean()), **{f"{k}_s": v for k, v in best.items()},
                "scatter_points_per_s": n / best["scatter"], "fps": 1.0 / best["frame"]}
-        rows.append(row)
         print(f"{n:>9,d} points {row['lights']:>15s}  setup {t_setup:7.3f} s"
               f"  irradiance {best['irradiance'] * 1e3:8.2f} ms"
               f"  scatter {best['scatter'] * 1e3:8.2f} ms ({row['scatter_points_per_s']:,.0f} points/s,"
               f" {row['pairs_per_point']:.0f} pairs/point)  camera {best['camera'] * 1e3:7.2f} ms"
-              f"  frame {best['frame'] * 1e3:8.2f} ms = {row['fps']:.1f} fps  on {row['gpu']}", flush=True)
+              f"  frame {best['frame'] * 1e3:8.2f} ms = {row['fps']:.1f} fps  on {row['gpu']}"
+              f"  [table frame {table_frame['frame'] * 1e3:.2f} ms, table {row['table_mb']:.0f} MiB"
+              f"{', threads ' + row['threads'] if row['threads'] else ''}, load {row['load']:.2f}]", flush=True)
+        if compare:
+            row.update(compare_scatter(ds, em, best, repeats))
+        rows.append(row)
     return rows
+
+
+def compare_scatter(ds: DeviceScene, em, best: dict, repeats: int) -> dict:
+    """The scatter pass without its table and the legacy kernel on the same irradiance: times, frame
+    rates (same irradiance and camera times) and differences of B from the table's."""
+    with wp.ScopedDevice(ds.dev):
+        e = ds.irradiance(em)
+        b_table = ds.scatter(e)[0].numpy()
+        direct = ScatterPass(ds.surface, ds.profiles, ds.subedit_points, ds.points.position, ds.cutoff,
+                             ds.max_range_mm, ds.mm_per_unit, ds.dev, cache=False)
+        n = len(ds.points)
+
+        def run_direct():
+            out, pairs = wp.zeros(n, dtype=wp.vec3), wp.zeros(n, dtype=wp.int32)
+            direct.run(e, out, pairs)
+            return out
+
+        legacy = LegacyScatter(ds, ds.cutoff)
+        t_direct, b_direct = best_time(run_direct, ds.dev, repeats)
+        t_legacy, b_legacy = best_time(lambda: legacy.run(e), ds.dev, repeats)
+    rest = best["irradiance"] + best["camera"]
+    out = {"scatter_direct_s": t_direct, "scatter_legacy_s": t_legacy,
+           "fps_direct": 1.0 / (rest + t_direct), "fps_legacy": 1.0 / (rest + t_legacy),
+           "table_vs_direct": difference(b_table, b_direct.numpy()),
+           "table_vs_legacy": difference(b_table, b_legacy.numpy())}
+    print(f"{'':>9s}   scatter: table {best['scatter'] * 1e3:8.2f} ms  direct {t_direct * 1e3:8.2f} ms"
+          f"  legacy {t_legacy * 1e3:8.2f} ms  (legacy / table {t_legacy / best['scatter']:.1f}x,"
+          f" legacy / direct {t_legacy / t_direct:.2f}x)  frames/s: table {1 / best['frame']:.1f}"
+          f"  direct {out['fps_direct']:.1f}  legacy {out['fps_legacy']:.1f}"
+          f"  max |dB| / max B: table-direct {out['table_vs_direct']:.2g}, table-legacy"
+          f" {out['table_vs_legacy']:.2g}", flush=True)
+    return out
 
 
 def render_image(stage: Usd.Stage, device: str, cutoff: float, width: int, height: int):
@@ -213,13 +344,22 @@ def main() -> int:
     parser.add_argument("--resolution", default="1920x1080")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--accuracy", action="store_true", help="also chart image error against frame time")
+    parser.add_argument("--compare", action="store_true",
+                        help="also time the scatter pass without its table and the pre-issue-16 kernel")
+    parser.add_argument("--threads", type=int, nargs="*", default=[],
+                        help="CPU threads for tiled launches, one run each (0: every core; default every core)")
     parser.add_argument("--out", type=Path, default=OUT, help="folder for the JSON and chart")
     args = parser.parse_args()
     width, height = (int(v) for v in args.resolution.split("x"))
     dev = resolve_device(args.device)
     tag = "cpu" if not dev.is_cuda else wp.get_device(dev).name.replace(" ", "_").lower()
     args.out.mkdir(parents=True, exist_ok=True)
-    rows = [row for n in args.points for row in speed(int(n), args.device, width, height, args.repeats)]
+    rows = []
+    for threads in args.threads or [None]:
+        if threads is not None:
+            os.environ["SUBEDIT_CPU_THREADS"] = str(threads or os.cpu_count())
+        rows += [row for n in args.points for row in speed(int(n), args.device, width, height, args.repeats,
+                                                          args.compare)]
     if rows:
         (args.out / f"render_speed_{tag}.json").write_text(json.dumps(rows, indent=2))
     if args.accuracy:

@@ -127,6 +127,20 @@ class PointProfile:
 
 
 @wp.struct
+class ScatterPoint:
+    """One SubEdit point as the scatter loop reads a neighbour (docs/design.md section 5.10): position
+    (scene units), area (mm^2) and profile fields in one 48-byte record, so a neighbour costs one or
+    two cache lines instead of one per field of :class:`Surface` and :class:`Profiles`."""
+
+    position: wp.vec3
+    area_mm2: float
+    log_norm: wp.vec3
+    inv_alpha: wp.vec3
+    segments: int
+    base: int
+
+
+@wp.struct
 class EmitterArrays:
     """:class:`subedit.render.lights.Emitters` on the device, one entry per emitter."""
 
@@ -436,12 +450,14 @@ def emitter_geometry(em: EmitterArrays, k: int, p: wp.vec3, far: float):
 
 
 @wp.kernel
-def irradiance_kernel(surface: Surface, looks: Looks, em: EmitterArrays, far: float, out: wp.array(dtype=wp.vec3)):
+def irradiance_kernel(surface: Surface, looks: Looks, em: EmitterArrays, far: float, first: int,
+                      out: wp.array(dtype=wp.vec3)):
     """E_j = sum_emitters V emission max(0, n . l) Ft(theta) / Ft(0), times 1 / d^2 for a point and
     max(0, n_l . -l) / d^2 for an area emitter (docs/design.md section 5 step 2; lights.py); V = 0 when
     the shadow ray from x_j + eps n hits the mesh (cut-outs let it through). Zero at ordinary surfaces'
-    points, which take no part in the scattering (section 5.6)."""
-    i = wp.tid()
+    points, which take no part in the scattering (section 5.6). Point i = tid + ``first`` (a tile of
+    the points, render.tiling)."""
+    i = wp.tid() + first
     m = surface.material[i]
     if looks.kind[m] != SUBEDIT:
         out[i] = wp.vec3(0.0)
@@ -502,49 +518,119 @@ def disc_rule_rd(po: PointProfile, pj: PointProfile, log_shape: wp.array(dtype=f
 
 
 @wp.kernel
-def scatter_kernel(grid: wp.uint64, surface: Surface, prof: Profiles, radius: wp.array(dtype=float),
-                   self_energy: wp.array(dtype=wp.vec3), mm_per_unit: float, e: wp.array(dtype=wp.vec3),
-                   subset: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.vec3), pairs: wp.array(dtype=wp.int32)):
-    """B(x_o) = 1/pi [sum_{j != o} Rd(o, j) E_j A_j + E_o int_disc P_o dA] over j within x_o's range,
-    Rd = sqrt(P_j(r) P_o(r)) (docs/design.md section 5 step 3; paper eq. 3-4; Jensen and Buhler 2002),
-    averaged over j's disc (of the pair's mean area, so the weight stays symmetric) for neighbours
-    nearer than NEAR_DISCS disc radii (subedit.render.quadrature); r and A in mm, mm^2. The grid holds
-    the SubEdit points alone, ``subset`` maps its point ids to the scene's (section 5.6)."""
-    tid = wp.tid()
-    o = subset[wp.hash_grid_point_id(grid, tid)]
-    # The record's arrays as locals: the loop below reads them for every neighbour.
-    position = surface.position
-    area = surface.area
-    log_shape = prof.log_shape
-    p = position[o]
-    area_o = area[o]
-    po = point_profile(prof, o)
-    query_r = radius[o]
-    area_scale = mm_per_unit * mm_per_unit
+def scatter_points_kernel(surface: Surface, prof: Profiles, radius: wp.array(dtype=float),
+                          self_energy: wp.array(dtype=wp.vec3), scene_index: wp.array(dtype=wp.int32),
+                          mm_per_unit: float, pts: wp.array(dtype=ScatterPoint),
+                          self_weight: wp.array(dtype=wp.vec3), query_radius: wp.array(dtype=float)):
+    """Slot g of the scatter pass's point order (docs/design.md section 5.10): the point's record, its
+    gather radius and its self term's weight E_o-free, int_disc P_o dA / pi (section 5.4)."""
+    g = wp.tid()
+    i = scene_index[g]
+    rec = ScatterPoint()
+    rec.position = surface.position[i]
+    rec.area_mm2 = surface.area[i] * mm_per_unit * mm_per_unit
+    rec.log_norm = prof.log_norm[i]
+    rec.inv_alpha = prof.inv_alpha[i]
+    rec.segments = prof.segments[i]
+    rec.base = prof.base[i]
+    pts[g] = rec
+    self_weight[g] = self_energy[i] / wp.pi
+    query_radius[g] = radius[i]
+
+
+@wp.func
+def record_profile(rec: ScatterPoint) -> PointProfile:
+    """A scatter record's profile fields (no memory read: the record is already a value)."""
+    point = PointProfile()
+    point.log_norm = rec.log_norm
+    point.inv_alpha = rec.inv_alpha
+    point.segments = rec.segments
+    point.base = rec.base
+    return point
+
+
+@wp.func
+def pair_weight(po: PointProfile, area_o: float, rec: ScatterPoint, log_shape: wp.array(dtype=float), r_mm: float
+                ) -> wp.vec3:
+    """W_oj = Rd(o, j) A_j / pi, Rd averaged over j's disc (of the pair's mean area, so the weight stays
+    symmetric) when r < NEAR_DISCS disc radii (docs/design.md section 5.4), else sampled at the centre."""
+    pj = record_profile(rec)
+    rho = wp.sqrt((area_o + rec.area_mm2) / (2.0 * wp.pi))
+    # The centre term unconditionally, the rest of the rule for near pairs only: one branch
+    # instead of two whole ones is 7 % faster on an H100 at 10^6 points.
+    rd = pair_rd(po, pj, log_shape, r_mm)
+    if r_mm < NEAR_DISCS * rho:
+        rd = disc_rule_rd(po, pj, log_shape, r_mm, rho, rd)
+    return rd * (rec.area_mm2 / wp.pi)
+
+
+@wp.kernel
+def scatter_kernel(grid: wp.uint64, pts: wp.array(dtype=ScatterPoint), log_shape: wp.array(dtype=float),
+                   self_weight: wp.array(dtype=wp.vec3), query_radius: wp.array(dtype=float),
+                   scene_index: wp.array(dtype=wp.int32), e: wp.array(dtype=wp.vec3), mm_per_unit: float,
+                   cell: float, offsets: wp.array(dtype=wp.int32), first: int, out: wp.array(dtype=wp.vec3),
+                   pairs: wp.array(dtype=wp.int32), cols: wp.array(dtype=wp.int32),
+                   weights: wp.array(dtype=wp.vec3)):
+    """B(x_o) = sum_{j within x_o's range} W_oj E_j, W_oj = Rd(o, j) A_j / pi (pair_weight; Rd =
+    sqrt(P_j(r) P_o(r)), paper eq. 3-4, docs/design.md sections 5.3, 5.4) and W_oo = int_disc P_o dA / pi
+    (the self term), in the points' grid order (``e`` and the records indexed by slot, B written at
+    the scene's index). ``cell`` > 0 queries every point with that radius (the grid's cell, so lanes
+    of one cell walk the same candidates on CUDA), else with its own. With ``offsets`` of more than one
+    entry each pair's slot and weight are also stored from ``offsets[g]`` (scatter_cached_kernel's
+    table, section 5.10)."""
+    g = wp.hash_grid_point_id(grid, wp.tid() + first)
+    rec_o = pts[g]
+    p = rec_o.position
+    po = record_profile(rec_o)
+    own_r = query_radius[g]
+    store = offsets.shape[0] > 1
+    k = int(0)
+    if store:
+        k = offsets[g]
     acc = wp.vec3(0.0)
     count = int(0)
-    query = wp.hash_grid_query(grid, p, query_r)
-    g = int(0)
-    while wp.hash_grid_query_next(query, g):
-        j = subset[g]
-        if j == o:
-            acc = acc + wp.cw_mul(self_energy[o], e[o])
-            count += 1
-            continue
-        d = wp.length(position[j] - p)
-        if d <= query_r:
-            r_mm = d * mm_per_unit
-            rho = wp.sqrt((area_o + area[j]) / (2.0 * wp.pi)) * mm_per_unit
-            pj = point_profile(prof, j)
-            # The centre term unconditionally, the rest of the rule for near pairs only: one branch
-            # instead of two whole ones is 7 % faster on an H100 at 10^6 points.
-            rd = pair_rd(po, pj, log_shape, r_mm)
-            if r_mm < NEAR_DISCS * rho:
-                rd = disc_rule_rd(po, pj, log_shape, r_mm, rho, rd)
-            acc = acc + wp.cw_mul(rd, e[j]) * (area[j] * area_scale)
-            count += 1
-    out[o] = acc / wp.pi
-    pairs[o] = count
+    query = wp.hash_grid_query(grid, p, wp.where(cell > 0.0, cell, own_r))
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        w = wp.vec3(0.0)
+        if j == g:
+            w = self_weight[g]
+        else:
+            rec = pts[j]
+            d = wp.length(rec.position - p)
+            if d > own_r:
+                continue
+            w = pair_weight(po, rec_o.area_mm2, rec, log_shape, d * mm_per_unit)
+        acc = acc + wp.cw_mul(w, e[j])
+        if store:
+            cols[k] = j
+            weights[k] = w
+            k += 1
+        count += 1
+    out[scene_index[g]] = acc
+    pairs[scene_index[g]] = count
+
+
+@wp.kernel
+def scatter_cached_kernel(offsets: wp.array(dtype=wp.int32), cols: wp.array(dtype=wp.int32),
+                          weights: wp.array(dtype=wp.vec3), scene_index: wp.array(dtype=wp.int32),
+                          e: wp.array(dtype=wp.vec3), first: int, out: wp.array(dtype=wp.vec3),
+                          pairs: wp.array(dtype=wp.int32)):
+    """B(x_o) = sum_j W_oj E_j from the stored table of scatter_kernel (docs/design.md section 5.10): the
+    same weights summed in the same order, so the same B to the last bit, without a profile evaluated."""
+    g = wp.tid() + first
+    acc = wp.vec3(0.0)
+    for k in range(offsets[g], offsets[g + 1]):
+        acc = acc + wp.cw_mul(weights[k], e[cols[k]])
+    out[scene_index[g]] = acc
+    pairs[scene_index[g]] = offsets[g + 1] - offsets[g]
+
+
+@wp.kernel
+def gather_vec3(src: wp.array(dtype=wp.vec3), index: wp.array(dtype=wp.int32), dst: wp.array(dtype=wp.vec3)):
+    """dst[g] = src[index[g]]: the irradiance in the scatter pass's point order."""
+    g = wp.tid()
+    dst[g] = src[index[g]]
 
 
 # --------------------------------------------------------------------------- camera
@@ -751,13 +837,13 @@ def shade_hit(surface: Surface, looks: Looks, b: wp.array(dtype=wp.vec3), em: Em
 
 @wp.kernel
 def camera_kernel(surface: Surface, looks: Looks, b: wp.array(dtype=wp.vec3), em: EmitterArrays, far: float,
-                  cam: CameraView, targets: TargetArrays, dome: DomeMap, out: wp.array(dtype=wp.vec3),
+                  cam: CameraView, targets: TargetArrays, dome: DomeMap, first: int, out: wp.array(dtype=wp.vec3),
                   alpha: wp.array(dtype=float)):
     """Pixel = Ft(theta_o)/Ft(0) B(hit) + Fr(theta_o) L(reflected) (docs/design.md section 5 step 4), or an
     ordinary surface's radiance (section 5.6), for the ray through the pixel's centre, clipped to
     [near, far] in view depth t (d . forward), through cut-outs; rays that miss show the dome
-    (background on) or black, with alpha 0."""
-    tid = wp.tid()
+    (background on) or black, with alpha 0. Pixel tid + ``first`` (a tile of the image, render.tiling)."""
+    tid = wp.tid() + first
     o, d = pixel_ray(cam, tid)
     depth_per_t = wp.dot(d, -wp.normalize(cam.back))
     t0 = cam.near / depth_per_t

@@ -52,15 +52,13 @@ from ..errors import InputError
 from ..kernels.device import resolve_device, wp
 from ..model.material import SubEditMaterial
 from ..usd.preview import MID_GREY, PreviewSurface
-from . import kernels
+from . import kernels, tiling
 from .lights import Emitters, Environment, SpecularTargets, emitters, specular_targets
 from .points import ShadingPoints
+from .scatter import ScatterPass
 
 #: Shadow-ray origin offset along the normal, relative to the scene's bounding-box diagonal.
 SHADOW_EPS = 1.0e-4
-
-#: Hash-grid cells per axis.
-GRID_DIM = 128
 
 
 @dataclass(frozen=True)
@@ -209,7 +207,7 @@ class DeviceScene:
         self.dev = resolve_device(device)
         self.mm_per_unit = float(meters_per_unit) * 1000.0
         self.mesh = points.mesh(device)
-        self.grid = None
+        self.scatter_pass: ScatterPass | None = None
         self.cutoff = float(cutoff)
         self.emitters: Emitters | None = None  # the last irradiance pass's: ordinary surfaces are lit by them
         if materials is not None and len(materials) < len(points.material_paths):
@@ -288,18 +286,9 @@ class DeviceScene:
         return prof
 
     def _gather(self, cutoff: float) -> None:
-        """Each point's gather radius and self term, and the hash grid the scatter pass queries."""
-        count = len(self.points)
-        self.radius = wp.zeros(count, dtype=wp.float32)
-        wp.launch(kernels.point_radius, dim=count, inputs=[self.profiles, cutoff, self.mm_per_unit],
-                  outputs=[self.radius])
-        self.self_energy = wp.zeros(count, dtype=wp.vec3)
-        wp.launch(kernels.self_energy_kernel, dim=count, inputs=[self.surface, self.profiles, self.mm_per_unit],
-                  outputs=[self.self_energy])
-        self.subset = wp.array(self.subedit_points, dtype=wp.int32)
-        self.grid_points = wp.array(self.points.position[self.subedit_points], dtype=wp.vec3)
-        self.grid = wp.HashGrid(GRID_DIM, GRID_DIM, GRID_DIM)
-        self.grid.build(self.grid_points, cutoff * self.max_range_mm / self.mm_per_unit)
+        """The scatter pass's records, gather radii, self terms and hash grid (render.scatter)."""
+        self.scatter_pass = ScatterPass(self.surface, self.profiles, self.subedit_points, self.points.position,
+                                        cutoff, self.max_range_mm, self.mm_per_unit, self.dev)
 
     def irradiance(self, lights) -> wp.array:
         """E_j (N vec3) from :class:`~subedit.render.lights.Emitters` or scene lights (module notes, step 2)."""
@@ -308,8 +297,8 @@ class DeviceScene:
         with wp.ScopedDevice(self.dev):
             self._emitter_arrays = _emitter_arrays(em)
             out = wp.zeros(len(self.points), dtype=wp.vec3)
-            wp.launch(kernels.irradiance_kernel, dim=len(self.points),
-                      inputs=[self.surface, self.looks, self._emitter_arrays, self.far], outputs=[out])
+            tiling.launch(kernels.irradiance_kernel, len(self.points),
+                          inputs=[self.surface, self.looks, self._emitter_arrays, self.far], outputs=[out])
         return out
 
     @property
@@ -320,17 +309,14 @@ class DeviceScene:
     def scatter(self, e) -> tuple[wp.array, wp.array]:
         """B (N vec3) from the irradiance ``e`` (a device array or (N, 3) numpy) and each point's pair
         count; zero at ordinary surfaces' points (and everywhere when no SubEdit material is bound)."""
-        if self.grid is None and len(self.subedit_points):
+        if self.scatter_pass is None and len(self.subedit_points):
             raise InputError("scatter needs the points' materials")
         with wp.ScopedDevice(self.dev):
             e = e if isinstance(e, wp.array) else _vec3(e)
             out = wp.zeros(len(self.points), dtype=wp.vec3)
             pairs = wp.zeros(len(self.points), dtype=wp.int32)
             if len(self.subedit_points):
-                wp.launch(kernels.scatter_kernel, dim=len(self.subedit_points),
-                          inputs=[self.grid.id, self.surface, self.profiles, self.radius, self.self_energy,
-                                  self.mm_per_unit, e, self.subset],
-                          outputs=[out, pairs])
+                self.scatter_pass.run(e, out, pairs)
         return out, pairs
 
     def camera(self, b, camera, width: int, height: int, targets: SpecularTargets | None = None,
@@ -350,10 +336,10 @@ class DeviceScene:
             b = b if isinstance(b, wp.array) else _vec3(b)
             out = wp.zeros(count, dtype=wp.vec3)
             alpha = wp.zeros(count, dtype=wp.float32)
-            wp.launch(kernels.camera_kernel, dim=count,
-                      inputs=[self.surface, self.looks, b, em, self.far, _camera_view(camera, width, height),
-                              _target_arrays(targets), _dome_map(env, background)],
-                      outputs=[out, alpha])
+            tiling.launch(kernels.camera_kernel, count,
+                          inputs=[self.surface, self.looks, b, em, self.far, _camera_view(camera, width, height),
+                                  _target_arrays(targets), _dome_map(env, background)],
+                          outputs=[out, alpha])
         return out, alpha
 
 

@@ -1,0 +1,77 @@
+"""Kernel launches over tiles run on every CPU core (docs/design.md section 5.11).
+
+Warp runs a CPU launch on one thread. Its CPU kernels are entered through ``ctypes``, which releases
+the GIL for the call, so launches of disjoint sub-ranges from a pool of Python threads run on all
+cores at once: :func:`launch` splits a 1-D launch into :data:`TILES_PER_CORE` tiles per core, each
+a launch of the same kernel with its ``first`` index (the kernel's last input, ``tid + first`` the
+item it computes). Every item is computed by the same code from the same inputs whatever the
+tiling, and each writes only its own outputs, so the result is bitwise the same as one launch and
+does not depend on the number of threads or on which thread ran which tile. On CUDA, and for
+launches too small to pay for the threads, it is one ordinary launch with ``first = 0``.
+"""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+from ..kernels.device import wp
+
+#: Tiles per worker thread: small enough that an uneven tile (shadowed points, background pixels)
+#: does not leave a core idle at the end, large enough that the ~30 us per launch stays negligible.
+TILES_PER_CORE = 4
+
+#: Launches below this many items run as one (a tile's launch overhead would outweigh the work).
+MIN_TILED = 4096
+
+_pool: tuple[int, ThreadPoolExecutor] | None = None  # (threads, pool), made on the first tiled launch
+
+
+def cpu_workers() -> int:
+    """The threads a tiled CPU launch uses: the cores this process may run on (``SUBEDIT_CPU_THREADS``
+    overrides; 1 turns tiling off)."""
+    env = os.environ.get("SUBEDIT_CPU_THREADS", "").strip()
+    if env:
+        return max(1, int(env))
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _executor(workers: int) -> ThreadPoolExecutor:
+    global _pool
+    if _pool is None or _pool[0] != workers:
+        if _pool is not None:
+            _pool[1].shutdown(wait=True)
+        _pool = (workers, ThreadPoolExecutor(max_workers=workers, thread_name_prefix="subedit-tile"))
+    return _pool[1]
+
+
+def tiles(count: int, workers: int) -> list[tuple[int, int]]:
+    """``(first, size)`` of the tiles of ``count`` items for ``workers`` threads (one tile when untiled)."""
+    n = 1 if workers <= 1 or count < MIN_TILED else min(count, workers * TILES_PER_CORE)
+    edges = [count * k // n for k in range(n + 1)]
+    return [(edges[k], edges[k + 1] - edges[k]) for k in range(n) if edges[k + 1] > edges[k]]
+
+
+def launch(kernel, dim: int, inputs: list, outputs: list, device=None, workers: int | None = None) -> None:
+    """``wp.launch(kernel, dim, inputs + [first], outputs)`` over tiles run concurrently on a CPU
+    device (module notes); one launch on CUDA. ``workers`` defaults to :func:`cpu_workers`."""
+    dev = wp.get_device(device)
+    if dev.is_cuda:
+        wp.launch(kernel, dim=dim, inputs=[*inputs, 0], outputs=outputs, device=dev)
+        return
+    workers = cpu_workers() if workers is None else workers
+    parts = tiles(int(dim), workers)
+    if len(parts) <= 1:
+        if dim > 0:
+            wp.launch(kernel, dim=dim, inputs=[*inputs, 0], outputs=outputs, device=dev)
+        return
+    # Load (and if need be compile) the module on this thread first: the tiles then only launch.
+    wp.load_module(kernel.module, device=dev)
+    pool = _executor(workers)
+    futures = [pool.submit(wp.launch, kernel, dim=size, inputs=[*inputs, first], outputs=outputs, device=dev)
+               for first, size in parts]
+    for f in futures:
+        f.result()  # re-raise a tile's error here
