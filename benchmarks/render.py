@@ -172,16 +172,18 @@ class LegacyScatter:
 
 
 def best_time(fn, dev, repeats: int):
-    """The fastest of ``repeats`` synchronised runs of ``fn`` (after one warm-up) and its last result."""
+    """The fastest of ``repeats`` synchronised runs of ``fn`` (after one warm-up), the least process
+    CPU time of them (every thread's: on a shared CPU it measures the work, not the share of the
+    cores the run got), and the last result."""
     result = fn()
     wp.synchronize_device(dev)
-    best = math.inf
+    best = cpu = math.inf
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         result = fn()
         wp.synchronize_device(dev)
-        best = min(best, time.perf_counter() - t)
-    return best, result
+        best, cpu = min(best, time.perf_counter() - t), min(cpu, time.process_time() - c)
+    return best, cpu, result
 
 
 def difference(b: np.ndarray, ref: np.ndarray) -> float:
@@ -252,10 +254,12 @@ def compare_scatter(ds: DeviceScene, em, best: dict, repeats: int) -> dict:
             return out
 
         legacy = LegacyScatter(ds, ds.cutoff)
-        t_direct, b_direct = best_time(run_direct, ds.dev, repeats)
-        t_legacy, b_legacy = best_time(lambda: legacy.run(e), ds.dev, repeats)
+        t_table, c_table, _ = best_time(lambda: ds.scatter(e)[0], ds.dev, repeats)
+        t_direct, c_direct, b_direct = best_time(run_direct, ds.dev, repeats)
+        t_legacy, c_legacy, b_legacy = best_time(lambda: legacy.run(e), ds.dev, repeats)
     rest = best["irradiance"] + best["camera"]
     out = {"scatter_direct_s": t_direct, "scatter_legacy_s": t_legacy,
+           "scatter_cpu_s": {"table": c_table, "direct": c_direct, "legacy": c_legacy},
            "fps_direct": 1.0 / (rest + t_direct), "fps_legacy": 1.0 / (rest + t_legacy),
            "table_vs_direct": difference(b_table, b_direct.numpy()),
            "table_vs_legacy": difference(b_table, b_legacy.numpy())}
@@ -265,6 +269,9 @@ def compare_scatter(ds: DeviceScene, em, best: dict, repeats: int) -> dict:
           f"  direct {out['fps_direct']:.1f}  legacy {out['fps_legacy']:.1f}"
           f"  max |dB| / max B: table-direct {out['table_vs_direct']:.2g}, table-legacy"
           f" {out['table_vs_legacy']:.2g}", flush=True)
+    if not ds.dev.is_cuda:
+        print(f"{'':>9s}   scatter process CPU time: table {c_table * 1e3:.2f} ms  direct {c_direct * 1e3:.1f} ms"
+              f"  legacy {c_legacy * 1e3:.1f} ms  (legacy / direct {c_legacy / c_direct:.2f}x)", flush=True)
     return out
 
 

@@ -11,16 +11,19 @@ Each record is a **struct of arrays**: threads of a launch read the
 same field of neighbouring points, which keeps loads coalesced on CUDA, each field is filled
 directly from numpy or by one kernel, and the profiles' log shapes (a variable number of knots
 per material) stay one flat pool the per-point ``base`` indexes.
-The scatter loop gathers each point's :class:`Profiles` fields once into a
-:class:`PointProfile` value, since a near pair evaluates both profiles up to five times.
+The scatter pass is the exception: it gathers neighbours, so each SubEdit point is one
+:class:`ScatterPoint` record (array of structs, in hash-grid order; docs/design.md section 5.10),
+read once per pair into registers, since a near pair evaluates both profiles up to five times.
 
 Kernels, in the order a frame runs them:
 
 1. :func:`lookup_texels`, :func:`point_constants`, :func:`point_radius`, :func:`self_energy_kernel`:
    each point's :class:`Profiles` fields, gather radius and self term (once per scene).
 2. :func:`irradiance_kernel`: ``E_j`` with shadow rays and Fresnel transmittance (step 2).
-3. :func:`scatter_kernel`: ``B(x_o) = 1/pi sum_j Rd(x_j, x_o) E_j A_j`` over a ``wp.HashGrid``
-   (step 3, paper eq. 3-4; the quadrature of :mod:`subedit.render.quadrature`).
+3. :func:`scatter_points_kernel` (the records, once per scene), :func:`scatter_kernel`:
+   ``B(x_o) = 1/pi sum_j Rd(x_j, x_o) E_j A_j`` over a ``wp.HashGrid`` (step 3, paper eq. 3-4; the
+   quadrature of :mod:`subedit.render.quadrature`), storing the pair weights on request, and
+   :func:`scatter_cached_kernel`, the same sum from the stored weights (section 5.10).
 4. :func:`camera_kernel`: one ray per pixel, ``B`` interpolated, plus mirror reflection (step 4);
    ordinary surfaces shaded at the hit (docs/design.md section 5.6).
 
@@ -564,6 +567,24 @@ def pair_weight(po: PointProfile, area_o: float, rec: ScatterPoint, log_shape: w
     return rd * (rec.area_mm2 / wp.pi)
 
 
+#: Near pairs a scatter thread sets aside during its candidate loop and sums after it (docs/design.md
+#: section 5.10). About 16 neighbours lie within NEAR_DISCS disc radii whatever the tessellation (the
+#: disc radius shrinks with the spacing); beyond this many the rest are summed in place.
+NEAR_BUFFER = 32
+
+NearSlots = wp.types.vector(length=NEAR_BUFFER, dtype=wp.int32)
+
+
+@wp.func
+def add_pair(acc: wp.vec3, w: wp.vec3, e_j: wp.vec3, j: int, k: int, store: bool, cols: wp.array(dtype=wp.int32),
+             weights: wp.array(dtype=wp.vec3)) -> wp.vec3:
+    """acc + W_oj E_j, and the pair's slot and weight stored at ``k`` when the table is being built."""
+    if store:
+        cols[k] = j
+        weights[k] = w
+    return acc + wp.cw_mul(w, e_j)
+
+
 @wp.kernel
 def scatter_kernel(grid: wp.uint64, pts: wp.array(dtype=ScatterPoint), log_shape: wp.array(dtype=float),
                    self_weight: wp.array(dtype=wp.vec3), query_radius: wp.array(dtype=float),
@@ -574,10 +595,12 @@ def scatter_kernel(grid: wp.uint64, pts: wp.array(dtype=ScatterPoint), log_shape
     """B(x_o) = sum_{j within x_o's range} W_oj E_j, W_oj = Rd(o, j) A_j / pi (pair_weight; Rd =
     sqrt(P_j(r) P_o(r)), paper eq. 3-4, docs/design.md sections 5.3, 5.4) and W_oo = int_disc P_o dA / pi
     (the self term), in the points' grid order (``e`` and the records indexed by slot, B written at
-    the scene's index). ``cell`` > 0 queries every point with that radius (the grid's cell, so lanes
+    the scene's index). Near pairs (the seven-point rule's) are set aside and summed after the
+    candidate loop, so on CUDA a warp's lanes run the costly rule together rather than one branch
+    each (section 5.10). ``cell`` > 0 queries every point with that radius (the grid's cell, so lanes
     of one cell walk the same candidates on CUDA), else with its own. With ``offsets`` of more than one
     entry each pair's slot and weight are also stored from ``offsets[g]`` (scatter_cached_kernel's
-    table, section 5.10)."""
+    table), in the order they are summed."""
     g = wp.hash_grid_point_id(grid, wp.tid() + first)
     rec_o = pts[g]
     p = rec_o.position
@@ -588,8 +611,9 @@ def scatter_kernel(grid: wp.uint64, pts: wp.array(dtype=ScatterPoint), log_shape
     if store:
         k = offsets[g]
     acc = wp.vec3(0.0)
-    count = int(0)
-    query = wp.hash_grid_query(grid, p, wp.where(cell > 0.0, cell, own_r))
+    near = NearSlots()
+    n_near = int(0)
+    query = wp.hash_grid_query(grid, p, wp.max(cell, own_r))
     j = int(0)
     while wp.hash_grid_query_next(query, j):
         w = wp.vec3(0.0)
@@ -600,15 +624,24 @@ def scatter_kernel(grid: wp.uint64, pts: wp.array(dtype=ScatterPoint), log_shape
             d = wp.length(rec.position - p)
             if d > own_r:
                 continue
-            w = pair_weight(po, rec_o.area_mm2, rec, log_shape, d * mm_per_unit)
-        acc = acc + wp.cw_mul(w, e[j])
-        if store:
-            cols[k] = j
-            weights[k] = w
-            k += 1
-        count += 1
+            r_mm = d * mm_per_unit
+            if n_near < NEAR_BUFFER and r_mm < NEAR_DISCS * wp.sqrt((rec_o.area_mm2 + rec.area_mm2) / (2.0 * wp.pi)):
+                near[n_near] = j
+                n_near += 1
+                continue
+            w = pair_weight(po, rec_o.area_mm2, rec, log_shape, r_mm)
+        acc = add_pair(acc, w, e[j], j, k, store, cols, weights)
+        k += 1
+    for m in range(n_near):
+        j = near[m]
+        rec = pts[j]
+        w = pair_weight(po, rec_o.area_mm2, rec, log_shape, wp.length(rec.position - p) * mm_per_unit)
+        acc = add_pair(acc, w, e[j], j, k, store, cols, weights)
+        k += 1
     out[scene_index[g]] = acc
-    pairs[scene_index[g]] = count
+    if store:
+        k -= offsets[g]
+    pairs[scene_index[g]] = k
 
 
 @wp.kernel
