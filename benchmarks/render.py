@@ -25,6 +25,8 @@ gather radii cut below the range (fine tessellation).
     python benchmarks/render.py --device cuda --points 1e5 1e6
     python benchmarks/render.py --device cuda --points 1e6 --compare
     python benchmarks/render.py --device cpu --points 2e4 --compare --threads 1 0
+    ncu --kernel-name regex:"scatter_kernel|scatter_cached|legacy_scatter" --launch-count 10 --set full \
+        -o scatter python benchmarks/render.py --device cuda --points 1e6 --lights dome --repeats 1 --compare
     python benchmarks/render.py --device cpu --accuracy --points   # chart only
 """
 
@@ -201,12 +203,13 @@ def setup(stage: Usd.Stage, device: str, cutoff: float = 1.0):
     return sc, pts, ds, time.perf_counter() - t
 
 
-def speed(points: int, device: str, width: int, height: int, repeats: int, compare: bool = False) -> list[dict]:
+def speed(points: int, device: str, width: int, height: int, repeats: int, compare: bool = False,
+          rows_of: str = "both") -> list[dict]:
     material = wax()
     spacing = EDGE_FRACTION * float(material.range.min())
     count = int(round(math.sqrt(points)))
     rows = []
-    for dome in (False, True):
+    for dome in {"key": (False,), "dome": (True,), "both": (False, True)}[rows_of]:
         stage = plane_stage((count - 1) * spacing, count, width / height, dome=dome)
         sc, pts, ds, t_setup = setup(stage, device)
         em = lights.emitters(sc.lights)
@@ -353,6 +356,8 @@ def main() -> int:
     parser.add_argument("--accuracy", action="store_true", help="also chart image error against frame time")
     parser.add_argument("--compare", action="store_true",
                         help="also time the scatter pass without its table and the pre-issue-16 kernel")
+    parser.add_argument("--lights", choices=["key", "dome", "both"], default="both",
+                        help="the speed rows: the key light, key + dome, or both")
     parser.add_argument("--threads", type=int, nargs="*", default=[],
                         help="CPU threads for tiled launches, one run each (0: every core; default every core)")
     parser.add_argument("--out", type=Path, default=OUT, help="folder for the JSON and chart")
@@ -366,7 +371,7 @@ def main() -> int:
         if threads is not None:
             os.environ["SUBEDIT_CPU_THREADS"] = str(threads or os.cpu_count())
         rows += [row for n in args.points for row in speed(int(n), args.device, width, height, args.repeats,
-                                                          args.compare)]
+                                                          args.compare, args.lights)]
     if rows:
         (args.out / f"render_speed_{tag}.json").write_text(json.dumps(rows, indent=2))
     if args.accuracy:
