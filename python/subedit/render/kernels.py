@@ -578,7 +578,8 @@ NearSlots = wp.types.vector(length=NEAR_BUFFER, dtype=wp.int32)
 @wp.func
 def add_pair(acc: wp.vec3, w: wp.vec3, e_j: wp.vec3, j: int, k: int, store: bool, cols: wp.array(dtype=wp.int32),
              weights: wp.array(dtype=wp.vec3)) -> wp.vec3:
-    """acc + W_oj E_j, and the pair's slot and weight stored at ``k`` when the table is being built."""
+    """acc + W_oj E_j, and the pair's slot and weight stored at ``k`` when the table is being built
+    (``store``: within the point's span of the table, sized by an earlier run's count)."""
     if store:
         cols[k] = j
         weights[k] = w
@@ -606,10 +607,11 @@ def scatter_kernel(grid: wp.uint64, pts: wp.array(dtype=ScatterPoint), log_shape
     p = rec_o.position
     po = record_profile(rec_o)
     own_r = query_radius[g]
-    store = offsets.shape[0] > 1
     k = int(0)
-    if store:
+    end = int(0)
+    if offsets.shape[0] > 1:
         k = offsets[g]
+        end = offsets[g + 1]
     acc = wp.vec3(0.0)
     near = NearSlots()
     n_near = int(0)
@@ -630,16 +632,16 @@ def scatter_kernel(grid: wp.uint64, pts: wp.array(dtype=ScatterPoint), log_shape
                 n_near += 1
                 continue
             w = pair_weight(po, rec_o.area_mm2, rec, log_shape, r_mm)
-        acc = add_pair(acc, w, e[j], j, k, store, cols, weights)
+        acc = add_pair(acc, w, e[j], j, k, k < end, cols, weights)
         k += 1
     for m in range(n_near):
         j = near[m]
         rec = pts[j]
         w = pair_weight(po, rec_o.area_mm2, rec, log_shape, wp.length(rec.position - p) * mm_per_unit)
-        acc = add_pair(acc, w, e[j], j, k, store, cols, weights)
+        acc = add_pair(acc, w, e[j], j, k, k < end, cols, weights)
         k += 1
     out[scene_index[g]] = acc
-    if store:
+    if offsets.shape[0] > 1:
         k -= offsets[g]
     pairs[scene_index[g]] = k
 

@@ -41,9 +41,13 @@ TABLE_SHARE = 0.25
 def grid_order(position: np.ndarray, cell: float) -> np.ndarray:
     """The order of points by their grid cell (z, then y, then x; by index within a cell)."""
     c = np.floor(np.asarray(position, np.float64) / max(cell, 1e-30)).astype(np.int64)
-    if len(c):
-        c -= c.min(axis=0)
-    return np.lexsort((np.arange(len(c)), c[:, 0], c[:, 1], c[:, 2])).astype(np.int32)
+    if not len(c):
+        return np.zeros(0, np.int32)
+    c -= c.min(axis=0)
+    n = c.max(axis=0) + 1
+    if float(n[0]) * float(n[1]) * float(n[2]) < 2.0**62:  # one key, one stable sort: 3-4x a lexsort
+        return np.argsort((c[:, 2] * n[1] + c[:, 1]) * n[0] + c[:, 0], kind="stable").astype(np.int32)
+    return np.lexsort((c[:, 0], c[:, 1], c[:, 2])).astype(np.int32)
 
 
 def table_budget(device) -> int:
@@ -130,7 +134,7 @@ class ScatterPass:
                                   self.scene_index, e_grid, self.mm_per_unit, cell, offsets],
                           outputs=[out, pairs, slots, weights], device=self.dev)
             if self.calls == 0 and self.cache:
-                self._first_pairs = pairs
+                self._first_pairs = wp.clone(pairs)  # the table's sizes: the caller owns ``pairs``
         self.calls += 1
 
     def _allocate_table(self, pairs: wp.array):

@@ -13,6 +13,7 @@ launches too small to pay for the threads, it is one ordinary launch with ``firs
 from __future__ import annotations
 
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 from ..kernels.device import wp
@@ -25,6 +26,7 @@ TILES_PER_CORE = 4
 MIN_TILED = 4096
 
 _pool: tuple[int, ThreadPoolExecutor] | None = None  # (threads, pool), made on the first tiled launch
+_pool_lock = threading.Lock()
 
 
 def cpu_workers() -> int:
@@ -40,12 +42,14 @@ def cpu_workers() -> int:
 
 
 def _executor(workers: int) -> ThreadPoolExecutor:
+    """The shared pool of ``workers`` threads (a new one when the count changes)."""
     global _pool
-    if _pool is None or _pool[0] != workers:
-        if _pool is not None:
-            _pool[1].shutdown(wait=True)
-        _pool = (workers, ThreadPoolExecutor(max_workers=workers, thread_name_prefix="subedit-tile"))
-    return _pool[1]
+    with _pool_lock:
+        if _pool is None or _pool[0] != workers:
+            if _pool is not None:
+                _pool[1].shutdown(wait=False)  # a launch still using it finishes its tiles
+            _pool = (workers, ThreadPoolExecutor(max_workers=workers, thread_name_prefix="subedit-tile"))
+        return _pool[1]
 
 
 def tiles(count: int, workers: int) -> list[tuple[int, int]]:
