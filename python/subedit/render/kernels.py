@@ -526,7 +526,7 @@ def scatter_points_kernel(surface: Surface, prof: Profiles, radius: wp.array(dty
                           mm_per_unit: float, pts: wp.array(dtype=ScatterPoint),
                           self_weight: wp.array(dtype=wp.vec3), query_radius: wp.array(dtype=float)):
     """Slot g of the scatter pass's point order (docs/design.md section 5.10): the point's record, its
-    gather radius and its self term's weight E_o-free, int_disc P_o dA / pi (section 5.4)."""
+    gather radius and its self term's weight W_oo = int_disc P_o dA / pi (section 5.4)."""
     g = wp.tid()
     i = scene_index[g]
     rec = ScatterPoint()
