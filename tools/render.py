@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from contextlib import ExitStack
 
 from .cli import EXIT_OK, add_option, print_json, progress_bar, uses_warp
@@ -202,21 +203,25 @@ def run(args: argparse.Namespace) -> int:
         for frame, files in zip(shot.render_frames(args.stage, times, args.prims, args.camera, args.settings,
                                                    options, bars), outputs, strict=True):
             meta = frame.metadata(args.stage)
+            start = time.perf_counter()
             written = [str(images.write_frame(f, frame.image.rgb, meta, args.display, args.view, half=args.half,
                                               config=config)) for f in files]
+            # The frame's stages, then its files: the stages still add up to the whole frame's total.
+            write = time.perf_counter() - start
+            seconds = {**frame.seconds, "write": write, "total": frame.seconds["total"] + write}
             for w in frame.warnings:
                 if w not in warned:
                     warned.add(w)
                     print(f"subedit render: warning: {w}", file=sys.stderr)
             records.append({"frame": frame.time, "outputs": written, "camera": frame.camera.path,
                             "resolution": list(frame.resolution), "shading_points": frame.shading_points,
-                            "pairs": frame.pairs, "points_by_kind": frame.points_by_kind, "seconds": frame.seconds,
-                            "warnings": frame.warnings})
+                            "pairs": frame.pairs, "points_by_kind": frame.points_by_kind, "seconds": seconds,
+                            "culled": frame.culled, "warnings": frame.warnings})
             if not args.json:
                 label = "default time" if frame.time is None else f"frame {frame.time:g}"
                 print(f"{label}: {', '.join(written)} ({frame.resolution[0]}x{frame.resolution[1]}, "
                       f"{frame.shading_points:,} shading points, {frame.pairs:,} pairs, "
-                      f"{frame.seconds['total']:.2f} s on {args.device})")
+                      f"{seconds['total']:.2f} s on {args.device})")
     finally:
         bars.close()
     if args.json:

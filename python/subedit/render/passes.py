@@ -38,6 +38,12 @@ Ordinary surfaces (materials other than SubEdit's, and meshes without one:
 stay zero; the hash grid holds the SubEdit points alone) and are shaded where a camera or mirror
 ray hits them, with their own shadow rays towards the same emitters (docs/design.md section 5.6).
 
+Camera culling (docs/design.md section 5.9): :meth:`DeviceScene.cull` keeps, for one camera, the
+SubEdit points a pixel can read (vertices of triangles in the camera's view volume, :func:`view_planes`)
+and the points that scatter into them (within the largest gather radius); the irradiance pass then
+skips the others and the scattering pass gathers over a hash grid of those alone, so the visible
+points' sums are unchanged. Culled points stay in the BVH: they still cast shadows.
+
 :func:`irradiance`, :func:`scatter` and :func:`camera_pass` run one pass on host arrays. The same
 kernels run on ``cpu`` and ``cuda``.
 """
@@ -61,6 +67,14 @@ SHADOW_EPS = 1.0e-4
 
 #: Hash-grid cells per axis.
 GRID_DIM = 128
+
+#: The material kind a culled point takes in the irradiance pass's copy of the looks: neither
+#: ``kernels.SUBEDIT`` (so its irradiance is skipped) nor ``kernels.ORDINARY`` (so it is never a
+#: cut-out: shadow rays stop at it as at any SubEdit surface).
+CULLED = 2
+
+#: Slack of the view-volume tests, relative to the scene's diagonal (float rounding of the planes).
+CULL_EPS = 1.0e-5
 
 
 @dataclass(frozen=True)
@@ -190,6 +204,97 @@ def _camera_view(camera, width: int, height: int) -> kernels.CameraView:
     return out
 
 
+def view_planes(camera) -> tuple[np.ndarray, np.ndarray]:
+    """The camera's view volume as six half-spaces ``p . normal + offset >= 0`` (unit normals (6, 3),
+    offsets (6,), world space): the four sides through the window's edges (as the camera pass's pixel
+    rays, :func:`_camera_view`) and the clipping range in view depth."""
+    fr = camera.frustum
+    win = fr.GetWindow()
+    (lo_x, lo_y), (hi_x, hi_y) = win.GetMin(), win.GetMax()
+    view_inv = np.array(fr.ComputeViewInverse(), dtype=np.float64).reshape(4, 4)
+    basis, eye = view_inv[:3, :3], view_inv[3, :3]  # rows: right, up, back (the camera's own scale kept)
+    dual = np.linalg.inv(basis)  # columns: p - eye = a right + b up + c back  =>  (a, b, c) = (p - eye) @ dual
+    a, b, c = dual[:, 0], dual[:, 1], dual[:, 2]
+    forward = -basis[2] / np.linalg.norm(basis[2])
+    near, far = camera.clipping_range
+    if fr.GetProjectionType() == fr.Perspective:  # a / -c in [lo_x, hi_x], b / -c in [lo_y, hi_y]
+        sides = [(a + lo_x * c, 0.0), (-a - hi_x * c, 0.0), (b + lo_y * c, 0.0), (-b - hi_y * c, 0.0)]
+    else:  # a in [lo_x, hi_x], b in [lo_y, hi_y]
+        sides = [(a, -lo_x), (-a, hi_x), (b, -lo_y), (-b, hi_y)]
+    rows = [(n / np.linalg.norm(n), k / np.linalg.norm(n)) for n, k in sides] + [(forward, -near), (-forward, far)]
+    normals = np.array([n for n, _ in rows])
+    offsets = np.array([k for _, k in rows]) - normals @ eye  # planes through the eye, moved to world origin
+    return normals, offsets
+
+
+def camera_culling(points: ShadingPoints, scatters: np.ndarray, iors: np.ndarray, camera, reach: float
+                   ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The SubEdit points ``camera`` can see and those that scatter into them (docs/design.md section
+    5.9): ``(visible, needed)`` point indices, or None when nothing can be culled.
+
+    Visible: every vertex of a SubEdit triangle not wholly outside one side of the view volume
+    (:func:`view_planes`; conservative, occlusion ignored). Needed: every SubEdit point inside the
+    view volume grown by ``reach`` (the largest gather radius, scene units) plus the longest edge of
+    a visible triangle, which holds every point within ``reach`` of a visible one. A visible surface
+    with ``ior > 1`` sends mirror rays that can see any surface's radiance: then nothing is culled."""
+    normals, offsets = view_planes(camera)
+    dist = points.position.astype(np.float64) @ normals.T + offsets  # (N, 6) signed distances
+    eps = CULL_EPS * max(points.size, 1e-12)
+    tris = points.triangles
+    material = points.material[tris[:, 0]]
+    tris = tris[scatters[material]]
+    material = material[scatters[material]]
+    inside = np.ones(len(tris), bool)
+    for k in range(len(offsets)):
+        inside &= ~np.all(dist[tris, k] < -eps, axis=1)
+    shown = tris[inside]
+    if len(shown) and np.any(iors[material[inside]] > 1.0):
+        return None
+    visible = np.unique(shown.reshape(-1)).astype(np.int32)
+    if len(shown):
+        p = points.position[shown].astype(np.float64)
+        edge = max(float(np.linalg.norm(p[:, a] - p[:, b], axis=1).max()) for a, b in ((0, 1), (1, 2), (2, 0)))
+    else:
+        edge = 0.0
+    subedit = scatters[points.material]
+    needed = np.flatnonzero(subedit & np.all(dist >= -(reach + edge + eps), axis=1)).astype(np.int32)
+    if len(needed) == int(subedit.sum()):
+        return None
+    return visible, needed
+
+
+@dataclass
+class _Culled:
+    """One camera's culling on the device: the camera's key, the point counts, the irradiance pass's
+    surface and looks (culled points of kind :data:`CULLED`), the hash grid of the needed points."""
+
+    key: tuple
+    visible: int
+    needed: int
+    surface: kernels.Surface | None = None
+    looks: kernels.Looks | None = None
+    subset: wp.array | None = None
+    grid_points: wp.array | None = None
+    grid: wp.HashGrid | None = None
+
+
+def _camera_key(camera) -> tuple:
+    """What culling depends on: the view matrix, window, projection and clipping range."""
+    fr = camera.frustum
+    win = fr.GetWindow()
+    view = np.array(fr.ComputeViewInverse(), dtype=np.float64).tobytes()
+    return (view, tuple(win.GetMin()), tuple(win.GetMax()), str(fr.GetProjectionType()),
+            tuple(camera.clipping_range))
+
+
+def _copy_struct(record, cls):
+    """A new ``cls`` record holding the same fields as ``record`` (device arrays shared)."""
+    out = cls()
+    for name in cls.vars:
+        setattr(out, name, getattr(record, name))
+    return out
+
+
 class DeviceScene:
     """Shading points, their materials' profiles and the acceleration structures, resident on one
     device, so a frame's passes launch kernels without host round trips (an interactive preview
@@ -212,6 +317,9 @@ class DeviceScene:
         self.grid = None
         self.cutoff = float(cutoff)
         self.emitters: Emitters | None = None  # the last irradiance pass's: ordinary surfaces are lit by them
+        self.culled: _Culled | None = None  # the camera culling in force (cull)
+        self._materials = materials
+        self._dome: tuple | None = None  # the last camera pass's environment and its device record
         if materials is not None and len(materials) < len(points.material_paths):
             raise InputError(f"{len(points.material_paths)} materials are bound but {len(materials)} were given")
         entries = list(materials) if materials is not None else [None] * max(1, len(points.material_paths))
@@ -232,6 +340,7 @@ class DeviceScene:
         kinds = np.array([is_subedit(m) for m in materials], bool)
         if kinds.shape != self.scatters.shape or np.any(kinds != self.scatters):
             raise InputError("set_materials: the new materials must keep each bound path's kind (SubEdit or not)")
+        self._materials, self.culled = materials, None  # ranges and ior may change what a camera needs
         with wp.ScopedDevice(self.dev):
             self.surface.ior = wp.array(_iors(self.points, materials), dtype=wp.float32)
             if len(self.subedit_points):
@@ -301,6 +410,41 @@ class DeviceScene:
         self.grid = wp.HashGrid(GRID_DIM, GRID_DIM, GRID_DIM)
         self.grid.build(self.grid_points, cutoff * self.max_range_mm / self.mm_per_unit)
 
+    def cull(self, camera) -> dict[str, int]:
+        """Restrict the irradiance and scattering passes to what ``camera`` needs (:func:`camera_culling`;
+        None: everything), kept while the camera and the materials are unchanged. Returns the points
+        each pass computes: ``{"points", "irradiance", "scatter"}`` (all SubEdit points when nothing is culled)."""
+        total = len(self.subedit_points)
+        full = {"points": total, "irradiance": total, "scatter": total}
+        if camera is None or self.grid is None:
+            self.culled = None
+            return full
+        key = _camera_key(camera)
+        if self.culled is not None and self.culled.key == key:
+            return {"points": total, "irradiance": self.culled.needed, "scatter": self.culled.visible}
+        reach = self.cutoff * self.max_range_mm / self.mm_per_unit
+        iors = _iors(self.points, self._materials)
+        found = camera_culling(self.points, self.scatters, iors, camera, reach)
+        if found is None:
+            self.culled = _Culled(key, total, total)
+            return full
+        visible, needed = found
+        culled = _Culled(key, len(visible), len(needed))
+        with wp.ScopedDevice(self.dev):
+            material = np.full(len(self.points), len(self.scatters), np.int32)
+            material[needed] = self.points.material[needed]
+            culled.surface = _copy_struct(self.surface, kernels.Surface)
+            culled.surface.material = _ints(material)
+            culled.surface.ior = wp.array(np.append(iors, np.float32(1.0)), dtype=wp.float32)
+            culled.looks = _copy_struct(self.looks, kernels.Looks)
+            culled.looks.kind = _ints(np.append(self.looks.kind.numpy(), CULLED))
+            culled.subset = wp.array(needed, dtype=wp.int32)
+            culled.grid_points = wp.array(self.points.position[needed], dtype=wp.vec3)
+            culled.grid = wp.HashGrid(GRID_DIM, GRID_DIM, GRID_DIM)
+            culled.grid.build(culled.grid_points, reach)
+        self.culled = culled
+        return {"points": total, "irradiance": culled.needed, "scatter": culled.visible}
+
     def irradiance(self, lights) -> wp.array:
         """E_j (N vec3) from :class:`~subedit.render.lights.Emitters` or scene lights (module notes, step 2)."""
         em = lights if isinstance(lights, Emitters) else emitters(lights)
@@ -308,8 +452,10 @@ class DeviceScene:
         with wp.ScopedDevice(self.dev):
             self._emitter_arrays = _emitter_arrays(em)
             out = wp.zeros(len(self.points), dtype=wp.vec3)
+            surface, looks = ((self.culled.surface, self.culled.looks) if self.culled and self.culled.surface
+                              else (self.surface, self.looks))
             wp.launch(kernels.irradiance_kernel, dim=len(self.points),
-                      inputs=[self.surface, self.looks, self._emitter_arrays, self.far], outputs=[out])
+                      inputs=[surface, looks, self._emitter_arrays, self.far], outputs=[out])
         return out
 
     @property
@@ -326,12 +472,20 @@ class DeviceScene:
             e = e if isinstance(e, wp.array) else _vec3(e)
             out = wp.zeros(len(self.points), dtype=wp.vec3)
             pairs = wp.zeros(len(self.points), dtype=wp.int32)
-            if len(self.subedit_points):
-                wp.launch(kernels.scatter_kernel, dim=len(self.subedit_points),
-                          inputs=[self.grid.id, self.surface, self.profiles, self.radius, self.self_energy,
-                                  self.mm_per_unit, e, self.subset],
+            grid, subset = ((self.culled.grid, self.culled.subset) if self.culled and self.culled.grid
+                            else (self.grid, self.subset if len(self.subedit_points) else None))
+            if subset is not None:
+                wp.launch(kernels.scatter_kernel, dim=len(subset),
+                          inputs=[grid.id, self.surface, self.profiles, self.radius, self.self_energy,
+                                  self.mm_per_unit, e, subset],
                           outputs=[out, pairs])
         return out, pairs
+
+    def _dome_map(self, env: Environment | None, background: bool) -> kernels.DomeMap:
+        """:func:`_dome_map`, uploaded once while the environment is the same object (a static dome)."""
+        if self._dome is None or self._dome[0] is not env or self._dome[1] != background:
+            self._dome = (env, background, _dome_map(env, background))
+        return self._dome[2]
 
     def camera(self, b, camera, width: int, height: int, targets: SpecularTargets | None = None,
                env: Environment | None = None, background: bool = True, lights=None) -> tuple[wp.array, wp.array]:
@@ -352,7 +506,7 @@ class DeviceScene:
             alpha = wp.zeros(count, dtype=wp.float32)
             wp.launch(kernels.camera_kernel, dim=count,
                       inputs=[self.surface, self.looks, b, em, self.far, _camera_view(camera, width, height),
-                              _target_arrays(targets), _dome_map(env, background)],
+                              _target_arrays(targets), self._dome_map(env, background)],
                       outputs=[out, alpha])
         return out, alpha
 

@@ -60,10 +60,8 @@ def vertex_areas(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
     """Per vertex, a third of the areas of the triangles around it (float64; they sum to the surface's area)."""
     p = points.astype(np.float64)
     a = 0.5 * np.linalg.norm(np.cross(p[tris[:, 1]] - p[tris[:, 0]], p[tris[:, 2]] - p[tris[:, 0]]), axis=1)
-    out = np.zeros(len(p))
-    for c in range(3):
-        np.add.at(out, tris[:, c], a / 3.0)
-    return out
+    # bincount rather than np.add.at: the same sums (float64, to rounding), many times faster.
+    return np.bincount(tris.reshape(-1), weights=np.repeat(a / 3.0, 3), minlength=len(p))
 
 
 def _edge_lengths(points: np.ndarray, tris: np.ndarray) -> list[np.ndarray]:
@@ -72,9 +70,10 @@ def _edge_lengths(points: np.ndarray, tris: np.ndarray) -> list[np.ndarray]:
     return [np.linalg.norm(p[tris[:, a]] - p[tris[:, b]], axis=1) for a, b in ((0, 1), (1, 2), (2, 0))]
 
 
-def shading_points(scene, device: str = "cpu") -> ShadingPoints:
+def shading_points(scene, device: str = "cpu", build_mesh: bool = True) -> ShadingPoints:
     """Per-vertex shading points of ``scene.meshes`` (see :class:`ShadingPoints`), with the
-    ``wp.Mesh`` for visibility built on ``device``."""
+    ``wp.Mesh`` for visibility built on ``device`` (``build_mesh`` False: when first asked for,
+    so a caller that reuses an earlier frame's device scene never builds it)."""
     paths: list = []
     pos, nrm, st, area, mat, tris, edges, colors = [], [], [], [], [], [], [], []
     edge_sum: dict = {}
@@ -107,5 +106,6 @@ def shading_points(scene, device: str = "cpu") -> ShadingPoints:
         color=np.ascontiguousarray(np.concatenate(colors), np.float32),
         material_edge=np.array([edge_sum[p][0] / max(edge_sum[p][1], 1) for p in paths]),
         mesh_points=tuple(len(m.points) for m in scene.meshes))
-    points.mesh(device)
+    if build_mesh:
+        points.mesh(device)
     return points

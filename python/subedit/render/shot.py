@@ -9,6 +9,13 @@ be animated); a material with an edit stack is baked in memory
 it reads is animated (:func:`subedit.edit.bake.is_animated`), else once per frame.
 Nothing is written here but the images the caller asks for.
 
+Across frames (docs/design.md section 5.8) a :class:`RenderSession` pays only for what changed at a
+frame's time: static prims are extracted once (:class:`subedit.usd.scene.MeshCache`), their shading
+points and device scene (BVH, hash grid, profiles, textures) are kept while the meshes are the same,
+each light's emitters are kept while the light is unchanged, and shading points no pixel can read
+are culled per camera (:meth:`DeviceScene.cull`, section 5.9). ``Frame.seconds`` splits the whole
+frame into contiguous stages, so they add up to ``total``.
+
 Materials other than SubEdit's render as ordinary surfaces (:mod:`subedit.usd.preview`; meshes
 without one in their ``displayColor`` or mid grey), and subdivision surfaces are refined to the
 shading-point spacing (:func:`subdivision_hook`): docs/design.md section 5.6.
@@ -50,7 +57,9 @@ DEFAULT_WIDTH = 960
 
 #: Passes of a frame, in order, as reported to the progress callback and timed in ``Frame.seconds``:
 #: the scene at the frame's time, the shading points and materials (edit stacks baked), the device
-#: set-up (BVH, hash grid, profile constants, emitters), then the three kernels' passes.
+#: set-up (BVH, hash grid, profile constants, emitters, camera culling, tessellation checks), then
+#: the three kernels' passes (the camera's with the image's copy to the host). Contiguous: their
+#: sum is the frame (``total``).
 PASSES = ("scene", "materials", "setup", "irradiance", "scatter", "camera")
 
 #: Kinds of shading points counted in ``Frame.points_by_kind``: SubEdit materials, UsdPreviewSurface
@@ -64,7 +73,9 @@ class RenderOptions:
     """How to render: ``resolution`` (w, h) overrides the settings; ``device`` a Warp device;
     ``dome_samples``/``area_samples`` the emitters per dome and per sphere or rect light
     (:mod:`subedit.render.lights`); ``cutoff`` the gather radius in ranges (:class:`passes.DeviceScene`);
-    ``background`` whether rays that miss show the dome."""
+    ``background`` whether rays that miss show the dome; ``cull`` whether shading points no pixel can
+    read are left out of the irradiance and scattering passes (docs/design.md section 5.9; the image
+    is the same within float rounding)."""
 
     resolution: tuple[int, int] | None = None
     device: str = "cpu"
@@ -72,6 +83,7 @@ class RenderOptions:
     area_samples: int = 16
     cutoff: float = 1.0
     background: bool = True
+    cull: bool = True
 
 
 @dataclass(frozen=True)
@@ -88,6 +100,9 @@ class Frame:
     seconds: dict[str, float]
     warnings: list[str] = field(default_factory=list)
     points_by_kind: dict[str, int] = field(default_factory=dict)
+    #: Shading points of the scattering passes after camera culling (``irradiance``: those that
+    #: scatter into visible ones; ``scatter``: those whose radiance a pixel can read).
+    culled: dict[str, int] = field(default_factory=dict)
 
     def metadata(self, stage_path: str | None = None) -> dict:
         """Header attributes for the image file: camera, frame, stage and the camera matrices."""
@@ -217,15 +232,70 @@ def _stage_warnings(sc: scene.Scene, counts: dict[str, int], cache: MaterialCach
     return out
 
 
+class LightCache:
+    """Each light's emitters and specular target, kept while the light is unchanged: a static dome's
+    texture is read once per render, an animated key light recomputed each frame."""
+
+    def __init__(self) -> None:
+        self._held: dict[str, tuple] = {}
+
+    @staticmethod
+    def _key(light: scene.Light, options: RenderOptions) -> tuple:
+        return (light.kind, light.transform.tobytes(), np.asarray(light.emission, np.float64).tobytes(),
+                light.radius, light.width, light.height, light.angle, light.texture, light.normalize,
+                options.dome_samples, options.area_samples)
+
+    def get(self, sc_lights: list, options: RenderOptions):
+        """``(emitters, specular targets, environment)`` of ``sc_lights`` (:mod:`subedit.render.lights`)."""
+        parts = []
+        for lt in sc_lights:
+            key = self._key(lt, options)
+            held = self._held.get(lt.path)
+            if held is None or held[0] != key:
+                held = (key, lights.emitters([lt], options.dome_samples, options.area_samples),
+                        lights.specular_targets([lt]),
+                        lights.environment([lt]) if lt.kind == "dome" else None)
+                self._held[lt.path] = held
+            parts.append(held[1:])
+        emitters = _concatenate([p[0] for p in parts], lights.emitters([]))
+        targets = _concatenate([p[1] for p in parts], lights.specular_targets([]))
+        env = next((p[2] for p in parts if p[2] is not None), None)  # the first dome's, as lights.environment
+        return emitters, targets, env
+
+
+def _concatenate(items: list, empty):
+    """Emitters or specular targets of several lights as one record (their arrays concatenated in order)."""
+    items = [x for x in items if len(x.kind)]
+    if len(items) == 1:
+        return items[0]
+    if not items:
+        return empty
+    return type(empty)(**{name: np.ascontiguousarray(np.concatenate([getattr(x, name) for x in items]))
+                          for name in empty.__dataclass_fields__})
+
+
 class DeviceSceneCache:
-    """The last frame's :class:`DeviceScene`, used again while the next frame has the same shading
-    points, materials and options: static geometry uploads its BVH, hash grid and profiles once per
-    shot, and only the lights and the camera change from frame to frame."""
+    """The last frame's shading points and :class:`DeviceScene`, used again while the next frame has
+    the same meshes, materials and options: static geometry uploads its BVH, hash grid, profiles and
+    textures once per shot, and only the lights and the camera change from frame to frame
+    (docs/design.md section 5.8). Also keeps each light's emitters (:class:`LightCache`)."""
 
     def __init__(self) -> None:
         self._key: tuple | None = None
         self._scene: DeviceScene | None = None
         self._warnings: list[str] | None = None
+        self._meshes: list | None = None  # held, so their ids stay theirs while compared
+        self._points: ShadingPoints | None = None
+        self.lights = LightCache()
+
+    def points(self, sc: scene.Scene) -> ShadingPoints:
+        """The shading points of ``sc``: the last frame's when its meshes are the same objects (static
+        prims of a :class:`subedit.usd.scene.MeshCache`)."""
+        last = self._meshes
+        if last is None or len(last) != len(sc.meshes) or any(a is not b for a, b in zip(last, sc.meshes, strict=True)):
+            self._points = shading_points(sc, build_mesh=False)
+            self._meshes = list(sc.meshes)
+        return self._points
 
     def get(self, points: ShadingPoints, materials: list, meters_per_unit: float,
             options: RenderOptions) -> DeviceScene:
@@ -234,7 +304,7 @@ class DeviceSceneCache:
         key = (options.device, options.cutoff, float(meters_per_unit), tuple(id(m) for m in materials),
                tuple(points.material_paths))
         last = self._scene
-        if last is None or key != self._key or not _same_geometry(last.points, points):
+        if last is None or key != self._key or (last.points is not points and not _same_geometry(last.points, points)):
             self._scene = None  # release the old device arrays before allocating the new ones
             self._scene = DeviceScene(points, materials, meters_per_unit, options.device, options.cutoff)
             self._key, self._warnings = key, None
@@ -259,13 +329,14 @@ def render_scene(sc: scene.Scene, options: RenderOptions | None = None, cache: M
                  progress: Callable[[int, int], None] | None = None, frame_time: float | None = None,
                  scenes: DeviceSceneCache | None = None) -> Frame:
     """Render a loaded scene (its camera must be set) into a :class:`Frame`; materials and their edit
-    stacks are evaluated at ``frame_time`` (None: the default time code). With ``scenes``, the device
-    scene of the previous frame is reused when its geometry and materials are unchanged."""
+    stacks are evaluated at ``frame_time`` (None: the default time code). With ``scenes``, the shading
+    points, device scene and emitters of earlier frames are reused where unchanged (module notes)."""
     options = options or RenderOptions()
     cache = cache or MaterialCache()
     if sc.camera is None:
         raise InputError(f"{sc.stage.GetRootLayer().identifier if sc.stage else 'scene'}: no camera to render")
     dev = resolve_device(options.device)
+    scenes = scenes or DeviceSceneCache()  # one frame: the same code path, nothing kept
     seconds: dict[str, float] = {}
     step = [1]
 
@@ -281,40 +352,38 @@ def render_scene(sc: scene.Scene, options: RenderOptions | None = None, cache: M
     t = _time.perf_counter()
     if progress:
         progress(1, len(PASSES))  # the scene is loaded by the caller
-    points = shading_points(sc, options.device)
+    points = scenes.points(sc)
     time = DEFAULT_TIME if frame_time is None else Usd.TimeCode(frame_time)
     materials = _materials(sc, points, cache, time)
+    kinds = _kinds(sc, points, materials)
+    warnings = [note for path in points.material_paths for note in cache.warnings.get(path, [])]
+    warnings += _stage_warnings(sc, kinds, cache)
     t = lap("materials", t)
-    ds = (scenes.get(points, materials, sc.meters_per_unit, options) if scenes is not None
-          else DeviceScene(points, materials, sc.meters_per_unit, options.device, options.cutoff))
-    emitters = lights.emitters(sc.lights, options.dome_samples, options.area_samples)
-    targets = lights.specular_targets(sc.lights)
-    env = lights.environment(sc.lights)
+    ds = scenes.get(points, materials, sc.meters_per_unit, options)
+    emitters, targets, env = scenes.lights.get(sc.lights, options)
+    width, height = image_size(sc, options)
+    settings = sc.settings
+    camera = sc.camera.conformed(width / height * (settings.pixel_aspect_ratio if settings else 1.0),
+                                 settings.conform_policy if settings else "expandAperture")
+    culled = ds.cull(camera if options.cull else None)
+    warnings += scenes.tessellation_warnings(points, materials, sc.meters_per_unit)
     t = lap("setup", t)
     e = ds.irradiance(emitters)
     t = lap("irradiance", t)
     b, pairs = ds.scatter(e)
     t = lap("scatter", t)
-    width, height = image_size(sc, options)
-    settings = sc.settings
-    camera = sc.camera.conformed(width / height * (settings.pixel_aspect_ratio if settings else 1.0),
-                                 settings.conform_policy if settings else "expandAperture")
     rgb, alpha = ds.camera(b, camera, width, height, targets, env, options.background)
     image = Image.from_device(rgb, alpha, width, height)
+    pair_count = int(pairs.numpy().astype(np.int64).sum())
     lap("camera", t)
-    kinds = _kinds(sc, points, materials)
-    warnings = [note for path in points.material_paths for note in cache.warnings.get(path, [])]
-    warnings += _stage_warnings(sc, kinds, cache)
-    warnings += (scenes.tessellation_warnings(points, materials, sc.meters_per_unit) if scenes is not None
-                 else tessellation_warnings(points, materials, sc.meters_per_unit))
     if sum(1 for lt in sc.lights if lt.kind == "dome") > 1:
         warnings.append("more than one dome light: all light the scene, only the first is seen in the background "
                         "and in reflections")
     if not sc.lights:
         warnings.append("the stage has no lights: the image is black")
     return Frame(time=frame_time, image=image, camera=camera, resolution=(width, height),
-                 shading_points=len(points), pairs=int(pairs.numpy().astype(np.int64).sum()), seconds=seconds,
-                 warnings=warnings, points_by_kind=kinds)
+                 shading_points=len(points), pairs=pair_count, seconds=seconds,
+                 warnings=warnings, points_by_kind=kinds, culled=culled)
 
 
 def render_frames(path: str | os.PathLike, frames: list[float | None], prims: list[str] | None = None,
@@ -340,16 +409,17 @@ class RenderSession:
         self.options = options or RenderOptions()
         self.materials = MaterialCache()
         self.scenes = DeviceSceneCache()
+        self.meshes = scene.MeshCache()
         self.notes: list[str] = []
         self.refine = subdivision_hook(self.stage, self.materials, self.notes)  # static cages refined once
 
     def render(self, frame: float | None, progress: Callable[[float | None, int, int], None] | None = None) -> Frame:
         """The :class:`Frame` at time ``frame`` (None: the default time code), ``seconds`` with
-        ``scene`` and ``total``."""
+        ``scene`` and ``total`` (the sum of the stages: the whole frame)."""
         t0 = _time.perf_counter()
         code = DEFAULT_TIME if frame is None else Usd.TimeCode(frame)
         sc = scene.load_scene(self.stage, code, self.camera_path, self.settings_path, require_camera=True,
-                              refine=self.refine)
+                              refine=self.refine, meshes_cache=self.meshes)
         sc.notes.extend(self.notes)
         load = _time.perf_counter() - t0
         report = (lambda done, total: progress(frame, done, total)) if progress else None

@@ -264,6 +264,31 @@ def face_materials(prim: Usd.Prim, nfaces: int, time=DEFAULT_TIME, purposes: tup
 
 
 # --------------------------------------------------------------------------------- triangulation
+def unique_rows(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``np.unique(keys, axis=0, return_index=True, return_inverse=True)`` for a 2-d float array: the
+    same rows in the same (lexicographic) order, first occurrences and inverse. Each column is ranked
+    on its own and the ranks combined into one integer per row, whose 1-d sort is many times faster
+    than sorting rows as structured records (a stable ``np.lexsort`` where the code would overflow)."""
+    code = np.zeros(len(keys), np.int64)
+    span = 1
+    for column in keys.T:
+        values, rank = np.unique(column, return_inverse=True)
+        span *= max(len(values), 1)
+        if span >= 2 ** 62:
+            break
+        code = code * len(values) + rank.reshape(-1)
+    else:
+        _, first, inverse = np.unique(code, return_index=True, return_inverse=True)
+        return keys[first], first, inverse.reshape(-1)
+    order = np.lexsort(keys.T[::-1])  # the first column most significant, ties in input order (stable)
+    ranked = keys[order]
+    new = np.ones(len(keys), bool)
+    new[1:] = np.any(ranked[1:] != ranked[:-1], axis=1)
+    inverse = np.empty(len(keys), np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    return ranked[new], order[new], inverse
+
+
 def _triangulate(path: str, prim: Usd.Prim, cage: Cage, m: np.ndarray, time, refined: bool) -> dict:
     """The cage in world space as welded triangles: points, triangles, normals, st, color and the
     authored face of each triangle."""
@@ -297,8 +322,7 @@ def _triangulate(path: str, prim: Usd.Prim, cage: Cage, m: np.ndarray, time, ref
         # values stay welded, a UV seam or a colour border duplicates the point.
         names = [n for n in ("st", "displayColor") if n in cage.attributes]
         keys = np.concatenate([indices[:, None].astype(np.float64)] + [cage.attributes[n] for n in names], axis=1)
-        uniq, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-        inverse = inverse.reshape(-1)
+        uniq, first, inverse = unique_rows(keys)
         src = indices[first]
         world, normals = world[src], normals[src]
         tris = inverse[fv_tris]

@@ -35,6 +35,10 @@ Conventions
   ``refine`` hook of :func:`load_scene` (the renderer passes :mod:`subedit.mesh.subdivision` at
   its shading-point spacing); without one they are used as their control cage.
 * Not read: motion blur.
+* Reuse across frames: with a :class:`MeshCache`, a mesh or instancer whose every attribute (its
+  own, its GeomSubsets', its prototypes') has at most one value, and whose ancestors' transforms
+  and visibility do not vary in time, is extracted once and the same :class:`Mesh` objects come
+  back at every later time (docs/design.md section 5.8).
 * Lights: see :class:`Light` for the units of ``emission`` per kind.
 * Cameras: :class:`Camera` wraps ``Gf.Camera`` / ``Gf.Frustum``; the renderer's pixel rays run along
   ``Gf.Frustum.ComputePickRay``'s, from the eye (or the camera plane when orthographic).
@@ -394,16 +398,80 @@ def _find_camera(stage: Usd.Stage, camera_path, settings: RenderSettings | None,
     return None
 
 
+def _attributes_static(prim: Usd.Prim) -> bool:
+    """Whether no attribute of ``prim`` and its descendants (instance proxies included) has more than
+    one value over time (``ValueMightBeTimeVarying``: a single time sample or a default counts as static)."""
+    for sub in Usd.PrimRange(prim, Usd.TraverseInstanceProxies(Usd.PrimAllPrimsPredicate)):
+        if any(attr.ValueMightBeTimeVarying() for attr in sub.GetAttributes()):
+            return False
+    return True
+
+
+def _placement_static(prim: Usd.Prim) -> bool:
+    """Whether the world transform and the computed visibility of ``prim`` cannot change in time: no
+    ancestor (nor the prim) has a time-varying transform or visibility."""
+    p = prim
+    while p and not p.IsPseudoRoot():
+        xf = UsdGeom.Xformable(p)
+        if xf and xf.TransformMightBeTimeVarying():
+            return False
+        img = UsdGeom.Imageable(p)
+        if img and img.GetVisibilityAttr().ValueMightBeTimeVarying():
+            return False
+        p = p.GetParent()
+    return True
+
+
+class MeshCache:
+    """Meshes of a stage's static prims kept across frames (module notes, "Reuse across frames"): a
+    prim whose geometry, primvars, subsets, transforms and visibility cannot change in time is read
+    (and refined) once; later frames get the same :class:`Mesh` objects, so the renderer can tell
+    unchanged geometry by identity. ``hits`` and ``misses`` count prims reused and read."""
+
+    def __init__(self) -> None:
+        self._meshes: dict[tuple, list[Mesh]] = {}
+        self._static: dict[str, bool] = {}
+        self.hits = 0
+        self.misses = 0
+
+    def static(self, prim: Usd.Prim) -> bool:
+        """Whether ``prim`` (a Mesh or PointInstancer) is the same at every time (checked once)."""
+        path = str(prim.GetPath())
+        if path not in self._static:
+            protos = (UsdGeom.PointInstancer(prim).GetPrototypesRel().GetForwardedTargets()
+                      if prim.IsA(UsdGeom.PointInstancer) else [])
+            roots = [prim] + [prim.GetStage().GetPrimAtPath(t) for t in protos]
+            self._static[path] = all(r and _attributes_static(r) for r in roots) and _placement_static(prim)
+        return self._static[path]
+
+    def meshes(self, prim: Usd.Prim, key: tuple, read) -> list[Mesh]:
+        """``read()``'s meshes of ``prim``, kept under ``key`` (the purposes and refinement that shaped
+        them) when the prim is static."""
+        if not self.static(prim):
+            self.misses += 1
+            return read()
+        full = (str(prim.GetPath()), *key)
+        if full not in self._meshes:
+            self.misses += 1
+            self._meshes[full] = read()
+        else:
+            self.hits += 1
+        return self._meshes[full]
+
+
 def load_scene(stage: Usd.Stage, time=DEFAULT_TIME, camera_path: str | None = None,
                settings_path: str | None = None, require_materials: bool = False,
-               require_camera: bool = True, refine: RefineHook | None = None) -> Scene:
+               require_camera: bool = True, refine: RefineHook | None = None,
+               meshes_cache: MeshCache | None = None) -> Scene:
     """Extract meshes, lights, camera and render settings from a composed stage at ``time``.
 
     The camera is ``camera_path``, else the render settings' camera, else the first Camera in
     traversal order. The settings choose the purposes rendered and the binding purposes (module
     notes); ``refine`` refines subdivision surfaces. Raises InputError for a stage without a
     renderable mesh, a bad mesh, a mesh without a material when ``require_materials``, and a
-    missing or wrong camera when ``require_camera``."""
+    missing or wrong camera when ``require_camera``. With ``meshes_cache`` the meshes of static prims
+    are read once for all times (:class:`MeshCache`; the same cache must be used with one stage and
+    one ``refine``)."""
     time = Usd.TimeCode(time) if not isinstance(time, Usd.TimeCode) else time
     cache = UsdGeom.XformCache(time)
     settings = read_render_settings(stage, settings_path, time)
@@ -411,14 +479,21 @@ def load_scene(stage: Usd.Stage, time=DEFAULT_TIME, camera_path: str | None = No
     binding = settings.material_binding_purposes if settings else DEFAULT_BINDING_PURPOSES
     meshes, lights = [], []
     prims = iter(stage.Traverse(Usd.TraverseInstanceProxies(Usd.PrimDefaultPredicate)))
+    key = (purposes, binding)
+
+    def read(prim: Usd.Prim, extract) -> list[Mesh]:
+        if meshes_cache is None:
+            return extract()
+        return meshes_cache.meshes(prim, key, extract)
+
     for prim in prims:
         if prim.IsA(UsdGeom.PointInstancer):
             prims.PruneChildren()  # prototypes are drawn through the instancer only
             if _renderable(prim, time, purposes):
-                meshes += instance_meshes(prim, time, cache, purposes, binding, refine)
+                meshes += read(prim, lambda p=prim: instance_meshes(p, time, cache, purposes, binding, refine))
         elif prim.IsA(UsdGeom.Mesh):
             if _renderable(prim, time, purposes):
-                meshes += read_meshes(prim, time, cache, binding, refine)
+                meshes += read(prim, lambda p=prim: read_meshes(p, time, cache, binding, refine))
         elif prim.HasAPI(UsdLux.LightAPI):
             if prim.IsA(UsdGeom.Imageable) and UsdGeom.Imageable(prim).ComputeVisibility(time) == \
                     UsdGeom.Tokens.invisible:

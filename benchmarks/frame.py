@@ -1,0 +1,220 @@
+"""Per-frame cost of ``subedit render`` on the demo shot: every stage of every frame, and camera culling.
+
+The shot is the demo's (``make demo``; built as :mod:`benchmarks.farm` builds it: the demo wax of
+:func:`subedit.model.analytic.demo_material` on pymeshlab's bunny remeshed by ``subedit mesh
+--for-material``, framed by ``examples/shot.py``) with an area light added: a layer over the shot
+holds a ``RectLight`` beside the key (distant, sweeping) and fill (dome) lights, and a close-up
+camera ``/Shot/CloseUp`` on the same axis with a 5.5 times longer lens (a tenth of the bunny).
+
+Figures:
+
+* ``frames``: ``subedit render SHOT --frames 1:N --json`` run as a user runs it (a fresh process,
+  EXR written per frame), after a warm-up run that fills Warp's kernel cache: per frame the seconds of
+  every stage (``scene``, ``materials``, ``setup``, ``irradiance``, ``scatter``, ``camera``, which
+  add up to the frame's ``total``) and the write; the whole command's wall time.
+* ``culling`` (``--culling``): in one process, the renderer's session (:class:`RenderSession`, what
+  ``subedit render`` runs) on the full view and the close-up, with culling on and off: the scatter
+  pass's seconds (best of ``--repeat`` frames after the first), the points each pass computed, and the
+  largest difference of the visible pixels between culled and unculled renders.
+
+Writes ``docs/benchmarks/frame_DEVICE.json`` and ``frame_DEVICE.png`` (stages per frame, stacked).
+
+    python benchmarks/frame.py --device cpu --resolution 480x360 --frames 3 --culling
+    python benchmarks/frame.py --device cuda --resolution 1920x1080 --frames 24 --culling
+    python benchmarks/frame.py --build-only --keep build/frame-shot --resolution 1920x1080   # a shot to carry
+
+The GPU machine has no pymeshlab: build the shot with ``--build-only --keep DIR`` here and pass
+``--shot DIR/shot.usda`` there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from farm import demo_shot, run_subedit  # noqa: E402  (the demo shot, built one way for every benchmark)
+
+REPO = Path(__file__).resolve().parents[1]
+OUT = REPO / "docs" / "benchmarks"
+STAGES = ("scene", "materials", "setup", "irradiance", "scatter", "camera")
+#: The close-up's lens, relative to the shot camera's: it sees about a tenth of the bunny's points (front and back).
+CLOSE_UP_ZOOM = 5.5
+
+
+def add_area_light_and_close_up(shot: Path) -> Path:
+    """A layer ``bench.usda`` inserted at the top of the shot: a rect light above and left of the model,
+    and the close-up camera (module notes)."""
+    import subedit  # noqa: F401
+    from pxr import Gf, Sdf, Usd, UsdGeom, UsdLux
+
+    stage = Usd.Stage.Open(str(shot))
+    cam = UsdGeom.Camera(stage.GetPrimAtPath("/Shot/Camera"))
+    gf = cam.GetCamera(Usd.TimeCode.Default())
+    eye = gf.transform.ExtractTranslation()
+    layer_path = shot.with_name("bench.usda")
+    layer = Sdf.Layer.CreateNew(str(layer_path))
+    stage.GetRootLayer().subLayerPaths.insert(0, layer_path.name)
+    with Usd.EditContext(stage, layer):
+        distance = float(eye[2])
+        area = UsdLux.RectLight.Define(stage, "/Shot/Lights/Area")
+        area.CreateWidthAttr(0.3 * distance)
+        area.CreateHeightAttr(0.3 * distance)
+        area.CreateIntensityAttr(4.0)
+        area.CreateNormalizeAttr(True)
+        xf = UsdGeom.Xformable(area)
+        xf.AddTranslateOp().Set(Gf.Vec3d(eye[0] - 0.5 * distance, eye[1] + 0.5 * distance, 0.6 * distance))
+        xf.AddRotateXYZOp().Set(Gf.Vec3f(-35.0, -35.0, 0.0))  # facing the model
+        close = UsdGeom.Camera.Define(stage, "/Shot/CloseUp")
+        close.AddTranslateOp().Set(eye)
+        close.CreateFocalLengthAttr(gf.focalLength * CLOSE_UP_ZOOM)
+        close.CreateHorizontalApertureAttr(gf.horizontalAperture)
+        close.CreateVerticalApertureAttr(gf.verticalAperture)
+        close.CreateClippingRangeAttr(Gf.Vec2f(gf.clippingRange.GetMin(), gf.clippingRange.GetMax()))
+    if not layer.Save() or not stage.GetRootLayer().Save():
+        sys.exit(f"frame benchmark: cannot save {layer_path} or {shot}")
+    return shot
+
+
+def build(folder: Path, frames: int, resolution: str) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    return add_area_light_and_close_up(demo_shot(folder, frames, resolution))
+
+
+def render_command(shot: Path, out: Path, frames: int, resolution: str, device: str) -> dict:
+    """``subedit render --json`` over frames 1..N (EXR per frame); the record with ``wall`` added."""
+    start = time.perf_counter()
+    run = run_subedit("render", shot, "-o", out / "f.####.exr", "--frames", f"1:{frames}", "--resolution",
+                      resolution, "--device", device, "--json")
+    wall = time.perf_counter() - start
+    if run.returncode != 0:
+        sys.exit(f"frame benchmark: subedit render failed ({run.returncode}):\n{run.stderr}")
+    record = json.loads(run.stdout)
+    record["wall"] = wall
+    return record
+
+
+def frame_rows(record: dict) -> list[dict]:
+    rows = []
+    for f in record["frames"]:
+        s = f["seconds"]
+        rows.append({"frame": f["frame"], **{k: s.get(k, 0.0) for k in STAGES}, "write": s.get("write", 0.0),
+                     "total": s["total"], "shading_points": f["shading_points"], "pairs": f["pairs"],
+                     "culled": f.get("culled", {})})
+    return rows
+
+
+def show_frames(rows: list[dict]) -> None:
+    print("frame  " + "  ".join(f"{k:>10}" for k in (*STAGES, "total", "write")) + "   (ms)")
+    for r in rows:
+        print(f"{r['frame']:5g}  " + "  ".join(f"{1e3 * r[k]:10.1f}" for k in (*STAGES, "total", "write")))
+
+
+def culling(shot: Path, resolution: tuple[int, int], device: str, repeat: int) -> dict:
+    """Scatter seconds and visible-pixel differences, full view and close-up, culling on and off."""
+    import numpy as np
+    from subedit.render.shot import RenderOptions, RenderSession
+
+    out, images = {}, {}
+    for camera in ("/Shot/Camera", "/Shot/CloseUp"):
+        for cull in (False, True):
+            session = RenderSession(shot, camera_path=camera,
+                                    options=RenderOptions(resolution=resolution, device=device, cull=cull))
+            frames = [session.render(1.0) for _ in range(repeat + 1)]
+            best = {k: min(f.seconds[k] for f in frames[1:]) for k in (*STAGES, "total")}
+            name = f"{camera.rsplit('/', 1)[-1]}, cull {'on' if cull else 'off'}"
+            out[name] = {"seconds": best, "culled": frames[-1].culled, "shading_points": frames[-1].shading_points}
+            images[(camera, cull)] = frames[-1].image
+        on, off = images[(camera, True)], images[(camera, False)]
+        shown = off.alpha > 0
+        scale = float(np.abs(off.rgb[shown]).max()) if shown.any() else 1.0
+        out[f"{camera.rsplit('/', 1)[-1]}, max relative pixel difference"] = (
+            float(np.abs(on.rgb - off.rgb)[shown].max() / scale) if shown.any() else 0.0)
+    return out
+
+
+def chart(rows: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.4))
+    bottom = [0.0] * len(rows)
+    x = list(range(len(rows)))
+    for k in (*STAGES, "write"):
+        values = [1e3 * r[k] for r in rows]
+        ax.bar(x, values, bottom=bottom, label=k)
+        bottom = [b + v for b, v in zip(bottom, values, strict=True)]
+    ax.set_xticks(x, [f"{r['frame']:g}" for r in rows])
+    ax.set_xlabel("frame")
+    ax.set_ylabel("ms")
+    ax.set_yscale("log")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7, ncol=4)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu", help="Warp device (default cpu)")
+    parser.add_argument("--resolution", default=None, help="image size (default: cpu 480x360, cuda 1920x1080)")
+    parser.add_argument("--frames", type=int, default=3, help="frames 1..N (default 3)")
+    parser.add_argument("--culling", action="store_true", help="also the culling figures (module notes)")
+    parser.add_argument("--repeat", type=int, default=2, help="culling: frames after the first, best taken")
+    parser.add_argument("--shot", type=Path, help="an existing benchmark shot (--build-only --keep DIR)")
+    parser.add_argument("--keep", type=Path, help="keep the shot and renders in this folder")
+    parser.add_argument("--build-only", action="store_true", help="build the shot (in --keep) and stop")
+    parser.add_argument("--out", type=Path, default=OUT, help="folder for the JSON and chart")
+    args = parser.parse_args()
+    resolution = args.resolution or ("480x360" if args.device == "cpu" else "1920x1080")
+    work = args.keep or Path(tempfile.mkdtemp(prefix="subedit-frame-bench-"))
+    work.mkdir(parents=True, exist_ok=True)
+    try:
+        shot = args.shot or build(work / "demo", max(args.frames, 3), resolution)
+        if args.build_only:
+            print(f"built {shot}")
+            return 0
+        run_subedit("render", shot, "-o", work / "warm.exr", "--frames", "1", "--resolution", "8x8",
+                    "--device", args.device)  # Warp's kernel cache: the figures exclude compilation
+        record = render_command(shot, work / "frames", args.frames, resolution, args.device)
+        rows = frame_rows(record)
+        load = os.getloadavg()[0]
+        print(f"demo shot + area light, {resolution}, {args.device}, {rows[0]['shading_points']:,} shading points "
+              f"(load average {load:.1f} on {os.cpu_count()} cores); command {record['wall']:.2f} s")
+        show_frames(rows)
+        later = rows[1:] or rows
+        result = {"device": args.device, "resolution": resolution, "load_average": load, "cores": os.cpu_count(),
+                  "command_s": record["wall"], "frames": rows, "first_frame_s": rows[0]["total"],
+                  "mean_after_first_s": sum(r["total"] for r in later) / len(later)}
+        print(f"first frame {rows[0]['total']:.3f} s, later frames {1e3 * result['mean_after_first_s']:.1f} ms mean")
+        if args.culling:
+            w, h = (int(v) for v in resolution.split("x"))
+            result["culling"] = culling(shot, (w, h), args.device, args.repeat)
+            for name, value in result["culling"].items():
+                if isinstance(value, dict):
+                    s = value["seconds"]
+                    print(f"{name:>22}: scatter {1e3 * s['scatter']:.1f} ms, irradiance {1e3 * s['irradiance']:.1f} "
+                          f"ms, frame {1e3 * s['total']:.1f} ms; points {value['culled']}")
+                else:
+                    print(f"{name}: {value:.2e}")
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / f"frame_{args.device}.json").write_text(json.dumps(result, indent=2))
+        chart(rows, args.out / f"frame_{args.device}.png", f"subedit render, demo shot, {resolution}, {args.device}")
+        return 0
+    finally:
+        if args.keep is None:
+            shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
