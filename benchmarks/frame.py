@@ -4,7 +4,7 @@ The shot is the demo's (``make demo``; built as :mod:`benchmarks.farm` builds it
 :func:`subedit.model.analytic.demo_material` on pymeshlab's bunny remeshed by ``subedit mesh
 --for-material``, framed by ``examples/shot.py``) with an area light added: a layer over the shot
 holds a ``RectLight`` beside the key (distant, sweeping) and fill (dome) lights, and a close-up
-camera ``/Shot/CloseUp`` on the same axis with a 5.5 times longer lens (a tenth of the bunny).
+camera ``/Shot/CloseUp`` on the same axis with an 8 times longer lens (about a tenth of the bunny).
 
 Figures:
 
@@ -17,14 +17,14 @@ Figures:
   pass's seconds (best of ``--repeat`` frames after the first), the points each pass computed, and the
   largest difference of the visible pixels between culled and unculled renders.
 
-Writes ``docs/benchmarks/frame_DEVICE.json`` and ``frame_DEVICE.png`` (stages per frame, stacked).
+Writes ``docs/benchmarks/frame_DEVICE.json`` and ``frame_DEVICE.png`` (every stage, a bar per frame).
 
     python benchmarks/frame.py --device cpu --resolution 480x360 --frames 3 --culling
     python benchmarks/frame.py --device cuda --resolution 1920x1080 --frames 24 --culling
     python benchmarks/frame.py --build-only --keep build/frame-shot --resolution 1920x1080   # a shot to carry
 
 The GPU machine has no pymeshlab: build the shot with ``--build-only --keep DIR`` here and pass
-``--shot DIR/shot.usda`` there.
+``--shot DIR/demo/shot.usda`` there. Where the toolkit is not installed it runs from this checkout.
 """
 
 from __future__ import annotations
@@ -46,7 +46,23 @@ REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "docs" / "benchmarks"
 STAGES = ("scene", "materials", "setup", "irradiance", "scatter", "camera")
 #: The close-up's lens, relative to the shot camera's: it sees about a tenth of the bunny's points (front and back).
-CLOSE_UP_ZOOM = 5.5
+CLOSE_UP_ZOOM = 8.0
+
+
+def use_source_tree(work: Path) -> None:
+    """Where the toolkit is not installed (the GPU machine), run it from this checkout: ``python/`` and
+    a ``subedit_tools`` link to ``tools/`` on the path of this process and of the commands it runs."""
+    import importlib.util
+
+    if importlib.util.find_spec("subedit_tools") is not None:
+        return
+    link = work / "src" / "subedit_tools"
+    link.parent.mkdir(parents=True, exist_ok=True)
+    if not link.exists():
+        link.symlink_to(REPO / "tools", target_is_directory=True)
+    paths = [str(link.parent), str(REPO / "python")]
+    sys.path[:0] = paths
+    os.environ["PYTHONPATH"] = os.pathsep.join(paths + [p for p in [os.environ.get("PYTHONPATH")] if p])
 
 
 def add_area_light_and_close_up(shot: Path) -> Path:
@@ -141,24 +157,23 @@ def culling(shot: Path, resolution: tuple[int, int], device: str, repeat: int) -
 
 
 def chart(rows: list[dict], path: Path, title: str) -> None:
+    """Seconds of every stage, one bar per frame (log scale: the stages span five decades)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 3.4))
-    bottom = [0.0] * len(rows)
-    x = list(range(len(rows)))
-    for k in (*STAGES, "write"):
-        values = [1e3 * r[k] for r in rows]
-        ax.bar(x, values, bottom=bottom, label=k)
-        bottom = [b + v for b, v in zip(bottom, values, strict=True)]
-    ax.set_xticks(x, [f"{r['frame']:g}" for r in rows])
-    ax.set_xlabel("frame")
+    names = (*STAGES, "write")
+    fig, ax = plt.subplots(figsize=(6.4, 3.4))
+    width = 0.8 / len(rows)
+    for i, r in enumerate(rows):
+        ax.bar([k + (i - (len(rows) - 1) / 2) * width for k in range(len(names))],
+               [max(1e3 * r[n], 1e-3) for n in names], width, label=f"frame {r['frame']:g}")
+    ax.set_xticks(range(len(names)), names, fontsize=8)
     ax.set_ylabel("ms")
     ax.set_yscale("log")
     ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7, ncol=4)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -179,6 +194,7 @@ def main() -> int:
     resolution = args.resolution or ("480x360" if args.device == "cpu" else "1920x1080")
     work = args.keep or Path(tempfile.mkdtemp(prefix="subedit-frame-bench-"))
     work.mkdir(parents=True, exist_ok=True)
+    use_source_tree(work)
     try:
         shot = args.shot or build(work / "demo", max(args.frames, 3), resolution)
         if args.build_only:

@@ -152,3 +152,21 @@ def test_view_planes_hold_the_pixel_rays(tmp_path, wax):
     outside = corners * 1.01
     assert np.all(np.min(outside @ normals.T + offsets, axis=1) < 0)
     assert np.min((eye - [0.0, 0.0, 0.5]) @ normals.T + offsets) < 0  # nearer than the near plane
+
+
+@pytest.mark.parametrize("columns", [3, 7])
+def test_unique_rows_is_numpys_row_unique(columns):
+    """The face-varying split's row uniquing (usd.geometry.unique_rows) returns what
+    ``np.unique(axis=0)`` does: rows, first occurrences and inverse, ties and signed zeros included;
+    seven random columns take its lexsort path (the per-column code would overflow)."""
+    from subedit.usd.geometry import unique_rows
+
+    rng = np.random.default_rng(3)
+    keys = rng.integers(0, 5, (2000, columns)) * 0.25 if columns == 3 else rng.standard_normal((2000, columns))
+    keys[::2] = keys[1::2]
+    keys[::5, 1] = -0.0
+    expected = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    rows, first, inverse = unique_rows(keys)
+    np.testing.assert_array_equal(rows, expected[0])
+    np.testing.assert_array_equal(first, expected[1])
+    np.testing.assert_array_equal(inverse, expected[2].reshape(-1))
