@@ -48,7 +48,7 @@ def test_shape_exr_has_named_zero_padded_channels_and_header(material_stage):
     assert names[:4] == ["s00.R", "s00.G", "s00.B", "s01.R"] and names[-1] == "s24.B" and len(names) == 75
     assert spec.getattribute(textures.SEGMENTS_ATTR) == 24
     assert spec.getattribute(textures.MAX_RADIUS_ATTR) == pytest.approx(12.0)
-    assert spec.getattribute("compression") == "zip"
+    assert spec.getattribute("compression") == textures.SHAPE_COMPRESSION  # docs/design.md section 6.3
     assert spec.format == "float"
 
 

@@ -48,14 +48,17 @@ GRID_POINTS = 96
 #: Gauss-Newton steps after the grid search and its parabola; each is bounded to one grid step in ``ln t``.
 POLISH_STEPS = 1
 
-#: Texel-channels processed at once, by one thread (bounds the ``(rows, grid)`` criterion table to ~6 MB).
+#: Texel-channels processed at once, by one thread.
 CHUNK = 8192
+#: Rows of :func:`fit_shape_t` taken through the grid search, the polish and the residual together
+#: (a ``(BLOCK, grid)`` float32 criterion is 0.4 MB; its ``(BLOCK, n + 1)`` temporaries 0.2 MB).
+BLOCK = 1024
 
 
 def burley_energy(x: np.ndarray) -> np.ndarray:
     """``g(x) = 1 - exp(-x) / 4 - 3 exp(-x / 3) / 4``: the fraction of Burley's energy within ``r = x / s``."""
     e3 = np.exp(-np.asarray(x, dtype=np.float64) / 3.0)
-    return 1.0 - 0.25 * e3**3 - 0.75 * e3
+    return 1.0 - 0.25 * (e3 * e3 * e3) - 0.75 * e3  # e3**3 would take numpy's slow pow()
 
 
 def burley_profile(albedo: np.ndarray, s: np.ndarray, r: np.ndarray) -> np.ndarray:
@@ -71,11 +74,7 @@ def shape_annulus_energy(shape: np.ndarray) -> np.ndarray:
 
     This, with the albedo and range textures, is all the export reads of a profile.
     """
-    shape = np.asarray(shape, dtype=np.float64)
-    n = shape.shape[-1] - 1
-    with np.errstate(divide="ignore"):
-        log_s = np.log(shape)
-    return 2.0 * np.pi * profile.segment_moments(log_s, profile.shape_knots(n))
+    return 2.0 * np.pi * profile.shape_segment_moments(shape)
 
 
 @dataclass(frozen=True)
@@ -119,45 +118,66 @@ def fit_shape_t(energy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
     All rows are searched on one log grid of ``t`` (a matrix product with the table of ``b``), the
     minimum refined by the parabola through its grid neighbours, then by Gauss-Newton steps in
-    ``ln t``, each bounded to a grid step.
+    ``ln t``, each bounded to a grid step; blocks of :data:`BLOCK` rows go through all of it at once,
+    so their temporaries stay in the CPU's caches.
     """
     energy = np.asarray(energy, dtype=np.float64)
     rows, n = energy.shape
-    u = profile.shape_knots(n)
-    w = annulus_weights(n)
-    grid = _grid(n)
-    x_grid = np.log(grid)
-    step = x_grid[1] - x_grid[0]
-    table = _burley_annuli(grid[:, None], u)                  # (G, n)
-    quadratic = (table**2 * w).sum(axis=1)                     # (G,)
-    # float32 is ample to locate the minimum on the grid; the polish below runs in float64.
-    table_t = np.ascontiguousarray(table.T, dtype=np.float32)
-    x = np.empty(rows)
-    for start in range(0, rows, CHUNK):
-        e = energy[start:start + CHUNK]
-        # F(t_g) less the row's constant sum w e^2, for the whole grid at once.
-        criterion = quadratic[None, :] - 2.0 * ((e * w).astype(np.float32) @ table_t)
-        best = np.clip(np.argmin(criterion, axis=1), 1, len(grid) - 2)
-        f0, f1, f2 = (np.take_along_axis(criterion, (best + k)[:, None], axis=1)[:, 0] for k in (-1, 0, 1))
-        bend = f0 - 2.0 * f1 + f2
-        offset = np.where(bend > 0, 0.5 * (f0 - f2) / np.where(bend > 0, bend, 1.0), 0.0)
-        x[start:start + CHUNK] = x_grid[best] + np.clip(offset, -1.0, 1.0) * step
-    lo, hi = x_grid[0], x_grid[-1]
-    x = np.clip(x, lo, hi)
-    # Gauss-Newton in x = ln t: F'(x) = -2 sum w (e - b) db/dx, db/dx = t (u1 g'(t u1) - u0 g'(t u0)).
+    tables = _GridTables(n)
+    t, residual = np.empty(rows), np.empty(rows)
+    for start in range(0, rows, BLOCK):
+        block = slice(start, start + BLOCK)
+        t[block], residual[block] = _fit_block(energy[block], tables)
+    return t, residual
+
+
+class _GridTables:
+    """What every block of :func:`fit_shape_t` shares: knots, weights, the grid and Burley's annuli on it."""
+
+    def __init__(self, n: int) -> None:
+        self.u = profile.shape_knots(n)
+        self.w = annulus_weights(n)
+        grid = _grid(n)
+        self.x_grid = np.log(grid)
+        self.step = self.x_grid[1] - self.x_grid[0]
+        table = _burley_annuli(grid[:, None], self.u)                           # (G, n)
+        # float32 is ample to locate the minimum on the grid (its neighbours differ by ~step^2 of F's
+        # scale, far above float32's resolution); the polish and the residual run in float64.
+        self.table_t = np.ascontiguousarray(table.T, dtype=np.float32)          # (n, G)
+        self.quadratic = (table**2 * self.w).sum(axis=1).astype(np.float32)     # (G,)
+
+
+def _fit_block(e: np.ndarray, g: _GridTables) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`fit_shape_t` of one block of rows ``(B, n)``."""
+    # F(t_g) less the row's constant sum w e^2, for the whole grid at once (in place, in float32).
+    criterion = (e * g.w).astype(np.float32) @ g.table_t
+    criterion *= -2.0
+    criterion += g.quadratic
+    best = np.clip(np.argmin(criterion, axis=1), 1, len(g.x_grid) - 2)
+    f0, f1, f2 = (np.take_along_axis(criterion, (best + k)[:, None], axis=1)[:, 0].astype(np.float64)
+                  for k in (-1, 0, 1))
+    bend = f0 - 2.0 * f1 + f2
+    offset = np.where(bend > 0, 0.5 * (f0 - f2) / np.where(bend > 0, bend, 1.0), 0.0)
+    lo, hi = g.x_grid[0], g.x_grid[-1]
+    x = np.clip(g.x_grid[best] + np.clip(offset, -1.0, 1.0) * g.step, lo, hi)
+    # Gauss-Newton in x = ln t: F'(x) = -2 sum w (e - b) db/dx, db/dx = t (u1 g'(t u1) - u0 g'(t u0)),
+    # g'(y) = (exp(-y) + exp(-y / 3)) / 4.
     for _ in range(POLISH_STEPS):
         t = np.exp(x)[:, None]
-        e3 = np.exp(-(t * u) / 3.0)
-        e1 = e3**3
-        residual = energy - np.diff(-0.25 * e1 - 0.75 * e3, axis=-1)
-        slope = t * np.diff(u * 0.25 * (e1 + e3), axis=-1)
-        gradient = (w * residual * slope).sum(axis=1)
-        curvature = (w * slope * slope).sum(axis=1)
-        move = np.clip(gradient / np.maximum(curvature, 1e-300), -step, step)
+        e3 = np.exp(-(t * g.u) / 3.0)
+        e1 = e3 * e3 * e3
+        residual = e - np.diff(-0.25 * e1 - 0.75 * e3, axis=-1)
+        slope = t * np.diff(g.u * 0.25 * (e1 + e3), axis=-1)
+        residual *= g.w
+        gradient = np.einsum("ij,ij->i", residual, slope)
+        slope *= slope
+        curvature = slope @ g.w
+        move = np.clip(gradient / np.maximum(curvature, 1e-300), -g.step, g.step)
         x = np.clip(x + move, lo, hi)
     t = np.exp(x)
-    residual = energy - _burley_annuli(t[:, None], u)
-    return t, (w * residual**2).sum(axis=1)
+    residual = e - _burley_annuli(t[:, None], g.u)
+    residual *= residual
+    return t, residual @ g.w
 
 
 def fit_burley(material: SubEditMaterial) -> BurleyFit:

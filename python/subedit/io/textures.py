@@ -21,6 +21,13 @@ from . import atomic, limits
 SEGMENTS_ATTR = "subedit:segments"
 MAX_RADIUS_ATTR = "subedit:maxRadius"
 
+#: EXR compression of the textures: zip (lossless) for the few-channel ones, where it is cheap.
+COMPRESSION = "zip"
+#: The shape texture's: none. Its ``3 (n + 1)`` float channels are mostly mantissa noise, which zip
+#: shrinks by under a fifth at eight times the write time (docs/design.md section 6.3), and it is
+#: the largest file every fit, bake, export and hallucination writes.
+SHAPE_COMPRESSION = "none"
+
 _SHAPE_CHANNEL = re.compile(r"^s(\d+)\.([RGB])$")
 
 
@@ -31,8 +38,8 @@ def shape_channel_names(segments: int) -> list[str]:
 
 
 def write_exr(path: str | os.PathLike, pixels: np.ndarray, channel_names: list[str], half: bool = False,
-              attributes: dict | None = None) -> Path:
-    """Write ``pixels`` ``(H, W, C)`` as a zip-compressed EXR, atomically; return the path."""
+              attributes: dict | None = None, compression: str = COMPRESSION) -> Path:
+    """Write ``pixels`` ``(H, W, C)`` as an EXR (lossless ``compression``), atomically; return the path."""
     path = Path(path)
     pixels = np.ascontiguousarray(pixels, dtype=np.float32)
     if pixels.ndim != 3 or pixels.shape[2] != len(channel_names):
@@ -40,7 +47,7 @@ def write_exr(path: str | os.PathLike, pixels: np.ndarray, channel_names: list[s
     height, width, nchannels = pixels.shape
     spec = oiio.ImageSpec(width, height, nchannels, oiio.HALF if half else oiio.FLOAT)
     spec.channelnames = tuple(channel_names)
-    spec.attribute("compression", "zip")
+    spec.attribute("compression", compression)
     for key, value in (attributes or {}).items():
         spec.attribute(key, value)
     return write_image(path, spec, pixels, "EXR")
@@ -136,7 +143,8 @@ def write_shape(path: str | os.PathLike, shape: np.ndarray, max_radius: float, h
     h, w, _, knots = shape.shape
     pixels = shape.transpose(0, 1, 3, 2).reshape(h, w, 3 * knots)
     return write_exr(path, pixels, shape_channel_names(knots - 1), half=half,
-                     attributes={SEGMENTS_ATTR: knots - 1, MAX_RADIUS_ATTR: float(max_radius)})
+                     attributes={SEGMENTS_ATTR: knots - 1, MAX_RADIUS_ATTR: float(max_radius)},
+                     compression=SHAPE_COMPRESSION)
 
 
 def shape_segments(names: list[str]) -> int | None:

@@ -81,17 +81,26 @@ def bssrdf(phat_in: np.ndarray, phat_out: np.ndarray, r: np.ndarray, max_radius:
 
 def _expm1_over_x(x: np.ndarray) -> np.ndarray:
     """``(e^x - 1) / x``, stable at ``x -> 0``."""
+    x = np.asarray(x, dtype=np.float64)
     small = np.abs(x) < 1e-4
     xs = np.where(small, 1.0, x)
-    return np.where(small, 1.0 + x / 2.0 + x * x / 6.0, np.expm1(xs) / xs)
+    out = np.asarray(np.expm1(xs) / xs)
+    if np.any(small):  # the series only where needed: evaluated everywhere it cost most of the time
+        xs = x[small]
+        out[small] = 1.0 + xs / 2.0 + xs * xs / 6.0
+    return out
 
 
 def _moment1_factor(x: np.ndarray) -> np.ndarray:
     """``int_0^1 e^(x t) t dt = (e^x (x - 1) + 1) / x^2``, stable at ``x -> 0``."""
+    x = np.asarray(x, dtype=np.float64)
     small = np.abs(x) < 1e-3
     xs = np.where(small, 1.0, x)
-    series = 0.5 + x / 3.0 + x * x / 8.0 + x**3 / 30.0
-    return np.where(small, series, (np.exp(xs) * (xs - 1.0) + 1.0) / (xs * xs))
+    out = np.asarray((np.exp(xs) * (xs - 1.0) + 1.0) / (xs * xs))
+    if np.any(small):  # the series only where needed (x**3 on every element was most of segment_moments)
+        xs = x[small]
+        out[small] = 0.5 + xs / 3.0 + xs * xs / 8.0 + xs**3 / 30.0
+    return out
 
 
 def segment_moments(log_values: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -162,12 +171,23 @@ def shape_integral(shape: np.ndarray) -> np.ndarray:
     rows = s.reshape(-1, s.shape[-1])
     total = np.empty(len(rows))
     for start in range(0, len(rows), SHAPE_BLOCK):
-        total[start:start + SHAPE_BLOCK] = _shape_integral_block(rows[start:start + SHAPE_BLOCK])
+        total[start:start + SHAPE_BLOCK] = 2.0 * np.pi * _shape_moments_block(rows[start:start + SHAPE_BLOCK]).sum(-1)
     return total.reshape(s.shape[:-1])
 
 
-def _shape_integral_block(s: np.ndarray) -> np.ndarray:
-    """:func:`shape_integral` of shapes ``(B, n + 1)``."""
+def shape_segment_moments(shape: np.ndarray) -> np.ndarray:
+    """``int S(u) u du`` over each segment ``[u_k, u_k+1]`` of shapes ``(..., n + 1)``: ``(..., n)``, computed
+    as :func:`shape_integral` computes its sum (the annulus energies of ``subedit export``'s fit)."""
+    s = np.asarray(shape, dtype=np.float64)
+    rows = s.reshape(-1, s.shape[-1])
+    out = np.empty((len(rows), s.shape[-1] - 1))
+    for start in range(0, len(rows), SHAPE_BLOCK):
+        out[start:start + SHAPE_BLOCK] = _shape_moments_block(rows[start:start + SHAPE_BLOCK])
+    return out.reshape(s.shape[:-1] + out.shape[-1:])
+
+
+def _shape_moments_block(s: np.ndarray) -> np.ndarray:
+    """:func:`shape_segment_moments` of shapes ``(B, n + 1)``."""
     n = s.shape[-1] - 1
     h = 1.0 / n
     s0, s1 = s[:, :-1], s[:, 1:]
@@ -183,12 +203,12 @@ def _shape_integral_block(s: np.ndarray) -> np.ndarray:
     e1[small] = 1.0 + x / 2.0 + x * x / 6.0 + x**3 / 24.0  # their series, exact to ~1e-14 here
     e2[small] = 0.5 + x / 3.0 + x * x / 8.0 + x**3 / 30.0
     u0 = np.arange(n) * h
-    total = (s0 * h * (u0 * e1 + h * e2)).sum(axis=-1)
+    moments = s0 * h * (u0 * e1 + h * e2)
     odd = ~(np.all(s > 0.0, axis=-1) & np.all(np.isfinite(s), axis=-1))
     if np.any(odd):
         with np.errstate(divide="ignore", invalid="ignore"):
-            total[odd] = segment_moments(np.log(s[odd]), shape_knots(n)).sum(axis=-1)
-    return 2.0 * np.pi * total
+            moments[odd] = segment_moments(np.log(s[odd]), shape_knots(n))
+    return moments
 
 
 def disc_energy(shape: np.ndarray, u: np.ndarray) -> np.ndarray:
