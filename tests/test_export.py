@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import re
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -150,7 +154,9 @@ def test_openpbr_export_writes_a_valid_network_and_the_fitted_textures(burley_la
     for name in ("subsurface_color", "subsurface_radius", "subsurface_radius_scale"):
         (source_info,), _ = surface.GetInput(name).GetConnectedSources()
         node = UsdShade.Shader(source_info.source.GetPrim())
-        assert node.GetInput("file").Get().path == f"./textures/wax_openpbr_Wax_{name}.exr"
+        # content-addressed (docs/design.md section 6.5): the layer's stem, the material, the input, the digest
+        file = node.GetInput("file").Get().path
+        assert re.fullmatch(rf"\./textures/wax_openpbr_Wax_{name}\.[0-9a-f]{{12}}\.exr", file), file
     assert shade.ComputeSurfaceSource()[0].GetShaderId() == "UsdPreviewSurface"  # the fallback stays
     data = prim.GetCustomDataByKey("subedit:export")
     assert data["target"] == "openpbr" and data["shapeLoss"]["max"] == pytest.approx(material["shape_loss"]["max"])
@@ -241,3 +247,68 @@ def test_check_still_reports_unknown_universal_shaders(tmp_path, small_material)
     assert validation.unregistered_shaders(stage) == {}
     names = [f.name for f in validation.validate_stage(stage)]
     assert validation.MISSING_SHADER_ID in names
+
+
+# --------------------------------------------------------------------------- publication
+
+
+def exported_set(layer: Path) -> dict[str, bytes]:
+    """Every file an export layer and its MaterialX document name, by asset path, with its bytes; a missing
+    file fails (the set must be whole)."""
+    stage = Usd.Stage.Open(str(layer))
+    files = {}
+    for prim in stage.Traverse():
+        for attr in prim.GetAttributes():
+            value = attr.Get()
+            if isinstance(value, Sdf.AssetPath) and value.path:
+                assert value.resolvedPath, f"{attr.GetPath()}: @{value.path}@ is missing"
+                files[value.path] = Path(value.resolvedPath).read_bytes()
+        loss_map = prim.GetCustomDataByKey("subedit:export/shapeLossMap")
+        if loss_map is not None:
+            files[loss_map.path] = (layer.parent / loss_map.path).read_bytes()
+    mtlx = layer.with_suffix(".mtlx")
+    for name in re.findall(r'name="file" type="filename" value="([^"]+)"', mtlx.read_text()):
+        assert (mtlx.parent / name).is_file(), f"{mtlx}: {name} is missing"
+    files["layer"] = layer.read_bytes()
+    return files
+
+
+EXPORT_KILLER = """
+import os, sys
+from subedit.io import atomic
+kill_at, calls, real = int(sys.argv[1]), [0], atomic._rename
+def rename(src, dst):
+    if atomic.STAGING_PREFIX not in str(dst):  # a publishing rename (not one inside the staging folder)
+        calls[0] += 1
+        if calls[0] == kill_at:
+            os._exit(137)  # killed: no cleanup, no finally
+    real(src, dst)
+atomic._rename = rename
+from subedit_tools.main import main
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+def test_a_killed_export_leaves_the_old_set_whole(tmp_path, burley_layer):
+    """An export over an older one, killed at each of its publishing renames (textures, shape-loss map and
+    preview, MaterialX document, layer): the layer still names the old files, all present and unchanged,
+    the MaterialX document names files that exist, and the next export removes what the killed ones left."""
+    other = material_io.write_material(burley_material().with_arrays(albedo=0.5 * burley_material().albedo),
+                                       tmp_path / "other" / "burley.usda", name="Wax")
+    out = tmp_path / "out" / "wax.usda"
+    export(burley_layer, out, "openpbr")
+    old = exported_set(out)
+    files_before = sorted(p.name for p in (out.parent / "textures").iterdir())
+    args = ["export", str(other), "-o", str(out), "--to", "openpbr"]
+    for k in range(1, 40):
+        code = subprocess.run([sys.executable, "-c", EXPORT_KILLER, str(k), *args], capture_output=True).returncode
+        if code == 0:
+            break  # fewer publishing renames than k: this run finished
+        assert code == 137
+        assert exported_set(out) == old, f"killed at rename {k}"  # the layer is the last rename
+    assert k == 1 + len(files_before) + 2  # every texture, the MaterialX document and the layer was a kill point
+    assert exported_set(out) != old
+    export(burley_layer, out, "openpbr")  # the same texels give the same bytes, so the same names
+    assert exported_set(out) == old
+    assert sorted(p.name for p in (out.parent / "textures").iterdir()) == files_before  # the others went
+    assert not [p for p in out.parent.rglob(".*") if not p.name.endswith(".lock")]  # and the staging folders

@@ -6,8 +6,11 @@ parameters become textures, and one layer holds a ``UsdShade.Material`` per expo
 the SubEdit API on the baked textures, the ``UsdPreviewSurface`` fallback and the target's network
 (``outputs:mtlx:surface`` or ``outputs:ri:surface``). The shape-loss map (EXR, and a PNG with a legend)
 and its statistics go beside it, the statistics also into the material's ``customData``; an OpenPBR
-export also writes the MaterialX document ``OUT.mtlx``. Every file is written to a temporary sibling
-and renamed into place (:mod:`subedit.io.atomic`), the layer last, so it never names a missing texture.
+export also writes the MaterialX document ``OUT.mtlx``. All of it is one output set
+(:class:`subedit.io.atomic.OutputSet`, docs/design.md section 6.5): built in a staging folder, every
+file checked, then published with content-addressed texture names (``OUT_NAME_KIND.DIGEST.exr``), the
+MaterialX document and the layer last, so a failed or killed export leaves the old layer and every file
+it names whole.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import numpy as np
 from pxr import Sdf, Usd
 
 from ..errors import InputError
-from ..io import colour, heatmaps, textures
+from ..io import atomic, colour, heatmaps, textures
 from ..model.material import SubEditMaterial
 from ..usd import material_io
 from ..usd.stage_io import save_stage, set_stage_metadata
@@ -59,6 +62,7 @@ class ExportResult:
     files: dict[str, Path]
     ops: list[str]
     seconds: dict[str, float] = field(default_factory=dict)
+    staged_names: list[str] = field(default_factory=list)  # the files' names before their digests
 
     def summary(self) -> dict:
         """The ``subedit export --json`` record of this material."""
@@ -132,9 +136,10 @@ def input_files(stage: Usd.Stage) -> set[Path]:
     return files
 
 
-def export_material(prim: Usd.Prim, target: str, out_path: Path, config: colour.ColourConfig | None = None
-                    ) -> ExportResult:
-    """Evaluate ``prim``'s stack, fit Burley and write its textures and shape-loss map (not the layer)."""
+def export_material(prim: Usd.Prim, target: str, out_path: Path, out: atomic.OutputSet,
+                    config: colour.ColourConfig | None = None) -> ExportResult:
+    """Evaluate ``prim``'s stack, fit Burley and write its textures and shape-loss map into the output set
+    ``out`` (rooted at the layer's folder; not the layer itself)."""
     if target not in TARGETS:
         raise InputError(f"unknown export target {target!r} (known: {', '.join(TARGETS)})")
     module = TARGETS[target]
@@ -155,7 +160,7 @@ def export_material(prim: Usd.Prim, target: str, out_path: Path, config: colour.
     seconds["fit"] = time.perf_counter() - start
     start = time.perf_counter()
     name = prim.GetName()
-    folder = out_path.parent / TEXTURE_DIR
+    folder = out.staging  # written under their published names, then added to the set
     stem = texture_stem(out_path, name)
     jobs = {
         "subedit": lambda: material_io.write_textures(material, folder, stem),
@@ -165,13 +170,18 @@ def export_material(prim: Usd.Prim, target: str, out_path: Path, config: colour.
         "shapeLossPreview": lambda: {"shapeLossPreview": heatmaps.write_heatmap_png(
             folder / f"{stem}_shapeLoss.png", fit.shape_loss, f"{name}: shape loss")},
     }
-    # OpenImageIO encodes and compresses outside the GIL: the files are written side by side.
+    # OpenImageIO encodes and compresses outside the GIL: the files are written side by side, and
+    # hashed (for their content-addressed names) side by side too.
     with ThreadPoolExecutor(max_workers=min(len(jobs), os.cpu_count() or 1)) as pool:
         futures = [pool.submit(job) for job in jobs.values()]
-        files = {key: Path(path) for future in futures for key, path in future.result().items()}
+        staged = {key: Path(path) for future in futures for key, path in future.result().items()}
+        entries = {key: out.add(path, Path(TEXTURE_DIR) / path.name, content_addressed=True,
+                                what=f"{key} texture") for key, path in staged.items()}
+        files = dict(zip(entries, pool.map(out.published_path, entries.values()), strict=True))
     seconds["textures"] = time.perf_counter() - start
     return ExportResult(source=str(prim.GetPath()), name=name, target=target, material=material, fit=fit,
-                        parameters=params, files=files, ops=[str(op.GetPath()) for op in ops], seconds=seconds)
+                        parameters=params, files=files, ops=[str(op.GetPath()) for op in ops], seconds=seconds,
+                        staged_names=[path.name for path in staged.values()])
 
 
 def _network(result: ExportResult, assets: dict[str, str], space: str, for_materialx: bool = False
@@ -194,9 +204,10 @@ def _custom_data(result: ExportResult, out_path: Path, mtlx: Path | None) -> dic
     return data
 
 
-def write_layer(results: list[ExportResult], out_path: Path, config: colour.ColourConfig
+def write_layer(results: list[ExportResult], out_path: Path, config: colour.ColourConfig, out: atomic.OutputSet
                 ) -> tuple[Path, Path | None]:
-    """Write the MaterialX document (OpenPBR) and then the layer holding every exported material."""
+    """Stage the MaterialX document (OpenPBR) and then the layer holding every exported material in ``out``
+    (published in that order, after the textures); return where they will be published."""
     stage = Usd.Stage.CreateInMemory(out_path.name)
     space = config.role(colour.SCENE_LINEAR)
     mtlx_path = None
@@ -205,14 +216,15 @@ def write_layer(results: list[ExportResult], out_path: Path, config: colour.Colo
         doc = materialx_doc.document({
             r.name: _network(r, {k: material_io.relative_asset(r.files[k], mtlx_path) for k in r.parameters},
                              space, for_materialx=True) for r in results})
-        materialx_doc.write_document(doc, mtlx_path)
+        materialx_doc.write_document(doc, out.stage(mtlx_path.name, what="MaterialX document").staged)
     for result in results:
         assets = {key: material_io.relative_asset(path, out_path) for key, path in result.files.items()}
         shade = material_io.author_material(stage, f"/{result.name}", result.material, assets, config)
         networks.author_network(shade, _network(result, assets, space))
         shade.GetPrim().SetCustomDataByKey(CUSTOM_DATA_KEY, _custom_data(result, out_path, mtlx_path))
     set_stage_metadata(stage, results[0].name, material_io.MATERIAL_METERS_PER_UNIT)
-    return save_stage(stage, out_path), mtlx_path
+    save_stage(stage, out.stage(out_path.name, what="layer").staged)
+    return out_path, mtlx_path
 
 
 def export_stage(stage: Usd.Stage, out_path: str | os.PathLike, target: str,
@@ -240,14 +252,18 @@ def export_stage(stage: Usd.Stage, out_path: str | os.PathLike, target: str,
         if clash:
             raise InputError(f"{clash[0]}: the export would overwrite this input; choose another output name")
     results = []
-    for done, prim in enumerate(prims):
-        if progress:
-            progress(done, len(prims))
-        results.append(export_material(prim, target, out_path, config=config))
-    start = time.perf_counter()
-    layer, mtlx = write_layer(results, out_path, config)
+    with atomic.OutputSet(out_path.parent, "export") as out:
+        for done, prim in enumerate(prims):
+            if progress:
+                progress(done, len(prims))
+            results.append(export_material(prim, target, out_path, out, config=config))
+        start = time.perf_counter()
+        layer, mtlx = write_layer(results, out_path, config, out)
     for result in results:
         result.seconds["layer"] = (time.perf_counter() - start) / len(results)
+        texture_dir = out_path.parent / TEXTURE_DIR  # this layer's older exports (and killed runs') go
+        for name in result.staged_names:
+            atomic.remove_unreferenced(texture_dir, atomic.content_glob(name), set(result.files.values()))
     if progress:
         progress(len(prims), len(prims))
     return results, layer, mtlx

@@ -48,6 +48,9 @@ def write_exr(path: str | os.PathLike, pixels: np.ndarray, channel_names: list[s
     spec = oiio.ImageSpec(width, height, nchannels, oiio.HALF if half else oiio.FLOAT)
     spec.channelnames = tuple(channel_names)
     spec.attribute("compression", compression)
+    # No DateTime header (OpenImageIO adds the time of writing otherwise): the same texels give the same
+    # bytes, so a content-addressed texture keeps its name when a run is repeated (docs/design.md section 6.3).
+    spec.attribute("DateTime", "")
     for key, value in (attributes or {}).items():
         spec.attribute(key, value)
     return write_image(path, spec, pixels, "EXR")
