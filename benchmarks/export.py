@@ -69,12 +69,15 @@ def run_time(ctx: Context, size: int, repeats: int) -> dict:
                       "in_command_seconds": summary["seconds"], "stages": stages,
                       "load_average": os.getloadavg()[0]}
             records.append(record)
-            rows.append([target, repeat, wall, cpu, summary["seconds"], stages["bake"], stages["fit"],
-                         stages["textures"], stages["layer"], record["load_average"]])
+            record["start_up_seconds"] = wall - summary["seconds"]
+            rows.append([target, repeat, wall, cpu, record["start_up_seconds"], summary["seconds"], stages["bake"],
+                         stages["fit"], stages["textures"], stages["layer"], record["load_average"]])
     print_table(f"subedit export of a {size}x{size} material (goal: <= 2 s on the CPU)",
-                ["target", "run", "command s", "CPU s", "in-command s", "read s", "fit s", "textures s", "layer s",
-                 "load avg"], rows,
+                ["target", "run", "command s", "CPU s", "start-up s", "in-command s", "read s", "fit s", "textures s",
+                 "layer s", "load avg"], rows,
                 notes=["command: the whole process as the user waits, interpreter start and imports included",
+                       "start-up: the command less its own timed part (interpreter, imports, argument parsing)",
+                       "layer: the MaterialX document, the layer and publishing the output set (renames, fsyncs)",
                        "CPU: user + system seconds of the process (all its threads)",
                        f"machine: {os.cpu_count()} cores; a load average above that means shared cores"])
     best = {t: min(r["wall_seconds"] for r in records if r["target"] == t) for t in TARGETS}

@@ -162,9 +162,10 @@ def speed(args: argparse.Namespace) -> dict:
             if done.returncode != 0:
                 sys.exit(f"benchmark: subedit hallucinate failed: {done.stderr.strip()}")
         inner = json.loads(done.stdout)["seconds"]
+        inner["start-up"] = walls[-1] - inner["total"]  # interpreter, imports, argument parsing (the last run's)
         record["command"] = {"wall_seconds": min(walls), "cpu_seconds": min(cpus), "stages_wall": inner}
         print(f"subedit hallucinate (512x512, 6 assignments, rank {hallucinate.DEFAULT_RANK}): {min(walls):.2f} s "
-              f"wall, {min(cpus):.2f} s CPU (imports included); stages (wall) "
+              f"wall, {min(cpus):.2f} s CPU (imports included); stages of the last run (wall) "
               + ", ".join(f"{k} {v:.2f} s" for k, v in inner.items()))
     record["load_average_after"] = load_average()
     print(f"load average before/after: {record['load_average_before']} / {record['load_average_after']} "

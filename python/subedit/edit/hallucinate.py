@@ -29,6 +29,7 @@ XYZ of ``scene_linear`` (1, 1, 1), an albedo of one.
 from __future__ import annotations
 
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -235,7 +236,7 @@ def hallucinate(photo: np.ndarray, source: SubEditMaterial, assignments, guide: 
     # A convex combination of positive, non-increasing shapes is one too: only the normalisation
     # under log-linear interpolation has to be redone (docs/design.md section 3.3), not ops.finish.
     shape = (shares @ shapes).reshape(height, width, 3, source.segments + 1)
-    shape /= profile.shape_integral(shape)[..., None]
+    shape /= normalisers(shape)[..., None]
 
     # Values off [0, 1] by colour conversion rounding alone (an 8-bit white is 1 +- a few ulps
     # after OCIO) are clamped without a word; farther ones are reported.
@@ -248,6 +249,15 @@ def hallucinate(photo: np.ndarray, source: SubEditMaterial, assignments, guide: 
                                max_radius=source.max_radius, pixel_pitch=pitch, scale=source.scale, ior=source.ior)
     return Hallucination(material, shares.reshape(height, width, -1), clamped, unlike, select_sigma, spatial_sigma,
                          notes)
+
+
+def normalisers(shape: np.ndarray) -> np.ndarray:
+    """:func:`subedit.model.profile.shape_integral` of ``(H, W, 3, n + 1)`` shapes, by row bands on threads
+    (numpy releases the GIL in its loops; each shape's integral depends on that shape alone)."""
+    bands = np.array_split(np.arange(shape.shape[0]), os.cpu_count() or 1)
+    with ThreadPoolExecutor(max_workers=len(bands)) as pool:
+        parts = pool.map(lambda rows: profile.shape_integral(shape[rows[0]:rows[-1] + 1]), [b for b in bands if len(b)])
+        return np.concatenate(list(parts))
 
 
 # --------------------------------------------------------------------------- files
