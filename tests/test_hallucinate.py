@@ -162,6 +162,12 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, material_stag
         assert result.returncode == 2 and message in result.stderr, (extra, result.stderr)
         assert len(result.stderr.strip().splitlines()) == 1, result.stderr
     assert not out.parent.exists()
+    # write_material deletes the older content-addressed versions of the textures it writes: an input that
+    # looks like one of them is refused as well as one that is the layer itself
+    victim = out.parent / "textures" / "h.usda.Hallucinated_albedo.0123456789ab.exr"
+    with pytest.raises(InputError, match="is an input of this hallucination"):
+        hallucinate.check_output(out, "Hallucinated", [photo, victim])
+    assert hallucinate.check_output(out, "Other", [photo, victim])[0] == out
     photo_rgb = np.full((10, 12, 3), 0.3)
     with pytest.raises(InputError, match=r"assignment 2,3=8,1: source texel \(8, 1\) is outside the 8x6 source"):
         hallucinate.hallucinate(photo_rgb, small_material, [((2, 3), (8, 1))])

@@ -28,6 +28,7 @@ XYZ of ``scene_linear`` (1, 1, 1), an albedo of one.
 
 from __future__ import annotations
 
+import fnmatch
 import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -36,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..io import colour
+from ..io import atomic, colour
 from ..model import profile
 from ..model.material import SubEditMaterial
 from ..usd import material_io, stage_io
@@ -283,13 +284,17 @@ def read_source(path: str | os.PathLike) -> tuple[str, SubEditMaterial, list[Pat
 
 
 def check_output(layer: str | os.PathLike, name: str, inputs: list) -> list[Path]:
-    """The files writing material ``name`` at ``layer`` creates (:func:`subedit.usd.material_io.write_material`),
-    after checking that none of them is one of ``inputs`` (never overwrite an input)."""
+    """The files writing material ``name`` at ``layer`` creates or may replace
+    (:func:`subedit.usd.material_io.write_material`: the layer, and its content-addressed textures, whose
+    older versions it deletes), after checking that none of them is one of ``inputs`` (never overwrite
+    or delete an input). Returns the layer and the textures' globs."""
     layer = Path(layer)
-    outputs = [layer] + [layer.parent / "textures" / f"{name}_{kind}.exr" for kind in ("albedo", "range", "shape")]
+    textures = [layer.parent / "textures" / atomic.content_glob(f"{layer.name}.{name}_{kind}.exr")
+                for kind in ("albedo", "range", "shape")]
     taken = {Path(p).resolve() for p in inputs if p is not None}
-    for out in outputs:
-        if out.resolve() in taken:
+    for out in taken:
+        if out == layer.resolve() or any(out.parent == t.parent.resolve() and fnmatch.fnmatchcase(out.name, t.name)
+                                         for t in textures):
             raise InputError(f"{out}: is an input of this hallucination; write the result elsewhere or under "
                              "another --material-name")
-    return outputs
+    return [layer, *textures]
