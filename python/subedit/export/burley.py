@@ -51,8 +51,10 @@ POLISH_STEPS = 1
 #: Texel-channels processed at once, by one thread.
 CHUNK = 8192
 #: Rows of :func:`fit_shape_t` taken through the grid search, the polish and the residual together
-#: (a ``(BLOCK, grid)`` float32 criterion is 0.4 MB; its ``(BLOCK, n + 1)`` temporaries 0.2 MB).
-BLOCK = 1024
+#: (a ``(BLOCK, grid)`` float32 criterion is 1.5 MB; its ``(BLOCK, n + 1)`` temporaries 0.8 MB). On the
+#: 2-core CPU, 260 x 260 x 3 rows: 1.4-1.6 CPU s at 4096, 1.9 at 8192, 2.2-2.5 at 1024, where the
+#: matrix products are too small for OpenBLAS to run them efficiently.
+BLOCK = 4096
 
 
 def burley_energy(x: np.ndarray) -> np.ndarray:
