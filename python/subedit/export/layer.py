@@ -259,8 +259,9 @@ def export_stage(stage: Usd.Stage, out_path: str | os.PathLike, target: str,
             results.append(export_material(prim, target, out_path, out, config=config))
         start = time.perf_counter()
         layer, mtlx = write_layer(results, out_path, config, out)
+    layer_seconds = (time.perf_counter() - start) / len(results)  # the documents and publishing the set
     for result in results:
-        result.seconds["layer"] = (time.perf_counter() - start) / len(results)
+        result.seconds["layer"] = layer_seconds
         texture_dir = out_path.parent / TEXTURE_DIR  # this layer's older exports (and killed runs') go
         for name in result.staged_names:
             atomic.remove_unreferenced(texture_dir, atomic.content_glob(name), set(result.files.values()))
