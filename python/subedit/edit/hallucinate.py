@@ -28,14 +28,16 @@ XYZ of ``scene_linear`` (1, 1, 1), an albedo of one.
 
 from __future__ import annotations
 
+import fnmatch
 import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
-from ..io import colour
+from ..io import atomic, colour
 from ..model import profile
 from ..model.material import SubEditMaterial
 from ..usd import material_io, stage_io
@@ -235,7 +237,7 @@ def hallucinate(photo: np.ndarray, source: SubEditMaterial, assignments, guide: 
     # A convex combination of positive, non-increasing shapes is one too: only the normalisation
     # under log-linear interpolation has to be redone (docs/design.md section 3.3), not ops.finish.
     shape = (shares @ shapes).reshape(height, width, 3, source.segments + 1)
-    shape /= profile.shape_integral(shape)[..., None]
+    shape /= normalisers(shape)[..., None]
 
     # Values off [0, 1] by colour conversion rounding alone (an 8-bit white is 1 +- a few ulps
     # after OCIO) are clamped without a word; farther ones are reported.
@@ -248,6 +250,15 @@ def hallucinate(photo: np.ndarray, source: SubEditMaterial, assignments, guide: 
                                max_radius=source.max_radius, pixel_pitch=pitch, scale=source.scale, ior=source.ior)
     return Hallucination(material, shares.reshape(height, width, -1), clamped, unlike, select_sigma, spatial_sigma,
                          notes)
+
+
+def normalisers(shape: np.ndarray) -> np.ndarray:
+    """:func:`subedit.model.profile.shape_integral` of ``(H, W, 3, n + 1)`` shapes, by row bands on threads
+    (numpy releases the GIL in its loops; each shape's integral depends on that shape alone)."""
+    bands = np.array_split(np.arange(shape.shape[0]), os.cpu_count() or 1)
+    with ThreadPoolExecutor(max_workers=len(bands)) as pool:
+        parts = pool.map(lambda rows: profile.shape_integral(shape[rows[0]:rows[-1] + 1]), [b for b in bands if len(b)])
+        return np.concatenate(list(parts))
 
 
 # --------------------------------------------------------------------------- files
@@ -273,13 +284,17 @@ def read_source(path: str | os.PathLike) -> tuple[str, SubEditMaterial, list[Pat
 
 
 def check_output(layer: str | os.PathLike, name: str, inputs: list) -> list[Path]:
-    """The files writing material ``name`` at ``layer`` creates (:func:`subedit.usd.material_io.write_material`),
-    after checking that none of them is one of ``inputs`` (never overwrite an input)."""
+    """The files writing material ``name`` at ``layer`` creates or may replace
+    (:func:`subedit.usd.material_io.write_material`: the layer, and its content-addressed textures, whose
+    older versions it deletes), after checking that none of them is one of ``inputs`` (never overwrite
+    or delete an input). Returns the layer and the textures' globs."""
     layer = Path(layer)
-    outputs = [layer] + [layer.parent / "textures" / f"{name}_{kind}.exr" for kind in ("albedo", "range", "shape")]
+    textures = [layer.parent / "textures" / atomic.content_glob(f"{layer.name}.{name}_{kind}.exr")
+                for kind in ("albedo", "range", "shape")]
     taken = {Path(p).resolve() for p in inputs if p is not None}
-    for out in outputs:
-        if out.resolve() in taken:
+    for out in taken:
+        if out == layer.resolve() or any(out.parent == t.parent.resolve() and fnmatch.fnmatchcase(out.name, t.name)
+                                         for t in textures):
             raise InputError(f"{out}: is an input of this hallucination; write the result elsewhere or under "
                              "another --material-name")
-    return outputs
+    return [layer, *textures]
