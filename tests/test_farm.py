@@ -148,6 +148,36 @@ def test_a_worker_killed_mid_job_loses_no_frame(dask_cluster, shot, serial, tmp_
     client.wait_for_workers(2, timeout=60)  # the nanny restarts the worker for the next tests
 
 
+def test_ctrl_c_stops_the_job_and_resume_renders_only_the_missing_frames(shot, tmp_path):
+    """Ctrl-C (SIGINT to the command's process group, as a terminal sends it) to a job on its own
+    LocalCluster, once a frame is written: exit 130 and one line, no partial or temporary file, every
+    frame on disk whole (both outputs, its key); ``--resume`` then renders exactly the others."""
+    out = tmp_path / "out"
+    frames = [1.0 + 0.5 * i for i in range(11)]  # 1:6x0.5: enough frames to be interrupted mid-job
+    command = [sys.executable, "-m", "subedit_tools.main", "farm", "render", str(shot),
+               "-o", str(out / "s.####.##.exr"), "-o", str(out / "s.####.##.png"), "--frames", "1:6x0.5", *RES,
+               "--workers", "2", "--json"]
+    job = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           start_new_session=True)
+    deadline = time.monotonic() + 120
+    while job.poll() is None and not any(out.glob("s.*.exr")) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert job.poll() is None, "the job ended before it could be interrupted"
+    os.killpg(job.pid, signal.SIGINT)
+    stdout, stderr = job.communicate(timeout=120)
+    assert job.returncode == 130, stderr
+    assert stderr.strip().splitlines()[-1] == "subedit farm: interrupted" and "Traceback" not in stderr
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == [jobs.LOCK_NAME]
+    names = {f: [out / f"s.{f:07.2f}.{ext}" for ext in ("exr", "png")] for f in frames}
+    done = [f for f in frames if all(p.exists() for p in names[f])]
+    assert done and len(done) < len(frames)
+    assert all(keys.output_key(p) is not None for f in done for p in names[f])
+    code, record, err = _farm_json(shot, "-o", out / "s.####.##.exr", "-o", out / "s.####.##.png", "--frames",
+                                   "1:6x0.5", *RES, "--workers", "1", "--resume")
+    assert code == 0, err
+    assert record["skipped"] == done and record["rendered"] == [f for f in frames if f not in done]
+
+
 def test_failed_frames_are_retried_reported_and_exit_1(dask_cluster, shot, serial, tmp_path):
     (shot.parent / "dome_b.exr").unlink()  # frames 5 and 6 name it
     out = tmp_path / "out"

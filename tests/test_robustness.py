@@ -292,3 +292,34 @@ def test_pip_install_and_editable_install_from_a_fresh_clone_into_any_venv(tmp_p
         module, plugin = where.stdout.split()
         assert Path(module).is_relative_to(clone if editable else tmp_path / "env"), (editable, where.stdout)
         assert Path(plugin, "generatedSchema.usda").is_file()
+
+
+def test_meshes_without_uvs_are_named_in_a_warning(tmp_path):
+    """A mesh bound to a SubEdit material without primvars:st: one warning line naming it (stderr and
+    --json), and the image is what the warning says, the material's texel at st (0, 0) everywhere
+    (bit for bit the render of the mesh with every st authored (0, 0))."""
+    from pxr import UsdGeom, Vt
+    from subedit.testing import scenes
+
+    shot = Path(scenes.animated_shot(tmp_path / "shot", (1, 1), count=6))
+    stage = Usd.Stage.Open(str(shot))
+    st = UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/Plane")).GetPrimvar("st")
+    st.Set(Vt.Vec2fArray.FromNumpy(np.zeros((36, 2), np.float32)))
+    stage.GetRootLayer().Export(str(shot.with_name("zero_st.usda")))
+    UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/Plane")).RemovePrimvar("st")
+    stage.GetRootLayer().Save()
+    images = {}
+    for name in ("shot", "zero_st"):
+        result = run_subedit("render", shot.with_name(f"{name}.usda"), "-o", tmp_path / f"{name}.exr",
+                             "--resolution", "12x12", "--json")
+        assert result.returncode == 0, result.stderr
+        warned = [line for line in result.stderr.splitlines() if "no UVs" in line]
+        record = json.loads(result.stdout)["frames"][0]["warnings"]
+        if name == "shot":
+            assert len(warned) == 1 and "subedit render: warning: 1 mesh(es) bound to a SubEdit material have no " \
+                "UVs (primvars:st)" in warned[0] and warned[0].endswith(": /Plane") and "st (0, 0)" in warned[0]
+            assert [w for w in record if "no UVs" in w] == [warned[0].removeprefix("subedit render: warning: ")]
+        else:
+            assert warned == [] and not any("no UVs" in w for w in record)
+        images[name] = textures.read_exr(tmp_path / f"{name}.exr")[0]
+    assert np.array_equal(images["shot"], images["zero_st"])

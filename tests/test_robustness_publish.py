@@ -6,6 +6,7 @@ from __future__ import annotations
 import errno
 import os
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -38,7 +39,7 @@ def read_back(layer: Path) -> np.ndarray:
 def leftovers(folder: Path) -> list[str]:
     """Hidden staging or temporary files left in ``folder`` or below (lock files and the bake cache excepted)."""
     return sorted(str(p.relative_to(folder)) for p in folder.rglob(".*")
-                  if not p.name.endswith(".lock") and p.name != ".subedit-cache")
+                  if not p.name.endswith(".lock") and p.name not in (".subedit-cache", bake.VERSIONS_DIR))
 
 
 class Injected(OSError):
@@ -133,6 +134,66 @@ def test_a_kill_at_every_rename_leaves_the_old_or_the_new_fit(tmp_path, two_mate
         assert leftovers(tmp_path) == [] and len(list((tmp_path / "textures").iterdir())) == 3
     # Every kill comes before a rename, the layer's last of all: each left the whole old set.
     assert len(seen) == 4 and seen == [["old"]] * len(seen)
+
+
+def test_a_frame_s_outputs_are_published_as_one_set(tmp_path, monkeypatch):
+    """write_frames (``-o a.exr -o b.png``, in two folders): a failure at any file's write check
+    publishes none of the new files; the same file twice is refused."""
+    paths = [tmp_path / "a.exr", tmp_path / "review" / "a.png"]
+    old, new = np.full((4, 4, 3), 0.25, np.float32), np.full((4, 4, 3), 0.75, np.float32)
+    images.write_frames(paths, old)
+    before = [p.read_bytes() for p in paths]
+    calls = count_calls(monkeypatch, "check_written", lambda n, *a: None)
+    images.write_frames([tmp_path / "probe" / p.name for p in paths], new)
+    steps = calls[0]
+    assert steps >= 4  # each file checked as written and again before the renames
+    for k in range(1, steps + 1):
+        def fail_at(n, *args, k=k):
+            if n == k:
+                raise Injected(str(args[0]))
+        monkeypatch.undo()
+        count_calls(monkeypatch, "check_written", fail_at)
+        with pytest.raises(InputError, match="a.(exr|png): cannot write .*No space left"):
+            images.write_frames(paths, new)
+        monkeypatch.undo()
+        assert [p.read_bytes() for p in paths] == before, k
+        assert leftovers(tmp_path) == [], k
+    with pytest.raises(InputError, match="a.exr: written twice"):
+        images.write_frames([paths[0], tmp_path / "." / "a.exr"], new)
+
+
+FRAME_KILLER = """
+import os, sys
+import numpy as np
+from subedit.io import atomic, images
+kill_at, calls, real = int(sys.argv[2]), [0], atomic._rename
+def rename(src, dst):
+    calls[0] += 1
+    if calls[0] == kill_at:
+        os._exit(137)
+    real(src, dst)
+atomic._rename = rename
+images.write_frames([os.path.join(sys.argv[1], "a.exr"), os.path.join(sys.argv[1], "a.png")],
+                    np.full((4, 4, 3), 0.75, np.float32), {"subedit:renderKey": "new"})
+"""
+
+
+def test_a_frame_killed_between_its_renames_keeps_every_file_whole(tmp_path):
+    """The documented limit of a set of independent files: killed before its first rename a frame keeps
+    the old set; killed between two renames each file is whole, old or new, its render key says which
+    (``farm render --resume`` renders such a frame again), and the temporaries go with the next job."""
+    from subedit.farm import jobs, keys
+
+    paths = [tmp_path / "a.exr", tmp_path / "a.png"]
+    images.write_frames(paths, np.full((4, 4, 3), 0.25, np.float32), {"subedit:renderKey": "old"})
+    for k, expected, code in ((1, ["old", "old"], 137), (2, ["new", "old"], 137), (3, ["new", "new"], 0)):
+        assert subprocess.run([sys.executable, "-c", FRAME_KILLER, str(tmp_path), str(k)]).returncode == code
+        assert [keys.output_key(p) for p in paths] == expected, k
+        assert textures.read_exr(paths[0])[0].shape == (4, 4, 3) and images.image_size(paths[1]) == (4, 4)
+        assert len(leftovers(tmp_path)) == (3 - k if code else 0), k
+        jobs.remove_temporaries(paths)
+        assert leftovers(tmp_path) == []
+        images.write_frames(paths, np.full((4, 4, 3), 0.25, np.float32), {"subedit:renderKey": "old"})
 
 
 def test_stale_staging_is_removed_but_a_live_one_kept(tmp_path):
@@ -321,6 +382,82 @@ def test_bake_names_by_prim_path_and_refuses_the_input_folder(tmp_path, small_ma
     assert "Traceback" not in result.stderr
     assert sorted(p.name for p in (tmp_path / "mat" / "textures").iterdir()) == sorted(
         texture_file(tmp_path / "mat" / "wax.usda", k).name for k in ("albedo", "range", "shape"))
+
+
+def baked_files(out: Path) -> np.ndarray:
+    """Every baked texture of /A/Wax and /B/Wax, read through the names users see, concatenated."""
+    return np.concatenate([textures.read_exr(out / f"{p}.Wax_{k}.exr")[0].ravel()
+                           for p in "AB" for k in ("albedo", "range", "shape")])
+
+
+STRACED = "rename,renameat,renameat2"
+
+
+def strace_killed_at(k: int, *command) -> int:
+    """Run ``command`` under strace, killed (SIGKILL) at its k-th rename system call, before the rename."""
+    return subprocess.run(["strace", "-f", "-qq", "-o", os.devnull, "-e", f"trace={STRACED}", "-e",
+                           f"inject={STRACED}:signal=KILL:when={k}", *map(str, command)],
+                          capture_output=True).returncode
+
+
+def publishing_renames(log: Path, *command) -> list[int]:
+    """The 1-based indices of ``command``'s renames whose destination is outside every hidden temporary
+    (``.NAME.ID.tmp``): those that change what a reader of the output sees."""
+    subprocess.run(["strace", "-f", "-qq", "-o", str(log), "-e", f"trace={STRACED}", *map(str, command)],
+                   check=True, capture_output=True)
+    calls = [line for line in log.read_text().splitlines() if "rename" in line and "resumed" not in line]
+    return [i + 1 for i, line in enumerate(calls) if ".tmp" not in line.rsplit('", "', 1)[-1].split('"')[0]]
+
+
+@pytest.mark.skipif(shutil.which("strace") is None, reason="needs strace")
+def test_a_bake_killed_at_every_rename_leaves_the_old_or_the_new_bake(tmp_path, two_materials):
+    """``subedit bake`` over an older bake of other base textures (so all six files differ), killed by
+    strace at each rename that publishes something (and at one inside a cache entry being built):
+    the names users see read as the whole old bake of both materials or the whole new one, and the
+    next bake cleans up after the killed one."""
+    old, new = two_materials
+    shot = _shot_of_two(tmp_path, old)
+    pristine, probe, out = tmp_path / "pristine", tmp_path / "probe", tmp_path / "out"
+    assert run_subedit("bake", shot, "-o", pristine).returncode == 0
+    material_io.write_material(new, tmp_path / "mat" / "wax.usda", name="Wax")
+    command = [sys.executable, "-m", "subedit_tools.main", "bake", shot, "-o"]
+    shutil.copytree(pristine, probe, symlinks=True)
+    points = publishing_renames(tmp_path / "renames.log", *command, probe)
+    sets = {"old": baked_files(pristine), "new": baked_files(probe)}
+    assert not np.array_equal(sets["old"], sets["new"])
+    assert len(points) == 4 and points[0] > 1  # two cache entries, the version folder, the switch
+    seen = []
+    for k in [1, *points]:
+        shutil.rmtree(out, ignore_errors=True)
+        shutil.copytree(pristine, out, symlinks=True)  # the old bake, its links as links
+        assert strace_killed_at(k, *command, out) == -signal.SIGKILL, k
+        now = baked_files(out)
+        seen.append([name for name, values in sets.items() if np.array_equal(now, values)])
+        assert run_subedit("bake", shot, "-o", out).returncode == 0
+        assert np.array_equal(baked_files(out), sets["new"]) and leftovers(out) == [], k
+        assert len(list((out / bake.VERSIONS_DIR).glob("v.*"))) == 1, k
+    assert seen == [["old"]] * len(seen), seen  # every kill comes before a rename, the switch's last of all
+
+
+def test_bake_links_through_one_version_and_adopts_plain_files(tmp_path, small_material):
+    """Output names are links into the published version; a material baked alone keeps the others'
+    files; plain files an older bake left are taken over, and a foreign link is replaced."""
+    shot = _shot_of_two(tmp_path, small_material)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "A.Wax_albedo.exr").write_bytes(b"an older toolkit's bake")
+    (out / "B.Wax_range.exr").symlink_to(tmp_path / "mat" / "wax.usda")
+    stage = stage_io.open_stage(shot)
+    first = bake.bake_stage(stage, out, ["/B/Wax"])
+    assert (out / "A.Wax_albedo.exr").read_bytes() == b"an older toolkit's bake"  # not baked: left as it was
+    assert os.readlink(out / "B.Wax_range.exr") == f"{bake.VERSIONS_DIR}/{bake.CURRENT}/B.Wax_range.exr"
+    second = bake.bake_stage(stage, out, ["/A/Wax"])
+    assert all(p.is_symlink() and p.parent == out for r in first + second for p in r.files.values())
+    a, b = (textures.read_rgb(out / f"{p}.Wax_albedo.exr") for p in "AB")
+    assert np.allclose(b, 0.5 * a, rtol=1e-6)  # B's bake survived A's, alone
+    assert len(list((out / bake.VERSIONS_DIR).glob("v.*"))) == 1
+    assert sorted(p.name for p in (out / bake.VERSIONS_DIR / bake.CURRENT).iterdir()) == sorted(
+        f"{p}.Wax_{k}.exr" for p in "AB" for k in ("albedo", "range", "shape"))
 
 
 def test_a_corrupt_cache_entry_is_rebuilt(tmp_path, small_material):

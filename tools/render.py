@@ -23,6 +23,8 @@ the camera, frame and stage in the header; .png and .jpg files are display image
 config's default display and view, or --display and --view. The config in use is the stage's
 colorConfiguration when it resolves, else $OCIO, else OCIO's built-in studio config (where
 scene_linear is lin_rec709_scene). Without -o the render settings' products' productName are used.
+A frame's outputs are one set: all are written and checked before the first is renamed into place,
+so a failure (a full disk) publishes none of them.
 
 Frames: --frames takes usdrecord's specs, comma-separated: 101, 101:110, 101:110x2, 1:2x0.25.
 OUT then needs one frame token: a run of # (####: zero-padded to 4; ####.##: two decimals) or
@@ -202,8 +204,8 @@ def run(args: argparse.Namespace) -> int:
         for frame, files in zip(shot.render_frames(args.stage, times, args.prims, args.camera, args.settings,
                                                    options, bars), outputs, strict=True):
             meta = frame.metadata(args.stage)
-            written = [str(images.write_frame(f, frame.image.rgb, meta, args.display, args.view, half=args.half,
-                                              config=config)) for f in files]
+            written = [str(p) for p in images.write_frames(files, frame.image.rgb, meta, args.display, args.view,
+                                                           half=args.half, config=config)]  # one set per frame
             for w in frame.warnings:
                 if w not in warned:
                     warned.add(w)

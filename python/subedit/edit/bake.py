@@ -22,6 +22,7 @@ import hashlib
 import json
 import os
 import shutil
+import uuid
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +40,10 @@ from ..usd.tokens import MASK, OP_BASE, SCRIBBLE_POINTS, SCRIBBLE_VALUES, SELECT
 from . import ops, registry, selection, stack
 from .params import OpParams
 
+#: Folder of a bake's published versions, inside the output folder (docs/design.md section 6.5).
+VERSIONS_DIR = ".subedit-bake"
+#: The link in :data:`VERSIONS_DIR` to the version readers see; each output name links through it.
+CURRENT = "current"
 #: The cache entry's record of the limits its ops applied (JSON list of messages), written after the textures.
 NOTES_FILE = "notes.json"
 
@@ -192,6 +197,7 @@ def _read_cached(material_prim: Usd.Prim, cached: Path, names: dict[str, str], t
 def _write_cached(material: SubEditMaterial, notes: list[str], cached: Path, name: str) -> None:
     """Write a cache entry (textures and limit notes) as one folder, built aside and renamed into
     place (a corrupt one is replaced)."""
+    atomic.remove_stale_staging(cached.parent, ".*.tmp")  # what bakes killed while writing other entries left
     built = atomic.temporary_folder(cached)
     try:
         material_io.write_textures(material, built, name)
@@ -206,7 +212,7 @@ def _write_cached(material: SubEditMaterial, notes: list[str], cached: Path, nam
 def check_output_folder(stage: Usd.Stage, out_dir: Path) -> None:
     """Refuse an output folder that holds the stage's own input textures (a bake there would replace
     them, and the next bake would apply the edits again)."""
-    out = out_dir.resolve()
+    out, versions = out_dir.resolve(), (out_dir / VERSIONS_DIR).resolve()
     inputs = []
     for prim in material_io.material_prims(stage):
         for name in material_io.TEXTURES:
@@ -214,8 +220,9 @@ def check_output_folder(stage: Usd.Stage, out_dir: Path) -> None:
             value = attr.Get() if attr else None
             if value is not None and value.resolvedPath:
                 inputs.append(Path(value.resolvedPath))
-    for file in inputs:
-        if file.resolve().parent == out:
+    for file in inputs:  # a baked texture is a link into the versions: compare the names, then the files
+        if Path(os.path.abspath(file)).parent == Path(os.path.abspath(out_dir)) or \
+                file.resolve().parent == out or versions in file.resolve().parents:
             raise InputError(f"{out_dir}: holds the stage's input texture {file.name}; bake into another "
                              "folder (baked textures never replace a stage's own files)")
 
@@ -225,11 +232,19 @@ def bake_material(material_prim: Usd.Prim, out_dir: str | os.PathLike, conserve_
                   ) -> BakeResult:
     """Bake one material's stack at ``time`` into ``out_dir`` (textures named by its prim path), using the cache.
 
-    The three textures are written as one output set (docs/design.md section 6.5); a cache entry
-    that does not read back is rebuilt. The limits the ops applied are in
+    The three textures are published as one version of the folder (:func:`publish_bake`); a cache
+    entry that does not read back is rebuilt. The limits the ops applied are in
     :attr:`BakeResult.warnings` (also for a cached result).
     """
-    out_dir = Path(out_dir)
+    result, sources = _evaluate(material_prim, Path(out_dir), conserve_energy, cache_dir, time)
+    publish_bake(out_dir, sources)
+    return result
+
+
+def _evaluate(material_prim: Usd.Prim, out_dir: Path, conserve_energy: bool, cache_dir: str | os.PathLike | None,
+              time: Usd.TimeCode) -> tuple[BakeResult, dict[str, Path]]:
+    """A material's bake (from its cache entry, computed and cached if needed) and its files to publish
+    (output name -> the cache entry's file)."""
     cache_root = Path(cache_dir) if cache_dir else out_dir / ".subedit-cache"
     op_prims = stack.active_ops(material_prim, time)
     key = cache_key(material_prim, op_prims, conserve_energy, time)
@@ -246,15 +261,118 @@ def bake_material(material_prim: Usd.Prim, out_dir: str | os.PathLike, conserve_
             material = evaluate_stack(material_io.read_material(material_prim, time=time), op_prims,
                                       conserve_energy, time)
         _write_cached(material, notes, cached, name)
-    files = {}
-    with atomic.OutputSet(out_dir, "baked textures") as out:
-        for key_name, file_name in names.items():
-            entry = out.stage(file_name, what="baked texture")
-            shutil.copyfile(cached / file_name, entry.staged)
-            atomic.check_written(entry.staged, "baked texture", (cached / file_name).stat().st_size)
-            files[key_name] = entry.path
-    return BakeResult(str(material_prim.GetPath()), material, files, hit, [str(op.GetPath()) for op in op_prims],
-                      notes)
+    result = BakeResult(str(material_prim.GetPath()), material,
+                        {kind: out_dir / file_name for kind, file_name in names.items()}, hit,
+                        [str(op.GetPath()) for op in op_prims], notes)
+    return result, {file_name: cached / file_name for file_name in names.values()}
+
+
+# --------------------------------------------------------------------------- publication
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    """``dst`` as a hard link of ``src`` (the same file system, no copy), else a checked copy."""
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copyfile(src, dst)
+        atomic.check_written(dst, "baked texture", src.stat().st_size)
+
+
+def _symlink(target: str, link: Path) -> None:
+    """Make ``link`` a symbolic link to ``target`` in one step (a new link renamed over the old name)."""
+    tmp = atomic.temporary_sibling(link)
+    try:
+        os.symlink(target, tmp)
+        atomic._rename(tmp, link)
+    finally:
+        if tmp.is_symlink():
+            tmp.unlink()
+
+
+def _version(versions: Path) -> Path | None:
+    """The published version folder (what ``current`` points at), or None before the first bake."""
+    current = versions / CURRENT
+    return versions / os.readlink(current) if current.is_symlink() else None
+
+
+def publish_bake(out_dir: str | os.PathLike, sources: dict[str, Path]) -> dict[str, Path]:
+    """Publish baked files (output name -> file to copy) in ``out_dir`` as one version; return the paths.
+
+    Each output name is a symbolic link ``DIR/NAME -> .subedit-bake/current/NAME`` and ``current``
+    a link to a version folder holding every material baked into ``DIR``: the new files, hard links
+    of the other materials' files of the version before, so one ``rename(2)`` of ``current``
+    switches every file of the bake at once (docs/design.md section 6.5). A reader, or a run killed
+    anywhere, sees the old bake or the new one, never a mix. Bakes into one folder take turns
+    (a lock), so concurrent bakes of different materials both survive.
+    """
+    out_dir = Path(out_dir)
+    versions = out_dir / VERSIONS_DIR
+    try:
+        versions.mkdir(parents=True, exist_ok=True)
+        with atomic.locked([versions / "publish"], "bake folder"):
+            return _publish_bake(out_dir, versions, sources)
+    except OSError as exc:
+        raise InputError(f"{exc.filename or out_dir}: cannot write baked textures ({exc.strerror or exc})"
+                         ) from exc
+
+
+def _publish_bake(out_dir: Path, versions: Path, sources: dict[str, Path]) -> dict[str, Path]:
+    built = atomic.temporary_folder(versions / "next")  # also removes what a killed bake left
+    # New links a killed bake made but did not rename (only a bake, holding the lock, makes them).
+    for link in [*versions.glob(f".{CURRENT}.*.tmp"), *out_dir.glob(".*.tmp.exr")]:
+        if link.is_symlink():
+            link.unlink()
+    try:
+        old = _version(versions)
+        if old is None or any(not (out_dir / name).is_symlink() and (out_dir / name).exists() for name in sources):
+            old = _adopt(out_dir, versions, list(sources), old)
+        for name, src in sources.items():
+            shutil.copyfile(src, built / name)
+            atomic.check_written(built / name, "baked texture", src.stat().st_size, shown=out_dir / name)
+        for kept in old.iterdir():  # the other materials of the bake before: carried over unchanged
+            if kept.name not in sources and not kept.name.startswith("."):
+                _link_or_copy(kept, built / kept.name)
+        atomic._fsync(built)
+        version = versions / f"v.{uuid.uuid4().hex[:12]}"
+        atomic._rename(built, version)
+        (version / atomic._OWNER_LOCK).unlink()  # only now: a folder killed before the rename is stale at once
+        for name in sources:  # links of new names dangle until the switch: they appear with it
+            _output_link(out_dir, name)
+        _symlink(version.name, versions / CURRENT)  # the switch
+        atomic._fsync(versions)
+        atomic._fsync(out_dir)
+    finally:
+        atomic.discard_folder(built)
+    for stale in versions.glob("v.*"):
+        if stale != version:
+            shutil.rmtree(stale, ignore_errors=True)
+    return {name: out_dir / name for name in sources}
+
+
+def _adopt(out_dir: Path, versions: Path, names: list[str], old: Path | None) -> Path:
+    """The current version, made to hold the plain files an earlier toolkit's bake left at ``names``
+    (or created empty): each file is linked into it and replaced by its symbolic link, whose content
+    is the same, so a reader sees no change."""
+    if old is None:
+        old = versions / f"v.{uuid.uuid4().hex[:12]}"
+        old.mkdir()
+        _symlink(old.name, versions / CURRENT)
+    for name in names:
+        plain = out_dir / name
+        if plain.is_file() and not plain.is_symlink():
+            (old / name).unlink(missing_ok=True)
+            _link_or_copy(plain, old / name)
+            _output_link(out_dir, name)
+    return old
+
+
+def _output_link(out_dir: Path, name: str) -> None:
+    """``DIR/NAME``, the name users see, as the link through ``current`` (made once, then left alone)."""
+    target = f"{VERSIONS_DIR}/{CURRENT}/{name}"
+    link = out_dir / name
+    if not (link.is_symlink() and os.readlink(link) == target):
+        _symlink(target, link)
 
 
 def _read_notes(path: Path) -> list[str]:
@@ -270,10 +388,13 @@ def _read_notes(path: Path) -> list[str]:
 
 def bake_stage(stage: Usd.Stage, out_dir: str | os.PathLike, material_paths: list[str] | None = None,
                conserve_energy: bool = False, time: Usd.TimeCode = DEFAULT_TIME) -> list[BakeResult]:
-    """Bake the named materials (default: every SubEdit material of the stage) at ``time``."""
+    """Bake the named materials (default: every SubEdit material of the stage) at ``time``, published
+    together: a reader of ``out_dir`` sees every material of the old bake or every one of the new."""
     prims = ([stack.material_prim(stage, p) for p in material_paths] if material_paths
              else material_io.material_prims(stage))
     if not prims:
         raise InputError(f"{stage.GetRootLayer().identifier}: no SubEdit materials to bake")
     check_output_folder(stage, Path(out_dir))
-    return [bake_material(prim, out_dir, conserve_energy, time=time) for prim in prims]
+    baked = [_evaluate(prim, Path(out_dir), conserve_energy, None, time) for prim in prims]
+    publish_bake(out_dir, {name: src for _, sources in baked for name, src in sources.items()})  # one version
+    return [result for result, _ in baked]

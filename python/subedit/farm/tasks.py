@@ -8,9 +8,10 @@ a changed stage or texture opens a new session. Warp's kernel cache on disk make
 processes start warm.
 
 A frame that raises is reported in the task's result with its error, and the chunk's other frames
-still render; the client retries it (:mod:`subedit.farm.jobs`). Every output is written to a
-temporary file beside its target and renamed into place (:mod:`subedit.io.images`), so a worker
-killed mid-write leaves at most a hidden temporary, which the client removes.
+still render; the client retries it (:mod:`subedit.farm.jobs`). A frame's outputs are written as
+one set (:func:`subedit.io.images.write_frames`): each to a temporary file beside its target, all
+checked before any is renamed into place, so a worker killed mid-write leaves at most hidden
+temporaries, which the client removes.
 """
 
 from __future__ import annotations
@@ -144,9 +145,9 @@ def render_chunk(job: RenderJob, frames: list[FrameWork]) -> list[FrameResult]:
                 frame = session.render(None if math.isnan(work.frame) else work.frame)
                 meta = {**frame.metadata(job.stage), KEY_ATTRIBUTE: work.key}
                 t = time.perf_counter()
-                written = [os.fspath(images.write_frame(path, frame.image.rgb, meta, job.display, job.view,
-                                                        half=job.half, config=_Worker.config))
-                           for path in work.outputs]
+                written = [os.fspath(p) for p in images.write_frames(list(work.outputs), frame.image.rgb, meta,
+                                                                     job.display, job.view, half=job.half,
+                                                                     config=_Worker.config)]
                 passes = {k: v for k, v in frame.seconds.items() if k != "total"}
                 seconds = {"open": opened, **passes, "write": time.perf_counter() - t,
                            "total": time.perf_counter() - start}

@@ -118,6 +118,47 @@ def replace_file(path: str | os.PathLike, what: str = "file") -> Iterator[Path]:
         _remove(tmp)
 
 
+@contextmanager
+def replace_files(paths: list[str | os.PathLike], what: str = "file") -> Iterator[list[Path]]:
+    """Yield a temporary sibling of each of ``paths`` to write; if the block succeeds, check every one,
+    then rename them over ``paths`` one after the other, in order.
+
+    A set of independent files (a frame's ``-o a.exr -o b.png``, possibly in different folders) has
+    no one name to switch, so the guarantee is the strongest that separate renames give: nothing is
+    renamed until every file is written, closed, checked and on disk, so a failure (a full disk, an
+    error in any writer) publishes none of them; the renames then follow back to back, with no
+    write between them, and each file is whole (old or new). Only a kill inside that run of renames
+    leaves some files new and the rest old; the render key in each file's header tells them apart
+    (docs/design.md section 6.5). The temporaries are removed whatever happens.
+    """
+    paths = [Path(p) for p in paths]
+    seen = set()
+    for path in paths:
+        if path.absolute() in seen:
+            raise InputError(f"{path}: written twice in one {what}")
+        seen.add(path.absolute())
+    tmps = [temporary_sibling(p) for p in paths]
+    current = paths[0] if paths else None
+    try:
+        for path in paths:
+            current = path
+            path.parent.mkdir(parents=True, exist_ok=True)
+        yield tmps
+        for tmp, path in zip(tmps, paths, strict=True):
+            current = path
+            check_written(tmp, what, shown=path)
+        for tmp, path in zip(tmps, paths, strict=True):
+            current = path
+            _rename(tmp, path)
+        for folder in {p.parent for p in paths}:
+            _fsync(folder)
+    except OSError as exc:
+        raise InputError(f"{current}: cannot write {what} ({_why(exc)})") from exc
+    finally:
+        for tmp in tmps:
+            _remove(tmp)
+
+
 def _remove(tmp: Path) -> None:
     """Delete a leftover temporary file; a folder that refuses (read-only) keeps the error that matters."""
     try:
@@ -491,9 +532,11 @@ def publish_folder(built: Path, target: Path) -> None:
     """Put the folder ``built`` at ``target``: exchanged with an existing target in one step where the
     file system can (a reader sees the old folder or the new one), else the old one renamed aside first;
     the old folder is deleted only afterwards."""
-    (built / _OWNER_LOCK).unlink(missing_ok=True)  # still locked (the descriptor) until published
     try:
         _publish_folder(built, target)
+        # Removed only now: a run killed before the rename leaves a folder whose free lock marks it
+        # stale at once (an unlocked one is spared for a grace period).
+        (target / _OWNER_LOCK).unlink(missing_ok=True)
     finally:
         _release(built)
 

@@ -28,7 +28,7 @@ import numpy as np
 import OpenImageIO as oiio
 
 from ..errors import InputError
-from . import colour, textures
+from . import atomic, colour, textures
 
 #: Colour space of rendered pixels under the built-in config: linear Rec.709 primaries, D65,
 #: scene-referred. Another config's renders are in its ``scene_linear`` (:func:`render_color_space`).
@@ -161,7 +161,8 @@ def _set_attribute(spec: oiio.ImageSpec, key: str, value, text_only: bool = Fals
 
 
 def write_render_exr(path: str | os.PathLike, rgb: np.ndarray, metadata: dict | None = None,
-                     half: bool = False, config: colour.ColourConfig | None = None) -> Path:
+                     half: bool = False, config: colour.ColourConfig | None = None, staged: Path | None = None
+                     ) -> Path:
     """Write linear ``rgb`` ``(H, W, 3)`` as an R, G, B EXR tagged with the config's ``scene_linear``, atomically.
 
     The Rec.709 chromaticities are written only for ``lin_rec709_scene`` (another config's linear
@@ -191,12 +192,21 @@ def write_render_exr(path: str | os.PathLike, rgb: np.ndarray, metadata: dict | 
         spec.attribute("chromaticities", oiio.TypeDesc("float[8]"), REC709_CHROMATICITIES)
     for key, value in (metadata or {}).items():
         _set_attribute(spec, key, value)
-    return textures.write_image(path, spec, pixels, "EXR")
+    return _write(path, spec, pixels, "EXR", staged)
+
+
+def _write(path: Path, spec: oiio.ImageSpec, pixels: np.ndarray, what: str, staged: Path | None) -> Path:
+    """Write atomically at ``path``, or into ``staged`` (a file of an output set that publishes it)."""
+    if staged is None:
+        return textures.write_image(path, spec, pixels, what)
+    textures.write_image_file(staged, spec, pixels, what, shown=path)
+    return path
 
 
 def write_display_image(path: str | os.PathLike, rgb: np.ndarray, display: str | None = None,
                         view: str | None = None, metadata: dict | None = None,
-                        config: colour.ColourConfig | None = None, shown: np.ndarray | None = None) -> Path:
+                        config: colour.ColourConfig | None = None, shown: np.ndarray | None = None,
+                        staged: Path | None = None) -> Path:
     """Write ``rgb`` through the display/view transform as an 8-bit PNG or JPEG, atomically.
 
     The file is tagged with the display colour space (OIIO writes PNG's sRGB/gAMA/cICP chunks
@@ -219,24 +229,35 @@ def write_display_image(path: str | os.PathLike, rgb: np.ndarray, display: str |
         spec.attribute("jpeg:subsampling", "4:4:4")  # full-resolution chroma: renders have sharp colour edges
     for key, value in (metadata or {}).items():
         _set_attribute(spec, key, value, text_only=True)
-    return textures.write_image(path, spec, pixels, path.suffix.lstrip(".").upper() or "image")
+    return _write(path, spec, pixels, path.suffix.lstrip(".").upper() or "image", staged)
 
 
 def write_frame(path: str | os.PathLike, rgb: np.ndarray, metadata: dict | None = None,
                 display: str | None = None, view: str | None = None, half: bool = False,
-                config: colour.ColourConfig | None = None) -> Path:
-    """Write a rendered frame by extension: ``.exr`` linear, ``.png``/``.jpg``/``.jpeg`` for display."""
+                config: colour.ColourConfig | None = None, staged: Path | None = None) -> Path:
+    """Write a rendered frame by extension: ``.exr`` linear, ``.png``/``.jpg``/``.jpeg`` for display
+    (atomically, or into ``staged`` for a caller that publishes it)."""
     path = Path(path)
     suffix = path.suffix.lower()
     config = _config(config)
     if suffix in EXR_SUFFIXES:
         if display is not None or view is not None:
             resolve_display_view(display, view, config)  # an EXR is not display-referred, but a typo is still an error
-        return write_render_exr(path, rgb, metadata, half=half, config=config)
+        return write_render_exr(path, rgb, metadata, half=half, config=config, staged=staged)
     if suffix in DISPLAY_SUFFIXES:
-        return write_display_image(path, rgb, display, view, metadata=metadata, config=config)
+        return write_display_image(path, rgb, display, view, metadata=metadata, config=config, staged=staged)
     found = f"'{path.suffix}'" if path.suffix else "(no extension)"
     raise InputError(f"{path}: unsupported image format {found} (use .exr, .png or .jpg)")
+
+
+def write_frames(paths: list[str | os.PathLike], rgb: np.ndarray, metadata: dict | None = None,
+                 display: str | None = None, view: str | None = None, half: bool = False,
+                 config: colour.ColourConfig | None = None) -> list[Path]:
+    """Write one frame's outputs (``-o a.exr -o b.png``) as one set (:func:`subedit.io.atomic.replace_files`):
+    every file written and checked before the first is renamed into place, so a failure publishes none."""
+    with atomic.replace_files(paths, "rendered frame") as staged:
+        return [write_frame(path, rgb, metadata, display, view, half, config, staged=tmp)
+                for path, tmp in zip(paths, staged, strict=True)]
 
 
 # --- images read in ------------------------------------------------------------------------------

@@ -60,6 +60,7 @@ from .geometry import (
     read_meshes,
     transformed,
 )
+from .material_io import has_material_api
 from .stage_io import open_stage
 
 DEFAULT_TIME = Usd.TimeCode.Default()
@@ -436,7 +437,24 @@ def load_scene(stage: Usd.Stage, time=DEFAULT_TIME, camera_path: str | None = No
     camera = read_camera(cam_prim, time) if cam_prim is not None else None
     return Scene(meshes=meshes, lights=lights, camera=camera, settings=settings,
                  meters_per_unit=UsdGeom.GetStageMetersPerUnit(stage),
-                 up_axis=str(UsdGeom.GetStageUpAxis(stage)), stage=stage)
+                 up_axis=str(UsdGeom.GetStageUpAxis(stage)), stage=stage, notes=missing_uv_notes(stage, meshes))
+
+
+def missing_uv_notes(stage: Usd.Stage, meshes: list[Mesh]) -> list[str]:
+    """One line naming the meshes bound to a SubEdit material that have no ``primvars:st``: every
+    shading point of such a mesh reads the texel at st (0, 0), the material's bottom-left corner, so
+    the mesh renders as that one texel's uniform material."""
+    missing = []
+    for mesh in meshes:
+        if mesh.st is None and mesh.material is not None and mesh.path not in missing:
+            prim = stage.GetPrimAtPath(mesh.material)
+            if prim and has_material_api(prim):
+                missing.append(mesh.path)
+    if not missing:
+        return []
+    names = ", ".join(missing[:3]) + (f" and {len(missing) - 3} more" if len(missing) > 3 else "")
+    return [f"{len(missing)} mesh(es) bound to a SubEdit material have no UVs (primvars:st): each renders "
+            f"the material's texel at st (0, 0), its bottom-left corner, everywhere: {names}"]
 
 
 def _binding_rel(rel: Usd.Relationship) -> bool:
