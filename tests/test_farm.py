@@ -148,7 +148,7 @@ def test_a_worker_killed_mid_job_loses_no_frame(dask_cluster, shot, serial, tmp_
     client.wait_for_workers(2, timeout=60)  # the nanny restarts the worker for the next tests
 
 
-def test_ctrl_c_stops_the_job_and_resume_renders_only_the_missing_frames(shot, tmp_path):
+def test_ctrl_c_stops_the_job_and_resume_renders_only_the_missing_frames(dask_cluster, shot, tmp_path):
     """Ctrl-C (SIGINT to the command's process group, as a terminal sends it) to a job on its own
     LocalCluster, once a frame is written: exit 130 and one line, no partial or temporary file, every
     frame on disk whole (both outputs, its key); ``--resume`` then renders exactly the others."""
@@ -166,14 +166,14 @@ def test_ctrl_c_stops_the_job_and_resume_renders_only_the_missing_frames(shot, t
     os.killpg(job.pid, signal.SIGINT)
     stdout, stderr = job.communicate(timeout=120)
     assert job.returncode == 130, stderr
-    assert stderr.strip().splitlines()[-1] == "subedit farm: interrupted" and "Traceback" not in stderr
+    assert stderr.strip().splitlines() == ["subedit farm: interrupted"]  # one line: no traceback, no warning
     assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == [jobs.LOCK_NAME]
     names = {f: [out / f"s.{f:07.2f}.{ext}" for ext in ("exr", "png")] for f in frames}
     done = [f for f in frames if all(p.exists() for p in names[f])]
     assert done and len(done) < len(frames)
     assert all(keys.output_key(p) is not None for f in done for p in names[f])
     code, record, err = _farm_json(shot, "-o", out / "s.####.##.exr", "-o", out / "s.####.##.png", "--frames",
-                                   "1:6x0.5", *RES, "--workers", "1", "--resume")
+                                   "1:6x0.5", *RES, "--scheduler", dask_cluster[0], "--resume")
     assert code == 0, err
     assert record["skipped"] == done and record["rendered"] == [f for f in frames if f not in done]
 

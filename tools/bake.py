@@ -12,7 +12,10 @@ NAME = "bake"
 HELP = "bake SubEdit edit stacks into albedo/range/shape textures"
 DESCRIPTION = """Apply each material's composed edit stack (in order, active and enabled ops only) to its
 base textures and write NAME_albedo.exr, NAME_range.exr and NAME_shape.exr into DIR, NAME the
-material's prim path with '.' between names (/Wax: Wax, /A/Wax: A.Wax). Results are cached by
+material's prim path with '.' between names (/Wax: Wax, /A/Wax: A.Wax). These names are symbolic
+links into DIR/.subedit-bake/current, a version of every material baked into DIR that one rename
+switches: a reader sees the whole old bake or the whole new one, even after a kill, and bakes into
+one DIR take turns. Results are cached by
 content under DIR/.subedit-cache (base textures, op parameters and referenced files), so an
 unchanged material is not recomputed; an entry that does not read back is rebuilt. A DIR that
 holds the stage's own input textures is refused.

@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -33,13 +34,24 @@ def default_workers(gpu: bool) -> int:
 
 def local_cluster(workers: int, gpu: bool = False):
     """A cluster on this machine (module notes); the caller closes it."""
-    from distributed import LocalCluster, Nanny, Scheduler, SpecCluster
+    from distributed import LocalCluster
 
     if workers < 1:
         raise InputError(f"--workers must be at least 1, not {workers}")
-    if not gpu:
-        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                            host=LOCALHOST, silence_logs=logging.ERROR)
+    with warnings.catch_warnings():
+        # The scheduler's HTTP server (health routes, even without a dashboard) tries port 8787 first
+        # and warns on stderr when another process holds it; any free port serves a local job.
+        warnings.filterwarnings("ignore", message="Port .* is already in use", category=UserWarning)
+        if not gpu:
+            return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                                host=LOCALHOST, silence_logs=logging.ERROR)
+        return _gpu_cluster(workers)
+
+
+def _gpu_cluster(workers: int):
+    """One GPU worker per card (module notes)."""
+    from distributed import Nanny, Scheduler, SpecCluster
+
     spec = {f"gpu-{i}": {"cls": Nanny, "options": {"nthreads": 1, "resources": {"GPU": 1}, "host": LOCALHOST,
                                                     "env": {"CUDA_VISIBLE_DEVICES": str(i)},
                                                     "silence_logs": logging.ERROR}}

@@ -67,8 +67,10 @@ def temporary_sibling(path: Path) -> Path:
     return path.with_name(f".{path.stem}.{uuid.uuid4().hex[:12]}.tmp{path.suffix}")
 
 
-def check_written(path: Path, what: str, size: int | None = None, shown: Path | None = None) -> int:
-    """Check a file just written: it exists, is not empty, has ``size`` bytes when given, and is on disk.
+def check_written(path: Path, what: str, size: int | None = None, shown: Path | None = None,
+                  sync: bool = True) -> int:
+    """Check a file just written: it exists, is not empty, has ``size`` bytes when given, and is on disk
+    (``sync`` False: a caller whose writer already synced it checks the size alone).
 
     Returns its size. A writer that cannot report its own failures (a C++ library that ignores a
     failed ``close`` on a full disk) still leaves a short or empty file, which this refuses. Errors
@@ -77,7 +79,8 @@ def check_written(path: Path, what: str, size: int | None = None, shown: Path | 
     shown = shown or path
     try:
         actual = path.stat().st_size
-        _fsync(path)
+        if sync:
+            _fsync(path)
     except OSError as exc:
         raise InputError(f"{shown}: cannot write {what} ({_why(exc)})") from exc
     if actual == 0 or (size is not None and actual != size):
@@ -119,7 +122,7 @@ def replace_file(path: str | os.PathLike, what: str = "file") -> Iterator[Path]:
 
 
 @contextmanager
-def replace_files(paths: list[str | os.PathLike], what: str = "file") -> Iterator[list[Path]]:
+def replace_files(paths: list[str | os.PathLike], what: str = "file", sync: bool = True) -> Iterator[list[Path]]:
     """Yield a temporary sibling of each of ``paths`` to write; if the block succeeds, check every one,
     then rename them over ``paths`` one after the other, in order.
 
@@ -129,7 +132,8 @@ def replace_files(paths: list[str | os.PathLike], what: str = "file") -> Iterato
     error in any writer) publishes none of them; the renames then follow back to back, with no
     write between them, and each file is whole (old or new). Only a kill inside that run of renames
     leaves some files new and the rest old; the render key in each file's header tells them apart
-    (docs/design.md section 6.5). The temporaries are removed whatever happens.
+    (docs/design.md section 6.5). The temporaries are removed whatever happens. ``sync`` False: the
+    block's writers put each file on disk themselves (:func:`check_written`), so only sizes are checked.
     """
     paths = [Path(p) for p in paths]
     seen = set()
@@ -146,12 +150,10 @@ def replace_files(paths: list[str | os.PathLike], what: str = "file") -> Iterato
         yield tmps
         for tmp, path in zip(tmps, paths, strict=True):
             current = path
-            check_written(tmp, what, shown=path)
+            check_written(tmp, what, shown=path, sync=sync)
         for tmp, path in zip(tmps, paths, strict=True):
             current = path
             _rename(tmp, path)
-        for folder in {p.parent for p in paths}:
-            _fsync(folder)
     except OSError as exc:
         raise InputError(f"{current}: cannot write {what} ({_why(exc)})") from exc
     finally:

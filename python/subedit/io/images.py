@@ -255,7 +255,7 @@ def write_frames(paths: list[str | os.PathLike], rgb: np.ndarray, metadata: dict
                  config: colour.ColourConfig | None = None) -> list[Path]:
     """Write one frame's outputs (``-o a.exr -o b.png``) as one set (:func:`subedit.io.atomic.replace_files`):
     every file written and checked before the first is renamed into place, so a failure publishes none."""
-    with atomic.replace_files(paths, "rendered frame") as staged:
+    with atomic.replace_files(paths, "rendered frame", sync=False) as staged:  # each writer syncs its file
         return [write_frame(path, rgb, metadata, display, view, half, config, staged=tmp)
                 for path, tmp in zip(paths, staged, strict=True)]
 
