@@ -294,7 +294,7 @@ def test_pip_install_and_editable_install_from_a_fresh_clone_into_any_venv(tmp_p
         assert Path(plugin, "generatedSchema.usda").is_file()
 
 
-def test_meshes_without_uvs_are_named_in_a_warning(tmp_path):
+def test_meshes_without_uvs_are_named_in_a_warning(tmp_path, capfd):
     """A mesh bound to a SubEdit material without primvars:st: one warning line naming it (stderr and
     --json), and the image is what the warning says, the material's texel at st (0, 0) everywhere
     (bit for bit the render of the mesh with every st authored (0, 0))."""
@@ -310,11 +310,12 @@ def test_meshes_without_uvs_are_named_in_a_warning(tmp_path):
     stage.GetRootLayer().Save()
     images = {}
     for name in ("shot", "zero_st"):
-        result = run_subedit("render", shot.with_name(f"{name}.usda"), "-o", tmp_path / f"{name}.exr",
-                             "--resolution", "12x12", "--json")
-        assert result.returncode == 0, result.stderr
-        warned = [line for line in result.stderr.splitlines() if "no UVs" in line]
-        record = json.loads(result.stdout)["frames"][0]["warnings"]
+        code = subedit_main.main(["render", str(shot.with_name(f"{name}.usda")), "-o", str(tmp_path / f"{name}.exr"),
+                                  "--resolution", "12x12", "--json"])
+        out, err = capfd.readouterr()
+        assert code == 0, err
+        warned = [line for line in err.splitlines() if "no UVs" in line]
+        record = json.loads(out)["frames"][0]["warnings"]
         if name == "shot":
             assert len(warned) == 1 and "subedit render: warning: 1 mesh(es) bound to a SubEdit material have no " \
                 "UVs (primvars:st)" in warned[0] and warned[0].endswith(": /Plane") and "st (0, 0)" in warned[0]

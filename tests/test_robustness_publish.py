@@ -460,6 +460,22 @@ def test_bake_links_through_one_version_and_adopts_plain_files(tmp_path, small_m
         f"{p}.Wax_{k}.exr" for p in "AB" for k in ("albedo", "range", "shape"))
 
 
+def test_concurrent_bakes_of_two_materials_into_one_folder_both_survive(tmp_path, small_material):
+    shot = _shot_of_two(tmp_path, small_material)
+    out = tmp_path / "out"
+    procs = [subprocess.Popen([sys.executable, "-m", "subedit_tools.main", "bake", str(shot), "-o", str(out),
+                               "--material", prim], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for prim in ("/A/Wax", "/B/Wax")]
+    for proc in procs:
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0, err
+    a, b = (textures.read_rgb(out / f"{p}.Wax_albedo.exr") for p in "AB")
+    assert np.allclose(b, 0.5 * a, rtol=1e-6)
+    assert sorted(p.name for p in (out / bake.VERSIONS_DIR / bake.CURRENT).iterdir()) == sorted(
+        f"{p}.Wax_{k}.exr" for p in "AB" for k in ("albedo", "range", "shape"))
+    assert leftovers(out) == []
+
+
 def test_a_corrupt_cache_entry_is_rebuilt(tmp_path, small_material):
     shot = _shot_of_two(tmp_path, small_material)
     first = bake.bake_stage(stage_io.open_stage(shot), tmp_path / "out")
