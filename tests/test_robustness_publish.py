@@ -409,10 +409,32 @@ def publishing_renames(log: Path, *command) -> list[int]:
     return [i + 1 for i, line in enumerate(calls) if ".tmp" not in line.rsplit('", "', 1)[-1].split('"')[0]]
 
 
-@pytest.mark.skipif(shutil.which("strace") is None, reason="needs strace")
+def strace_works() -> bool:
+    """Whether strace is installed and may trace here (a container may forbid ptrace)."""
+    return shutil.which("strace") is not None and subprocess.run(
+        ["strace", "-qq", "-o", os.devnull, "true"], capture_output=True).returncode == 0
+
+
+BAKE_KILLER = """
+import os, sys
+from subedit.io import atomic
+from subedit_tools.main import main
+kill_at, calls, real = int(sys.argv[1]), [0], atomic._rename
+def rename(src, dst):
+    if ".tmp" not in os.path.basename(dst) and ".tmp" not in os.path.basename(os.path.dirname(dst)):
+        calls[0] += 1  # a publishing rename
+        if calls[0] == kill_at:
+            os._exit(137)  # killed: no cleanup, no finally
+    real(src, dst)
+atomic._rename = rename
+sys.exit(main(sys.argv[2:]))
+"""
+
+
 def test_a_bake_killed_at_every_rename_leaves_the_old_or_the_new_bake(tmp_path, two_materials):
     """``subedit bake`` over an older bake of other base textures (so all six files differ), killed by
-    strace at each rename that publishes something (and at one inside a cache entry being built):
+    strace (else by exiting, where strace cannot run) at each rename that publishes something (and
+    at one inside a cache entry being built):
     the names users see read as the whole old bake of both materials or the whole new one, and the
     next bake cleans up after the killed one."""
     old, new = two_materials
@@ -422,15 +444,27 @@ def test_a_bake_killed_at_every_rename_leaves_the_old_or_the_new_bake(tmp_path, 
     material_io.write_material(new, tmp_path / "mat" / "wax.usda", name="Wax")
     command = [sys.executable, "-m", "subedit_tools.main", "bake", shot, "-o"]
     shutil.copytree(pristine, probe, symlinks=True)
-    points = publishing_renames(tmp_path / "renames.log", *command, probe)
+    if strace_works():  # a real SIGKILL at the system call
+        points = publishing_renames(tmp_path / "renames.log", *command, probe)
+        assert points[0] > 1  # renames inside the cache entries' hidden folders come first
+
+        def killed(k: int) -> bool:
+            return strace_killed_at(k, *command, out) == -signal.SIGKILL
+    else:  # no strace here: the process exits at the k-th publishing rename of io.atomic
+        assert run_subedit("bake", shot, "-o", probe).returncode == 0
+        points = [1, 2, 3, 4]
+
+        def killed(k: int) -> bool:
+            return subprocess.run([sys.executable, "-c", BAKE_KILLER, str(k), "bake", str(shot), "-o", str(out)]
+                                  ).returncode == 137
     sets = {"old": baked_files(pristine), "new": baked_files(probe)}
     assert not np.array_equal(sets["old"], sets["new"])
-    assert len(points) == 4 and points[0] > 1  # two cache entries, the version folder, the switch
+    assert len(points) == 4  # two cache entries, the version folder, the switch
     seen = []
-    for k in [1, *points]:
+    for k in [1, *points] if points[0] > 1 else points:
         shutil.rmtree(out, ignore_errors=True)
         shutil.copytree(pristine, out, symlinks=True)  # the old bake, its links as links
-        assert strace_killed_at(k, *command, out) == -signal.SIGKILL, k
+        assert killed(k), k
         now = baked_files(out)
         seen.append([name for name, values in sets.items() if np.array_equal(now, values)])
         assert run_subedit("bake", shot, "-o", out).returncode == 0
