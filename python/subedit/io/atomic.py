@@ -67,8 +67,10 @@ def temporary_sibling(path: Path) -> Path:
     return path.with_name(f".{path.stem}.{uuid.uuid4().hex[:12]}.tmp{path.suffix}")
 
 
-def check_written(path: Path, what: str, size: int | None = None, shown: Path | None = None) -> int:
-    """Check a file just written: it exists, is not empty, has ``size`` bytes when given, and is on disk.
+def check_written(path: Path, what: str, size: int | None = None, shown: Path | None = None,
+                  sync: bool = True) -> int:
+    """Check a file just written: it exists, is not empty, has ``size`` bytes when given, and is on disk
+    (``sync`` False: a caller whose writer already synced it checks the size alone).
 
     Returns its size. A writer that cannot report its own failures (a C++ library that ignores a
     failed ``close`` on a full disk) still leaves a short or empty file, which this refuses. Errors
@@ -77,7 +79,8 @@ def check_written(path: Path, what: str, size: int | None = None, shown: Path | 
     shown = shown or path
     try:
         actual = path.stat().st_size
-        _fsync(path)
+        if sync:
+            _fsync(path)
     except OSError as exc:
         raise InputError(f"{shown}: cannot write {what} ({_why(exc)})") from exc
     if actual == 0 or (size is not None and actual != size):
@@ -116,6 +119,46 @@ def replace_file(path: str | os.PathLike, what: str = "file") -> Iterator[Path]:
         raise InputError(f"{path}: cannot write {what} ({_why(exc)})") from exc
     finally:
         _remove(tmp)
+
+
+@contextmanager
+def replace_files(paths: list[str | os.PathLike], what: str = "file", sync: bool = True) -> Iterator[list[Path]]:
+    """Yield a temporary sibling of each of ``paths`` to write; if the block succeeds, check every one,
+    then rename them over ``paths`` one after the other, in order.
+
+    A set of independent files (a frame's ``-o a.exr -o b.png``, possibly in different folders) has
+    no one name to switch, so the guarantee is the strongest that separate renames give: nothing is
+    renamed until every file is written, closed, checked and on disk, so a failure (a full disk, an
+    error in any writer) publishes none of them; the renames then follow back to back, with no
+    write between them, and each file is whole (old or new). Only a kill inside that run of renames
+    leaves some files new and the rest old; the render key in each file's header tells them apart
+    (docs/design.md section 6.5). The temporaries are removed whatever happens. ``sync`` False: the
+    block's writers put each file on disk themselves (:func:`check_written`), so only sizes are checked.
+    """
+    paths = [Path(p) for p in paths]
+    seen = set()
+    for path in paths:
+        if path.absolute() in seen:
+            raise InputError(f"{path}: written twice in one {what}")
+        seen.add(path.absolute())
+    tmps = [temporary_sibling(p) for p in paths]
+    current = paths[0] if paths else None
+    try:
+        for path in paths:
+            current = path
+            path.parent.mkdir(parents=True, exist_ok=True)
+        yield tmps
+        for tmp, path in zip(tmps, paths, strict=True):
+            current = path
+            check_written(tmp, what, shown=path, sync=sync)
+        for tmp, path in zip(tmps, paths, strict=True):
+            current = path
+            _rename(tmp, path)
+    except OSError as exc:
+        raise InputError(f"{current}: cannot write {what} ({_why(exc)})") from exc
+    finally:
+        for tmp in tmps:
+            _remove(tmp)
 
 
 def _remove(tmp: Path) -> None:
@@ -491,9 +534,11 @@ def publish_folder(built: Path, target: Path) -> None:
     """Put the folder ``built`` at ``target``: exchanged with an existing target in one step where the
     file system can (a reader sees the old folder or the new one), else the old one renamed aside first;
     the old folder is deleted only afterwards."""
-    (built / _OWNER_LOCK).unlink(missing_ok=True)  # still locked (the descriptor) until published
     try:
         _publish_folder(built, target)
+        # Removed only now: a run killed before the rename leaves a folder whose free lock marks it
+        # stale at once (an unlocked one is spared for a grace period).
+        (target / _OWNER_LOCK).unlink(missing_ok=True)
     finally:
         _release(built)
 
