@@ -7,7 +7,6 @@ from collections.abc import Iterable
 
 import numpy as np
 from pxr import Usd
-from scipy import ndimage
 
 from ...errors import InputError
 from ...model.material import SubEditMaterial
@@ -25,6 +24,8 @@ FILTER_TARGETS = ALLOWED_TOKENS[FILTER_OP][TARGETS]
 
 def _gaussian(values: np.ndarray, radius: float) -> np.ndarray:
     """Gaussian blur of ``(H, W, 3)`` over the texels (sigma ``radius``), edges extended."""
+    from scipy import ndimage  # here, not at import: every render imports the ops, few run this one (0.7 s)
+
     return ndimage.gaussian_filter(values, sigma=(radius, radius, 0.0), mode="nearest")
 
 

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 from pxr import Usd
-from scipy import sparse
-from scipy.sparse import linalg as sparse_linalg
 
 from ...errors import InputError
 from ...io import images
@@ -47,6 +45,9 @@ def poisson_solve(domain: np.ndarray, boundary: np.ndarray, guidance: np.ndarray
     Returns ``boundary`` with the domain's texels replaced by the solution. The matrix is
     symmetric positive definite; it is factorised once (SuperLU) for all channels.
     """
+    from scipy import sparse  # here, not at import: every render imports the ops (0.2 s)
+    from scipy.sparse import linalg as sparse_linalg
+
     height, width = domain.shape
     ys, xs = np.nonzero(domain)
     count = ys.size
