@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import sys
 import tracemalloc
 from pathlib import Path
 
@@ -112,25 +113,31 @@ def write_hand_capture(folder: Path, **overrides) -> Path:
 
 def reference_ingest(images: list[np.ndarray], dark: np.ndarray, offsets: np.ndarray):
     """Straight loops over the documented semantics, to compare the vectorised ingest against."""
+    return reference_ingest_images(images, HAND_IMAGES, dark, offsets, SATURATION, W, H)
+
+
+def reference_ingest_images(images: list[np.ndarray], beam_lists, dark: np.ndarray, offsets: np.ndarray,
+                            saturation: float, width: int, height: int):
+    """:func:`reference_ingest` for any images, beams (one list per image), saturation and size."""
     k_count = len(offsets)
-    sums = np.zeros((W * H, k_count, 3))
-    counts = np.zeros((W * H, k_count, 3), dtype=int)
+    sums = np.zeros((width * height, k_count, 3))
+    counts = np.zeros((width * height, k_count, 3), dtype=int)
     reasons = {}
-    for j, beams in enumerate(HAND_IMAGES):
+    for j, beams in enumerate(beam_lists):
         for bx, by in beams:
             for k, (dx, dy) in enumerate(offsets):
                 px, py = bx + dx, by + dy
-                if not (0 <= px < W and 0 <= py < H):
+                if not (0 <= px < width and 0 <= py < height):
                     continue
                 for c in range(3):
                     raw = images[j][py, px, c]
                     value = raw - dark[py, px, c]
-                    code = 3 if not np.isfinite(value) else 2 if raw >= SATURATION else 1 if value <= 0 else 0
+                    code = 3 if not np.isfinite(value) else 2 if raw >= saturation else 1 if value <= 0 else 0
                     if code == 0:
-                        sums[by * W + bx, k, c] += value
-                        counts[by * W + bx, k, c] += 1
+                        sums[by * width + bx, k, c] += value
+                        counts[by * width + bx, k, c] += 1
                     else:
-                        key = (by * W + bx, k, c)
+                        key = (by * width + bx, k, c)
                         reasons[key] = max(reasons.get(key, 0), code)
     return sums, counts, reasons
 
@@ -646,3 +653,45 @@ def test_ingest_streams_with_progress_and_bounded_memory(tmp_path):
     # in place. Everything else is per image (its pixels, reason codes and a (beams, K, 3) gather).
     assert peak <= 1.5 * tensor.nbytes + 4 * image_bytes, (peak, tensor.nbytes)
     assert tensor.valid.base is not None                         # a view of the counts, not a copy
+
+
+def serial_ingest(folder, monkeypatch) -> stencil.StencilTensor:
+    """Ingest reading and adding one image at a time in this thread (batches of one image)."""
+    ingest_module = sys.modules["subedit.capture.ingest"]  # the package's name ``ingest`` is the function
+    with monkeypatch.context() as patch:
+        patch.setattr(ingest_module, "MIN_CHUNK_ENTRIES", 1)
+        patch.setattr(ingest_module, "MAX_CHUNK_ENTRIES", 1)
+        return capture.ingest(folder, threads=1)
+
+
+def test_parallel_batched_ingest_equals_serial_reading(tmp_path, monkeypatch):
+    # Shot noise (zeros), a dark frame, a saturation level and pixels that are beams in several
+    # images: every path of the accumulation (fresh rows, repeats, reasons) is taken.
+    material = wax(24, 20, max_radius=2.0, pixel_pitch=0.5)
+    dense = capture.beam_pattern(24, 20, "stride:2")
+    beams = np.concatenate([dense, dense[::3]])
+    capture.generate_capture(material, tmp_path / "cap", beams=beams, noise=capture.NoiseModel(photons=40), seed=3)
+    manifest_path = tmp_path / "cap" / capture.MANIFEST_FILE
+    data = json.loads(manifest_path.read_text())
+    first = capture.read_capture_image(tmp_path / "cap" / data["images"][0]["file"], 24, 20)
+    dark = np.full((20, 24, 3), 0.002, np.float32)
+    textures.write_rgb(tmp_path / "cap" / "dark.exr", dark)
+    data["dark_frame"], data["saturation"] = "dark.exr", float(np.quantile(first[first > 0], 0.99))
+    manifest_path.write_text(json.dumps(data))
+
+    reference = serial_ingest(tmp_path / "cap", monkeypatch)
+    assert reference.invalid_counts["saturated"] > 0 and reference.invalid_counts["non_positive"] > 0
+    repeats = np.bincount(capture.read_manifest(tmp_path / "cap").all_beams() @ [1, 24], minlength=480)
+    assert repeats.max() == 2 and (repeats == 1).any()
+    for threads in (1, 3):
+        tensor = capture.ingest(tmp_path / "cap", threads=threads)
+        # The same additions in the same order per entry: equal bit for bit, not just within rounding.
+        assert np.array_equal(tensor.rd, reference.rd) and np.array_equal(tensor.valid, reference.valid)
+        assert np.array_equal(tensor.zero, reference.zero) and tensor.invalid_counts == reference.invalid_counts
+    # ... and equal to the documented per-sample loop (float32 averaging: a few ulp).
+    images = [capture.read_capture_image(tmp_path / "cap" / im["file"], 24, 20) for im in data["images"]]
+    sums, counts, _ = reference_ingest_images(images, [np.array(im["beams"]) for im in data["images"]], dark,
+                                              reference.offsets, data["saturation"], 24, 20)
+    np.testing.assert_allclose(reference.rd, np.where(counts > 0, sums / np.maximum(counts, 1), 0.0), rtol=2e-6,
+                               atol=1e-9)
+    assert np.array_equal(reference.valid, counts > 0)

@@ -1,15 +1,20 @@
 """Streaming ingest of a capture into the :class:`~subedit.model.stencil.StencilTensor`.
 
-:func:`ingest` streams the images one at a time, ``rd[i, k, c] = Rd(x_i, x_i + d_k)`` over the
-fixed stencil of offsets ``d_k`` with ``|d_k| h <= rs``, plus a validity mask; peak memory is the
-tensor plus about one image.
+:func:`ingest` streams the images, ``rd[i, k, c] = Rd(x_i, x_i + d_k)`` over the fixed stencil of
+offsets ``d_k`` with ``|d_k| h <= rs``, plus a validity mask. A pool of threads decodes the images
+a few ahead of the accumulation (OpenImageIO releases the GIL while it decodes), and the beam
+windows of many images are gathered and added at once, so no Python work is done per image but
+submitting it (docs/design.md section 2.10); peak memory is the tensor plus a few images and one
+batch's windows.
 """
 
 from __future__ import annotations
 
 import math
 import os
-from collections.abc import Callable
+from collections import deque
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
@@ -21,8 +26,13 @@ from .format import MANIFEST_FILE, CaptureManifest, capture_folder, read_capture
 
 #: Ingest counts repeats per entry in one byte: no pixel may be a beam in more images than this.
 MAX_REPEATS = 255
-#: Entries per chunk of ingest's final in-place pass (its temporaries stay near 200 kB).
-FINISH_CHUNK_ENTRIES = 1 << 15
+#: Entries per chunk of ingest's final in-place pass and per accumulation batch: at most this many
+#: (temporaries near 20 MB), at most a sixteenth of the tensor (so they stay small beside it), and at
+#: least :data:`MIN_CHUNK_ENTRIES` (or one image's windows, for a batch).
+MAX_CHUNK_ENTRIES = 1 << 20
+MIN_CHUNK_ENTRIES = 1 << 15
+#: Images each decoding thread works ahead of the accumulation (bounds the decoded images held).
+READ_AHEAD = 2
 # Per-sample reason codes; a higher code wins when an entry is invalid in every repeat, so the
 # reason an entry is counted under does not depend on the order of the images.
 VALID, NON_POSITIVE, SATURATED, NON_FINITE = 0, 1, 2, 3
@@ -43,10 +53,11 @@ def exit_pixels(beams: np.ndarray, offsets: np.ndarray, width: int, height: int
 
 def classify_samples(raw: np.ndarray, dark: np.ndarray | None, saturation: float | None
                      ) -> tuple[np.ndarray, np.ndarray]:
-    """Dark-subtracted values and per-sample reason codes (0 valid) of one ``(H, W, 3)`` image, both ``(H W, 3)``.
+    """Dark-subtracted values and per-sample reason codes (0 valid) of ``(..., 3)`` samples, both ``(N, 3)``.
 
-    Saturation is judged on the stored value, before the dark frame is subtracted (the sensor
-    clips what it records); a non-finite value wins over saturation, saturation over ``<= 0``.
+    ``raw`` is an ``(H, W, 3)`` image or samples gathered from images, ``dark`` the matching dark
+    samples. Saturation is judged on the stored value, before the dark frame is subtracted (the
+    sensor clips what it records); a non-finite value wins over saturation, saturation over ``<= 0``.
     """
     values = raw if dark is None else raw - dark
     codes = np.zeros(values.shape, dtype=np.uint8)
@@ -58,44 +69,164 @@ def classify_samples(raw: np.ndarray, dark: np.ndarray | None, saturation: float
     return values.reshape(-1, 3), codes.reshape(-1, 3)
 
 
-def _accumulate(rd: np.ndarray, counts: np.ndarray, beams: np.ndarray, offsets: np.ndarray, width: int,
-                height: int, values: np.ndarray, codes: np.ndarray) -> None:
-    """Add one image's beam windows into the running sums ``rd`` and valid-sample ``counts``.
+def encode_samples(raw: np.ndarray, dark: np.ndarray | None, saturation: float | None) -> np.ndarray:
+    """Samples ``(..., 3)`` as one float32 array: the dark-subtracted value where valid (> 0), else ``-code``.
+
+    The codes and their precedence are :func:`classify_samples`'s; carrying them in the value
+    itself lets ingest gather and add one array instead of two.
+    """
+    values = raw if dark is None else raw - dark
+    with np.errstate(invalid="ignore"):
+        out = np.where(values > 0, values, np.float32(-NON_POSITIVE)).astype(np.float32, copy=False)
+        if saturation is not None:
+            out[raw >= saturation] = -SATURATED
+    out[~np.isfinite(values)] = -NON_FINITE
+    return out
+
+
+def _add_windows(rd: np.ndarray, counts: np.ndarray, rows: np.ndarray, g: np.ndarray, fresh: bool) -> None:
+    """Add encoded beam windows ``g`` ``(B, K, 3)`` (:func:`encode_samples`, 0 outside) into ``rd`` and ``counts``.
 
     While an entry has no valid sample yet its ``rd`` holds ``-code`` of the strongest reason
     seen so far (valid samples are > 0), so no separate reason array is needed; the first valid
-    sample overwrites it. Beams of one image are distinct pixels, so ``rows`` has no repeats.
+    sample overwrites it. ``rows`` must have no repeats (the caller splits repeats into rounds);
+    ``fresh`` says that none of them has been written yet.
     """
-    rows, exits, inside = exit_pixels(beams, offsets, width, height)
-    v, c = values[exits], codes[exits]
-    good = inside[..., None] & (c == VALID)
-    bad = inside[..., None] & (c != VALID)
+    good = g > 0
+    if fresh:
+        # No sample yet in these rows (the usual case: each pixel is a beam in one image): no
+        # read-back of the sums, the first sample or its reason code is written as it is.
+        rd[rows] = g
+        counts[rows] = good
+        return
     acc, n = rd[rows], counts[rows]
     first = n == 0
-    acc = np.where(good, np.where(first, v, acc + v), acc)
-    acc = np.where(bad & first, -np.maximum(c, -acc), acc)
+    # A first invalid sample keeps the stronger reason (the more negative code; 0 outside changes nothing).
+    acc = np.where(good, np.where(first, g, acc + g), np.where(first, np.minimum(g, acc), acc))
     rd[rows] = acc
     counts[rows] = n + good
 
 
-def _finish(rd: np.ndarray, counts: np.ndarray, zero: np.ndarray) -> np.ndarray:
+def repeat_rounds(rows: np.ndarray) -> list[np.ndarray]:
+    """Indices of ``rows`` split into rounds without repeats: round ``r`` holds each row's ``r``-th occurrence.
+
+    Occurrences keep their order, so a pixel that is a beam in several images of a batch is added
+    image after image, exactly as one image at a time would (the same float sums, bit for bit).
+    """
+    order = np.argsort(rows, kind="stable")
+    ranked = rows[order]
+    starts = np.flatnonzero(np.r_[True, ranked[1:] != ranked[:-1]])
+    rank = np.empty(len(rows), dtype=np.intp)
+    rank[order] = np.arange(len(rows)) - np.repeat(starts, np.diff(np.r_[starts, len(rows)]))
+    if len(rows) == 0 or rank.max() == 0:
+        return [np.arange(len(rows))]
+    return [np.flatnonzero(rank == r) for r in range(int(rank.max()) + 1)]
+
+
+def _accumulate(rd: np.ndarray, counts: np.ndarray, seen: np.ndarray, beams: np.ndarray, image_of: np.ndarray,
+                images: np.ndarray, dark: np.ndarray | None, saturation: float | None, offsets: np.ndarray,
+                width: int, height: int) -> None:
+    """Add the beam windows of a batch of images ``(B, H W, 3)`` into the running sums, all at once.
+
+    ``beams`` ``(N, 2)`` are the batch's beams in image order and ``image_of`` ``(N,)`` the batch
+    image each lies in: one gather of every window's exit pixels, one classification, and one
+    masked update per round of :func:`repeat_rounds` (one round unless a pixel is a beam in two
+    images of the batch). ``seen`` ``(m,)`` marks the rows written so far, and is updated.
+    """
+    rows, exits, inside = exit_pixels(beams, offsets, width, height)
+    # One more pixel per image holds 0: exits outside the sample read it, so no mask is applied.
+    pixels = images.shape[1] + 1
+    encoded = np.zeros((len(images), pixels, images.shape[2]), dtype=np.float32)
+    encoded[:, :-1] = encode_samples(images, dark, saturation)
+    flat = np.where(inside, exits, pixels - 1)
+    flat += (image_of * pixels)[:, None]
+    g = encoded.reshape(-1, images.shape[2])[flat]                                   # (N, K, 3)
+    del encoded, flat
+    for chosen in repeat_rounds(rows):
+        picked = rows[chosen]
+        _add_windows(rd, counts, picked, g[chosen], fresh=not seen[picked].any())
+        seen[picked] = True
+
+
+def _finish(rd: np.ndarray, counts: np.ndarray, zero: np.ndarray, repeats: bool = True) -> np.ndarray:
     """Turn sums into averages and reason codes into zeros, in place, in chunks; return reason tallies.
 
-    ``zero`` is set where every sample of an entry was ``<= 0`` (a measurement of no signal).
+    ``zero`` is set where every sample of an entry was ``<= 0`` (a measurement of no signal). An
+    entry with a valid sample has a positive sum, so a code ``-c`` can only be an entry without one;
+    ``repeats=False`` (no pixel a beam twice) skips the division.
     """
     tallies = np.zeros(NON_FINITE + 1, dtype=np.int64)
     per_row = rd.shape[1] * rd.shape[2]
-    step = max(1, FINISH_CHUNK_ENTRIES // max(per_row, 1))
+    step = max(1, chunk_entries(rd.size) // max(per_row, 1))
     for start in range(0, len(rd), step):
         r, n = rd[start:start + step], counts[start:start + step]
-        empty = n == 0
-        zero[start:start + step] = empty & (r == -NON_POSITIVE)
-        codes = r[empty]
-        np.negative(codes, out=codes)
-        tallies += np.bincount(codes.astype(np.uint8), minlength=len(tallies))
-        np.copyto(r, 0.0, where=empty)
-        np.divide(r, n, out=r, where=n > 1)
+        z = zero[start:start + step]
+        np.equal(r, -NON_POSITIVE, out=z)
+        coded = [int(np.count_nonzero(z)), int(np.count_nonzero(r == -SATURATED)),
+                 int(np.count_nonzero(r == -NON_FINITE))]
+        tallies[[NON_POSITIVE, SATURATED, NON_FINITE]] += coded
+        tallies[VALID] += n.size - int(np.count_nonzero(n)) - sum(coded)   # never written: outside the sample
+        np.maximum(r, 0.0, out=r)
+        if repeats:
+            np.divide(r, n, out=r, where=n > 1)
     return tallies
+
+
+def chunk_entries(tensor_entries: int) -> int:
+    """Entries per batch or chunk for a tensor of ``tensor_entries`` (see :data:`MAX_CHUNK_ENTRIES`)."""
+    return max(MIN_CHUNK_ENTRIES, min(MAX_CHUNK_ENTRIES, tensor_entries // 16))
+
+
+def read_images(manifest: CaptureManifest, threads: int | None = None) -> Iterator[np.ndarray]:
+    """The capture's images ``(H, W, 3)`` in manifest order, decoded by ``threads`` threads a few images ahead.
+
+    ``threads`` defaults to the machine's cores; 1 decodes in this thread. A read error is raised
+    here, for the image it names, in manifest order.
+    """
+    folder, width, height = capture_folder(manifest), manifest.width, manifest.height
+    paths = [folder / image.file for image in manifest.images]
+    threads = max(1, os.cpu_count() or 1) if threads is None else max(1, int(threads))
+    if threads == 1:
+        yield from (read_capture_image(path, width, height) for path in paths)
+        return
+    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="subedit-ingest") as pool:
+        pending: deque = deque()
+        upcoming = iter(paths)
+        try:
+            for path in upcoming:
+                pending.append(pool.submit(read_capture_image, path, width, height))
+                if len(pending) >= threads * READ_AHEAD:
+                    break
+            while pending:
+                raw = pending.popleft().result()
+                path = next(upcoming, None)
+                if path is not None:
+                    pending.append(pool.submit(read_capture_image, path, width, height))
+                yield raw
+        finally:
+            for future in pending:
+                future.cancel()
+
+
+def _batches(manifest: CaptureManifest, max_beams: int, threads: int | None, progress: Progress | None
+             ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """``(beams, image_of, images (B, H W, 3))``: whole images, about ``max_beams`` beams a batch.
+
+    ``progress(done, total)`` is called as each image is decoded, before its batch is added.
+    """
+    held: list[np.ndarray] = []
+    beams: list[np.ndarray] = []
+    count = 0
+    for j, raw in enumerate(read_images(manifest, threads)):
+        held.append(raw.reshape(-1, raw.shape[-1]))
+        beams.append(manifest.images[j].beams)
+        count += len(beams[-1])
+        if progress is not None:
+            progress(j + 1, len(manifest.images))
+        if count >= max_beams or j + 1 == len(manifest.images):
+            image_of = np.repeat(np.arange(len(beams)), [len(b) for b in beams])
+            yield np.concatenate(beams), image_of, np.stack(held)
+            held, beams, count = [], [], 0
 
 
 def _counts_to_mask(counts: np.ndarray) -> np.ndarray:
@@ -124,13 +255,17 @@ def tally_invalid(tallies: np.ndarray, captured: np.ndarray, num_offsets: int) -
             "not_captured": not_captured}
 
 
-def ingest(capture: str | os.PathLike | CaptureManifest, progress: Progress | None = None) -> StencilTensor:
-    """Stream a capture's images into a :class:`StencilTensor`; ``progress(done, total)`` after each image.
+def ingest(capture: str | os.PathLike | CaptureManifest, progress: Progress | None = None,
+           threads: int | None = None) -> StencilTensor:
+    """Stream a capture's images into a :class:`StencilTensor`; ``progress(done, total)`` as images are read.
 
     ``rd[i, k]`` is the value at exit pixel ``x_i + d_k`` (minus the dark frame) in the images
-    where pixel ``i`` is a beam, averaged over those where the sample is valid. Peak memory is
-    the tensor (float32 sums plus one byte of count per entry, which becomes the mask in place, and
-    one byte per entry of the ``zero`` mask: entries measured as ``<= 0``) plus about one image.
+    where pixel ``i`` is a beam, averaged over those where the sample is valid. ``threads``
+    decode the images (default: the machine's cores; the result does not depend on it). Peak
+    memory is the tensor (float32 sums plus one byte of count per entry, which becomes the mask in
+    place, and one byte per entry of the ``zero`` mask: entries measured as ``<= 0``) plus a few
+    images and one batch of windows (at most a sixteenth of the tensor's entries, see
+    :func:`chunk_entries`).
     """
     manifest = capture if isinstance(capture, CaptureManifest) else read_manifest(capture)
     folder = capture_folder(manifest)
@@ -140,20 +275,20 @@ def ingest(capture: str | os.PathLike | CaptureManifest, progress: Progress | No
     limits.check_allocation(manifest.num_points * (math.pi * (rs / pitch + 1) ** 2) * len(CHANNELS) * 5,
                             f"{folder / MANIFEST_FILE}: the stencil tensor of {width}x{height} points within {rs:g} mm")
     offsets = stencil_offsets(rs, pitch)
-    captured = _coverage(manifest) > 0
+    coverage = _coverage(manifest)
+    captured = coverage > 0
     dark = read_dark_frame(manifest)
     rd = np.zeros((manifest.num_points, len(offsets), len(CHANNELS)), dtype=np.float32)
     counts = np.zeros(rd.shape, dtype=np.uint8)
-    for j, image in enumerate(manifest.images):
-        raw = read_capture_image(folder / image.file, width, height)
-        values, codes = classify_samples(raw, dark, manifest.saturation)
-        del raw
-        _accumulate(rd, counts, image.beams, offsets, width, height, values, codes)
-        del values, codes
-        if progress is not None:
-            progress(j + 1, len(manifest.images))
+    dark_samples = None if dark is None else dark.reshape(-1, dark.shape[-1])
+    seen = np.zeros(manifest.num_points, dtype=bool)
+    max_beams = max(1, chunk_entries(rd.size) // (len(offsets) * len(CHANNELS)))
+    for beams, image_of, images in _batches(manifest, max_beams, threads, progress):
+        _accumulate(rd, counts, seen, beams, image_of, images, dark_samples, manifest.saturation, offsets, width,
+                    height)
+        del images
     zero = np.zeros(rd.shape, dtype=bool)
-    tallies = _finish(rd, counts, zero)
+    tallies = _finish(rd, counts, zero, repeats=bool(coverage.max(initial=0) > 1))
     return StencilTensor(width=width, height=height, pixel_pitch_mm=pitch, max_radius_mm=rs, offsets=offsets,
                          radii_mm=stencil_radii(offsets, rs, pitch), rd=rd, valid=_counts_to_mask(counts),
                          captured=captured, invalid_counts=tally_invalid(tallies, captured, len(offsets)), zero=zero)
