@@ -51,6 +51,21 @@ def exit_pixels(beams: np.ndarray, offsets: np.ndarray, width: int, height: int
     return rows, exits, inside
 
 
+def window_pixels(beams: np.ndarray, offsets: np.ndarray, width: int, height: int, sentinel: int) -> np.ndarray:
+    """Flat exit pixels ``(B, K)`` of the beams' windows, ``sentinel`` where an exit leaves the sample.
+
+    :func:`exit_pixels` in fewer passes: whether ``x + dx`` and ``y + dy`` are inside depends on
+    the beam's column and row alone, so two small tables give the mask.
+    """
+    dtype = np.int32 if max(sentinel, width * height) < 2**31 else np.int64
+    dx, dy = offsets[:, 0].astype(np.int64), offsets[:, 1].astype(np.int64)
+    inside_x = (np.arange(width)[:, None] + dx >= 0) & (np.arange(width)[:, None] + dx < width)      # (W, K)
+    inside_y = (np.arange(height)[:, None] + dy >= 0) & (np.arange(height)[:, None] + dy < height)   # (H, K)
+    inside = inside_x[beams[:, 0]] & inside_y[beams[:, 1]]
+    rows = (beams[:, 1].astype(np.int64) * width + beams[:, 0]).astype(dtype)
+    return np.where(inside, rows[:, None] + (dy * width + dx).astype(dtype), dtype(sentinel))
+
+
 def classify_samples(raw: np.ndarray, dark: np.ndarray | None, saturation: float | None
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Dark-subtracted values and per-sample reason codes (0 valid) of ``(..., 3)`` samples, both ``(N, 3)``.
@@ -133,13 +148,15 @@ def _accumulate(rd: np.ndarray, counts: np.ndarray, seen: np.ndarray, beams: np.
     masked update per round of :func:`repeat_rounds` (one round unless a pixel is a beam in two
     images of the batch). ``seen`` ``(m,)`` marks the rows written so far, and is updated.
     """
-    rows, exits, inside = exit_pixels(beams, offsets, width, height)
+    rows = beams[:, 1].astype(np.intp) * width + beams[:, 0]
     # One more pixel per image holds 0: exits outside the sample read it, so no mask is applied.
     pixels = images.shape[1] + 1
     encoded = np.zeros((len(images), pixels, images.shape[2]), dtype=np.float32)
     encoded[:, :-1] = encode_samples(images, dark, saturation)
-    flat = np.where(inside, exits, pixels - 1)
-    flat += (image_of * pixels)[:, None]
+    flat = window_pixels(beams, offsets, width, height, sentinel=pixels - 1)
+    if len(images) * pixels >= 2**31:
+        flat = flat.astype(np.int64)
+    flat += (image_of * pixels).astype(flat.dtype)[:, None]
     g = encoded.reshape(-1, images.shape[2])[flat]                                   # (N, K, 3)
     del encoded, flat
     for chosen in repeat_rounds(rows):
