@@ -268,12 +268,31 @@ def noise_floor(tensor: StencilTensor) -> np.ndarray:
     model (docs/design.md section 2.8). It is at least 1e-7 of the largest value (float32's
     resolution of the peak), so noise-free data do not give a floor of zero.
     """
-    floors = np.ones(3)
-    for c in range(3):
-        values = tensor.rd[..., c][tensor.valid[..., c]]
-        if values.size:
-            floors[c] = max(float(values.min()), 1e-7 * float(values.max()))
-    return floors
+    rd = tensor.rd.reshape(-1, 3)
+    valid = tensor.valid.reshape(-1, 3)
+    # One pass each over the tensor (min and max are exact, whatever the order).
+    low = np.min(rd, axis=0, where=valid, initial=np.inf).astype(np.float64)
+    high = np.max(rd, axis=0, where=valid, initial=-np.inf).astype(np.float64)
+    return np.where(np.isfinite(low), np.maximum(low, 1e-7 * high), 1.0)
+
+
+def at_floor_fraction(rd: np.ndarray, observed: np.ndarray, floor: np.ndarray) -> float:
+    """Fraction of the ``observed`` pairs whose ``rd`` is at or below the noise ``floor`` (per channel, +1e-6)."""
+    exact = np.asarray(floor, np.float64) * (1 + 1e-6)
+    # For float32 rd, rd <= exact holds exactly when rd <= the largest float32 not above exact: comparing
+    # in float32 gives the same count without a float64 copy of the tensor.
+    limit = exact.astype(np.float32)
+    limit = np.where(limit.astype(np.float64) > exact, np.nextafter(limit, np.float32(-np.inf)), limit)
+    at = np.count_nonzero(observed & (rd <= limit.astype(np.float32)))
+    return float(at / max(np.count_nonzero(observed), 1))
+
+
+def log_targets(tensor: StencilTensor) -> np.ndarray:
+    """``y = 2 ln Rd`` over the valid pairs, 0 elsewhere, float32 ``(m, K, 3)`` (section 2.4), in two passes."""
+    y = np.zeros(tensor.rd.shape, dtype=np.float32)
+    np.log(tensor.rd, out=y, where=tensor.valid)
+    y *= np.float32(2.0)
+    return y
 
 
 def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
@@ -289,8 +308,8 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     # Zeros are measurements: the errors count them whatever the objective; only poisson fits them.
     measurements = tensor.observed()
     observed = measurements if options.weights == "poisson" else valid
-    rd = np.where(measurements, tensor.rd, 0.0).astype(np.float32)
-    y = np.where(valid, 2.0 * np.log(np.where(valid, tensor.rd, 1.0)), 0.0).astype(np.float32)
+    rd = np.where(measurements, tensor.rd, np.float32(0.0)).astype(np.float32, copy=False)
+    y = log_targets(tensor)
     # The first solve is the log-domain least squares on the positive pairs; poisson refines it.
     omega = pair_weights(tensor, "uniform" if options.weights == "poisson" else options.weights)
     stencil = solver.build_stencil(tensor.offsets, tensor.radii_mm, rs, n)
@@ -302,6 +321,8 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     system = solver.NormalSystem(y, omega, stencil, tensor.width, tensor.height, options.lam, options.device,
                                  mean_weight=1.0)
     forward = solver.ForwardModel(system, rd, measurements, node_r, node_w)
+    # The pairs the support counts (poisson: every measurement, else the valid ones), on the device once.
+    observed_device = forward.observed if options.weights == "poisson" else forward.upload_mask(valid)
     x0 = system.local_estimate()
     solver.wp.synchronize_device(system.device)
     setup = time.perf_counter() - start
@@ -324,21 +345,25 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     iterations, history, seconds = result.iterations, list(result.history), setup + result.seconds
 
     min_pairs = options.min_pairs if options.min_pairs is not None else n + 1
-    supported = (pair_support(tensor, observed) >= min_pairs).all(axis=1)
+    supported = (forward.point_support(observed_device) >= min_pairs).all(axis=1)
     measured = supported & tensor.captured
     outer = 0
     refine = options.forward == "pixel" or options.weights == "poisson"
     unmeasured = ~tensor.captured
+    # Each step's albedos are the next step's "before" (computed once), over the measured points only.
+    before = _albedo(x, measured, rs) if refine and options.outer_iters > 0 else None
     while refine and outer < options.outer_iters:
-        before = profile.albedo(x.transpose(0, 2, 1), rs)
-        forward.retarget(_device(x, system), options.weights, floor, local=local)
-        step, result = solve_step(_device(x, system), relative_to_start=True)
+        x_device = _device(x, system)  # one upload: the targets' linearisation point and the solve's start
+        forward.retarget(x_device, options.weights, floor, local=local)
+        step, result = solve_step(x_device, relative_to_start=True)
         # A trust region: no knot moves by more than a factor e per step (the fixed point is unchanged).
         x, outer = x + np.clip(step - x, -MAX_STEP, MAX_STEP), outer + 1
         iterations, seconds = iterations + result.iterations, seconds + result.seconds
         history.extend(result.history)
-        change = np.abs(profile.albedo(x.transpose(0, 2, 1), rs) / np.maximum(before, 1e-30) - 1.0)
-        if measured.any() and np.nanmax(change[measured]) <= OUTER_TOL:
+        after = _albedo(x, measured, rs)
+        change = np.abs(after / np.maximum(before, 1e-30) - 1.0)
+        before = after
+        if measured.any() and np.nanmax(change) <= OUTER_TOL:
             break
 
     support = knot_support(system, forward.observed if options.weights == "poisson" else None)
@@ -358,8 +383,7 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     if min(tensor.width, tensor.height) < span:
         notes.append(f"the sample ({tensor.width}x{tensor.height} px) is narrower than 2 rs = {span:.0f} px: "
                      "profiles at the largest radii rest on few pairs; consider a smaller fit radius rs")
-    at_floor = observed & (rd <= floor * (1 + 1e-6))
-    floor_fraction = float(at_floor.sum() / max(observed.sum(), 1))
+    floor_fraction = at_floor_fraction(rd, observed, floor)
     if floor_fraction > FLOOR_WARNING_FRACTION:
         notes.append(f"{100 * floor_fraction:.0f} % of the measured pairs are at the capture's noise floor (zero or "
                      "one count): the profiles' tails rest on the noise model; more photons per beam or a smaller "
@@ -374,6 +398,11 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
                      measured=int(measured.sum()), interpolated=int(unmeasured.sum()), filled_error=filled_error,
                      outer_iterations=outer, noise_floor=tuple(float(f) for f in floor),
                      floor_fraction=floor_fraction)
+
+
+def _albedo(x: np.ndarray, points: np.ndarray, max_radius: float) -> np.ndarray:
+    """Albedos ``(p, 3)`` of the knots ``x`` ``(m, n + 1, 3)`` at the ``points`` mask, from a contiguous copy."""
+    return profile.albedo(np.ascontiguousarray(x[points].transpose(0, 2, 1)), max_radius)
 
 
 def _device(x: np.ndarray, system: solver.NormalSystem):

@@ -699,6 +699,23 @@ def model_error(model: wp.array2d(dtype=wp.vec3), rd: wp.array2d(dtype=wp.vec3),
     err[i] = wp.where(den > 0.0, wp.sqrt(num / wp.max(den, 1.0e-30)), -1.0)
 
 
+@wp.kernel
+def point_support(observed: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int32), zero: int, width: int,
+                  height: int, out: wp.array(dtype=wp.vec3)):
+    """Pairs each point takes part in, as entry (i, k) or as exit (i - d_k, k), per channel; the self pair once."""
+    i = wp.tid()
+    px = i % width
+    py = i // width
+    acc = wp.vec3(0.0)
+    for k in range(offsets.shape[0]):
+        acc = acc + observed[i, k]
+        if k != zero:
+            p = neighbour(px, py, -offsets[k, 0], -offsets[k, 1], width, height)
+            if p >= 0:
+                acc = acc + observed[p, k]
+    out[i] = acc
+
+
 class ForwardModel:
     """What a capture pixel measures, on the system's device: the pixel-area mean of ``Rd`` (section 2.8).
 
@@ -723,6 +740,21 @@ class ForwardModel:
         self._dots = _Dots(system.pairs.size, dev)
         count = self._dots_host(self.observed, self.observed)
         self._count = np.maximum(count, 1.0)
+
+    def upload_mask(self, mask: np.ndarray) -> wp.array:
+        """A boolean ``(m, K, 3)`` mask as a 0/1 device array over the pairs."""
+        return wp.array(np.ascontiguousarray(mask, np.float32), dtype=wp.vec3, device=self.device)
+
+    def point_support(self, mask: wp.array | None = None) -> np.ndarray:
+        """Pairs of ``mask`` (default :attr:`observed`) each point takes part in, as entry or exit: ``(m, 3)`` int64.
+
+        Counts are sums of 0/1 in float32, exact below 2^24 (a point has at most 2 K pairs).
+        """
+        s = self.system
+        out = wp.zeros(s.shape[0], dtype=wp.vec3, device=self.device)
+        wp.launch(point_support, dim=s.shape[0], device=self.device, inputs=[
+            self.observed if mask is None else mask, s.offsets, s.stencil.zero, s.width, s.height, out])
+        return np.rint(out.numpy()).astype(np.int64)
 
     def _dots_host(self, a: wp.array, b: wp.array) -> np.ndarray:
         self._dots(a, b, 3)
