@@ -13,13 +13,17 @@ Sub-commands (each prints tables, writes ``NAME.json`` and charts into ``--out``
 * ``stability``: error against log-normal noise and against missing pairs, with and without the
   regulariser, on in-model captures; error maps of the blocking-wall and jade samples
   (``stability.png``, ``error_blocking_wall.png``, ``error_jade.png``).
-* ``all``: everything at the given scale.
+* ``stages``: the whole fit of one capture, stage by stage (read, ingest, prep, solve, post, write,
+  folder to layer) and the ``subedit fit`` command's wall time (``stages_NAME_W.json`` and ``.png``;
+  ``benchmarks/fitbench/stages.py``, issue 16).
+* ``all``: everything at the given scale (not ``stages``).
 
 Examples (the defaults, scale 1.0 and 4000 photons, are sized for a GPU)::
 
     python benchmarks/fit.py table1 --materials yellow-wax,two-material --scale 0.25 --photons 500
     python benchmarks/fit.py speed --scale 0.3
     python benchmarks/fit.py all --device cuda
+    python benchmarks/fit.py stages --material jade --device cuda --photons 1000
 
 Timings use ``time.perf_counter``; Warp kernels are compiled and loaded by a tiny warm-up fit
 and simulation before anything is timed. Nothing here imports USD (GPU nodes have no usd-core);

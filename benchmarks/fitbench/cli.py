@@ -15,8 +15,9 @@ from subedit.simulate import volumes
 from .albedo import PHOTON_COUNTS, PITCHES, run_albedo
 from .common import Context, warm_up
 from .report import save_json
-from .speed import ITERATION_CAPS, SEGMENT_SWEEP, run_speed
+from .speed import ITERATION_CAPS, SEGMENT_SWEEP, run_speed, speed_capture
 from .stability import MISSING_FRACTIONS, MISSING_SIGMA, NOISE_SIGMAS, run_stability
+from .stages import given_capture, run_stages
 from .table1 import PAPER_MATERIALS, SYNTHETIC_MATERIALS, run_table1
 
 
@@ -71,6 +72,16 @@ def add_speed(parser: argparse.ArgumentParser) -> None:
                         help="segments of sweep (a) (4,8,12,16,24,32)")
 
 
+def add_stages(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--in-model", action="store_true", help="generate the capture in-model from an analytic "
+                        "material (shot noise of --photons) instead of simulating it")
+    parser.add_argument("--capture", type=Path, help="time this existing capture folder instead")
+    parser.add_argument("--repeats", type=int, default=2, help="staged runs; the fastest is reported (default 2)")
+    parser.add_argument("--no-command", dest="run_command", action="store_false",
+                        help="skip timing the `subedit fit` command in a child process")
+    parser.add_argument("--goal", type=float, help="the goal in seconds, drawn on the chart")
+
+
 def add_stability(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sigmas", type=number_list, default=list(NOISE_SIGMAS),
                         help="log-normal noise levels (0,0.01,0.02,0.05,0.1,0.2)")
@@ -93,6 +104,7 @@ def parse_args(argv: Sequence[str] | None = None, description: str | None = None
     parser = argparse.ArgumentParser(description=description)
     sub = parser.add_subparsers(dest="command", required=True)
     commands = {"table1": (add_table1,), "speed": (add_material, add_speed), "stability": (add_material, add_stability),
+                "stages": (add_material, add_stages),
                 "albedo": (add_albedo,),
                 "all": (add_table1, add_material, add_speed, add_stability)}
     for name, adders in commands.items():
@@ -118,6 +130,11 @@ def main(argv: Sequence[str] | None = None, description: str | None = None) -> i
         if args.command in ("speed", "all"):
             save_json(ctx, "speed", run_speed(ctx, args.material, args.scale, args.photons, args.in_model,
                                               args.lsqr_scale, args.caps, args.segment_list))
+        if args.command == "stages":
+            cap = given_capture(args.capture) if args.capture else speed_capture(
+                ctx, args.material, args.scale, args.photons, args.in_model)
+            save_json(ctx, f"stages_{cap.name}_{cap.width}", run_stages(ctx, cap, args.segments, args.repeats,
+                                                                         args.run_command, args.goal))
         if args.command == "albedo":
             save_json(ctx, "albedo", run_albedo(ctx, args.pitches, args.photon_counts, args.photons, args.pitch,
                                                 args.max_radius, args.windows, args.segments))

@@ -1,0 +1,161 @@
+"""The whole fit, stage by stage (issue 16): from the capture folder to the written layer, and the
+``subedit fit`` command's own wall time, on one capture.
+
+Stages, as the issue names them: ``read`` (only decoding the capture's images, serially and with a
+pool of threads: the floor ingest is measured against), ``ingest``, ``prep`` (host or device
+preparation of the targets and weights), ``solve`` (device set-up and PCG, every outer step), ``post``
+(everything else in :func:`subedit.fit.fit_tensor`: the outer steps' retargeting, tails, filling,
+re-parameterisation and both error evaluations), ``write`` (the USD layer and its EXR textures, as
+``subedit fit`` writes them) and ``total`` (folder to layer, in this process, kernels compiled). The
+command is run as a child process (``python -m subedit_tools.main fit ... --json``) and its wall time
+reported with and without the interpreter's start (the wall time of ``subedit fit --help``).
+
+Only library calls that existed before issue 16 are used, so the same script measures the code
+before the change (run it with that checkout's ``python`` on ``PYTHONPATH``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from subedit import capture, fit
+
+from .common import Capture, Context, fit_tensor_timed, log
+from .report import print_table, pyplot, save_figure
+
+STAGES = ("ingest", "prep", "solve", "post", "write")
+REPO = Path(__file__).resolve().parents[2]
+
+
+def read_only(folder: Path) -> dict:
+    """Seconds to decode every image of the capture: in this thread, and with a pool of the machine's cores."""
+    manifest = capture.read_manifest(folder)
+    paths = [folder / image.file for image in manifest.images]
+    read = lambda path: capture.read_capture_image(path, manifest.width, manifest.height)  # noqa: E731
+    start = time.perf_counter()
+    for path in paths:
+        read(path)
+    serial = time.perf_counter() - start
+    start = time.perf_counter()
+    with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
+        for _ in pool.map(read, paths):
+            pass
+    return {"images": len(paths), "read_serial_seconds": serial, "read_pool_seconds": time.perf_counter() - start}
+
+
+def staged_fit(folder: Path, layer: Path, device: str, segments: int) -> dict:
+    """Ingest, fit and write ``folder`` as ``subedit fit`` does, timing each stage."""
+    from subedit.io import colour
+    from subedit.usd import material_io
+
+    config = colour.resolve_config()
+    begin = time.perf_counter()
+    manifest = capture.read_manifest(folder)
+    tensor = capture.ingest(manifest)
+    ingest = time.perf_counter() - begin
+    options = fit.FitOptions(segments=segments, device=device, ior=manifest.ior)
+    result, post = fit_tensor_timed(tensor, options)
+    del tensor
+    start = time.perf_counter()
+    layer.parent.mkdir(parents=True, exist_ok=True)
+    material_io.write_material(result.material, layer, error_map=result.error_map, config=config, force=True)
+    write = time.perf_counter() - start
+    return {"ingest": ingest, "prep": result.prep_seconds, "solve": result.seconds, "post": post, "write": write,
+            "total": time.perf_counter() - begin, "iterations": result.iterations,
+            "outer_iterations": result.outer_iterations, "error": result.error, "model_error": result.model_error}
+
+
+def tools_path() -> list[str]:
+    """``PYTHONPATH`` entries for a child that runs ``subedit_tools`` (the installed one, else ``tools/`` here)."""
+    paths = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+    try:
+        import subedit_tools  # noqa: F401
+        return paths
+    except ImportError:
+        link = Path(tempfile.mkdtemp(prefix="subedit-tools-")) / "subedit_tools"
+        link.symlink_to(REPO / "tools", target_is_directory=True)
+        return [str(link.parent), str(REPO / "python"), *paths]
+
+
+def command_wall(folder: Path, layer: Path, device: str, segments: int) -> dict:
+    """Wall time of the ``subedit fit`` command in a child process, its ``--json`` figures, and the start alone."""
+    layer.parent.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(tools_path())}
+    base = [sys.executable, "-m", "subedit_tools.main", "fit"]
+    start = time.perf_counter()
+    subprocess.run([*base, "--help"], env=env, check=True, capture_output=True)
+    startup = time.perf_counter() - start
+    start = time.perf_counter()
+    done = subprocess.run([*base, str(folder), "-o", str(layer), "--device", device, "--segments", str(segments),
+                           "--force", "--json"], env=env, check=True, capture_output=True, text=True)
+    wall = time.perf_counter() - start
+    figures = json.loads(done.stdout[done.stdout.index("{"):])
+    return {"command_seconds": wall, "startup_seconds": startup, "command_less_startup_seconds": wall - startup,
+            "command_ingest_seconds": figures.get("ingest_seconds"), "command_solve_seconds": figures.get("seconds"),
+            "command_prep_seconds": figures.get("prep_seconds"), "command_write_seconds": figures.get("output_seconds")}
+
+
+def stages_chart(path: Path, rows: list[dict], title: str) -> Path:
+    """One horizontal bar per capture, split into the stages, with the command's wall time beside it."""
+    plt = pyplot()
+    fig, ax = plt.subplots(figsize=(10, 1.6 + 0.9 * len(rows)), layout="constrained")
+    labels = [r["label"] for r in rows]
+    left = np.zeros(len(rows))
+    for stage, colour in zip(STAGES, ("tab:blue", "tab:orange", "tab:red", "tab:purple", "tab:green"), strict=True):
+        widths = np.array([r[stage] for r in rows])
+        ax.barh(labels, widths, left=left, color=colour, label=stage)
+        left += widths
+    for j, r in enumerate(rows):
+        if r.get("command_seconds") is not None:
+            ax.plot([r["command_less_startup_seconds"]], [j], "k|", markersize=22,
+                    label="subedit fit (less start-up)" if j == 0 else None)
+        if r.get("goal_seconds"):
+            ax.plot([r["goal_seconds"]], [j], "rv", label="goal" if j == 0 else None)
+    ax.set_xlabel("seconds (folder to written layer)")
+    ax.set_title(title)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    return save_figure(fig, path)
+
+
+def run_stages(ctx: Context, cap: Capture, segments: int, repeats: int, command: bool,
+               goal: float | None = None) -> dict:
+    """Time the stages ``repeats`` times (the fastest total is kept) and the command once; print and chart."""
+    log(f"stages of the fit of {cap.name} {cap.width}x{cap.height} on {ctx.device_name}")
+    reads = read_only(cap.folder)
+    runs = []
+    for j in range(max(1, repeats)):
+        runs.append(staged_fit(cap.folder, ctx.folder(f"stages-{j}.fit") / "material.usda", ctx.device, segments))
+    best = min(runs, key=lambda r: r["total"])
+    row = {"label": f"{cap.name} {cap.width}x{cap.height}", **best, **reads,
+           "ingest_over_read_pool": best["ingest"] / max(reads["read_pool_seconds"], 1e-9), "goal_seconds": goal,
+           "runs": runs, "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None}
+    if command:
+        row.update(command_wall(cap.folder, ctx.folder("stages-command.fit") / "material.usda", ctx.device,
+                                segments))
+    print_table(f"the fit, stage by stage: {row['label']} (n = {segments}), {ctx.device_name}, best of {len(runs)}",
+                ("read 1 s", "read pool s", *(f"{s} s" for s in STAGES), "total s", "ingest/read", "command s",
+                 "less start s", "outer", "iters"),
+                [[reads["read_serial_seconds"], reads["read_pool_seconds"], *(best[s] for s in STAGES), best["total"],
+                  row["ingest_over_read_pool"], row.get("command_seconds"), row.get("command_less_startup_seconds"),
+                  best["outer_iterations"], best["iterations"]]],
+                ["total: capture folder to written layer in this process, kernels compiled (the issue's goal); "
+                 "command: `subedit fit --json` in a child process; less start: minus `subedit fit --help`'s wall "
+                 "(interpreter start and imports).",
+                 f"load average (1, 5, 15 min): {row['load_average']}"])
+    chart = stages_chart(ctx.out / f"stages_{cap.name}_{cap.width}.png", [row], "fit stages")
+    return {**row, "chart": chart, "segments": segments}
+
+
+def given_capture(folder: Path) -> Capture:
+    """A :class:`Capture` record of an existing capture folder (``--capture``)."""
+    manifest = capture.read_manifest(folder)
+    return Capture(folder.name.removesuffix(".capture"), folder, manifest.width, manifest.height,
+                   manifest.pixel_pitch_mm, manifest.max_radius_mm, None, source="given")
