@@ -2,23 +2,27 @@
 
 Builds a capture with the in-model generator (veined wax, every pixel a beam; the default
 260 x 260 pixels at 0.25 mm with rs = 4.9 mm give a stencil of K = 1201 offsets, like the
-paper's jade sample), then ingests it in a fresh child process, so that the process's peak
-resident set (ru_maxrss) reflects ingest alone. Prints the generation time, ingest wall time,
-tracemalloc peak, ru_maxrss growth and their ratios to the tensor's bytes.
+paper's jade sample), or takes an existing one (``--capture``), then ingests it in a fresh child
+process, so that the process's peak resident set (ru_maxrss) reflects ingest alone. Prints the
+generation time, the time only to decode the images (one thread, and a pool of the machine's
+cores: the floor of issue 16's goal, ingest at most 1.5 x that), ingest wall time, tracemalloc
+peak, ru_maxrss growth and their ratios to the tensor's bytes; ``--json`` writes them.
 
-Usage: python benchmarks/ingest.py [--size N] [--keep DIR] [--photons P]
+Usage: python benchmarks/ingest.py [--size N] [--keep DIR] [--photons P] [--capture DIR] [--json FILE]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
 import tempfile
 import time
 import tracemalloc
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 # Benchmark the working tree, not whatever copy of the package the virtualenv last installed.
@@ -58,9 +62,26 @@ def build(folder: Path, size: int, pitch: float, radius: float, photons: float |
     return {"generate_s": time.perf_counter() - start, "images": len(manifest.images), "disk_bytes": files}
 
 
+def read_only(folder: Path) -> dict:
+    """Seconds only to decode the capture's images: in this thread, and with a pool of the machine's cores."""
+    manifest = capture.read_manifest(folder)
+    paths = [folder / image.file for image in manifest.images]
+    read = lambda path: capture.read_capture_image(path, manifest.width, manifest.height)  # noqa: E731
+    start = time.perf_counter()
+    for path in paths:
+        read(path)
+    serial = time.perf_counter() - start
+    start = time.perf_counter()
+    with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
+        for _ in pool.map(read, paths):
+            pass
+    return {"read_serial_s": serial, "read_pool_s": time.perf_counter() - start}
+
+
 def measure(folder: Path) -> dict:
     """Ingest twice in this process: once plain (wall time, ru_maxrss growth), once under tracemalloc."""
     capture.read_manifest(folder)  # warm imports and the file cache for both runs alike
+    reads = read_only(folder)
     rss_before = current_rss()
     start = time.perf_counter()
     tensor = capture.ingest(folder)
@@ -68,7 +89,7 @@ def measure(folder: Path) -> dict:
     rss_growth = peak_rss() - rss_before
     figures = {"ingest_s": wall, "rss_growth_bytes": rss_growth, "tensor_bytes": tensor.nbytes,
                "m": tensor.num_points, "K": tensor.num_offsets, "valid_fraction": float(tensor.valid.mean()),
-               "image_bytes": tensor.num_points * 3 * 4}
+               "image_bytes": tensor.num_points * 3 * 4, **reads, "load_average": os.getloadavg()}
     del tensor
     tracemalloc.start()
     start = time.perf_counter()
@@ -87,7 +108,11 @@ def report(size: int, pitch: float, radius: float, built: dict, figures: dict) -
           f"generated in {built['generate_s']:.1f} s")
     print(f"tensor    {tensor / MIB:.1f} MiB (rd float32 + mask), {figures['valid_fraction']:.3f} of entries valid; "
           f"one image {figures['image_bytes'] / MIB:.2f} MiB")
-    print(f"ingest    {figures['ingest_s']:.2f} s wall ({figures['ingest_traced_s']:.2f} s under tracemalloc)")
+    print(f"read      {figures['read_serial_s']:.2f} s in one thread, {figures['read_pool_s']:.2f} s with "
+          f"{os.cpu_count()} threads (only decoding the images)")
+    print(f"ingest    {figures['ingest_s']:.2f} s wall ({figures['ingest_traced_s']:.2f} s under tracemalloc) = "
+          f"{figures['ingest_s'] / figures['read_pool_s']:.2f} x the pooled read; "
+          f"load average {figures['load_average']}")
     print(f"memory    tracemalloc peak {figures['traced_peak_bytes'] / MIB:.1f} MiB "
           f"= {figures['traced_peak_bytes'] / tensor:.3f} x tensor; "
           f"ru_maxrss - RSS before {figures['rss_growth_bytes'] / MIB:.1f} MiB "
@@ -101,17 +126,28 @@ def main() -> int:
     parser.add_argument("--radius", type=float, default=4.9, help="maximum radius rs in mm (default 4.9)")
     parser.add_argument("--photons", type=float, default=None, help="add shot noise with this many photons a beam")
     parser.add_argument("--keep", type=Path, default=None, help="write the capture here and keep it")
+    parser.add_argument("--capture", type=Path, default=None, help="ingest this existing capture instead")
+    parser.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     parser.add_argument("--measure", type=Path, default=None, help=argparse.SUPPRESS)  # the child's entry
     args = parser.parse_args()
     if args.measure is not None:
         print(json.dumps(measure(args.measure)))
         return 0
     with tempfile.TemporaryDirectory(prefix="subedit-ingest-") as tmp:
-        folder = args.keep if args.keep is not None else Path(tmp) / "capture"
-        built = build(folder, args.size, args.pitch, args.radius, args.photons)
+        if args.capture is not None:
+            manifest = capture.read_manifest(args.capture)
+            folder, built = args.capture, {"generate_s": 0.0, "images": len(manifest.images),
+                                           "disk_bytes": sum(f.stat().st_size for f in args.capture.iterdir())}
+            args.size, args.pitch, args.radius = manifest.width, manifest.pixel_pitch_mm, manifest.max_radius_mm
+        else:
+            folder = args.keep if args.keep is not None else Path(tmp) / "capture"
+            built = build(folder, args.size, args.pitch, args.radius, args.photons)
         child = subprocess.run([sys.executable, __file__, "--measure", str(folder)],
                                capture_output=True, text=True, check=True)
-        report(args.size, args.pitch, args.radius, built, json.loads(child.stdout.splitlines()[-1]))
+        figures = json.loads(child.stdout.splitlines()[-1])
+        report(args.size, args.pitch, args.radius, built, figures)
+        if args.json is not None:
+            args.json.write_text(json.dumps({**built, **figures, "size": args.size}, indent=2))
     return 0
 
 
