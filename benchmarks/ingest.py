@@ -22,12 +22,12 @@ import sys
 import tempfile
 import time
 import tracemalloc
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 # Benchmark the working tree, not whatever copy of the package the virtualenv last installed.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 
+from fitbench.stages import read_only  # noqa: E402
 from subedit import capture  # noqa: E402
 from subedit.model import analytic  # noqa: E402
 
@@ -62,26 +62,10 @@ def build(folder: Path, size: int, pitch: float, radius: float, photons: float |
     return {"generate_s": time.perf_counter() - start, "images": len(manifest.images), "disk_bytes": files}
 
 
-def read_only(folder: Path) -> dict:
-    """Seconds only to decode the capture's images: in this thread, and with a pool of the machine's cores."""
-    manifest = capture.read_manifest(folder)
-    paths = [folder / image.file for image in manifest.images]
-    read = lambda path: capture.read_capture_image(path, manifest.width, manifest.height)  # noqa: E731
-    start = time.perf_counter()
-    for path in paths:
-        read(path)
-    serial = time.perf_counter() - start
-    start = time.perf_counter()
-    with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
-        for _ in pool.map(read, paths):
-            pass
-    return {"read_serial_s": serial, "read_pool_s": time.perf_counter() - start}
-
-
 def measure(folder: Path) -> dict:
     """Ingest twice in this process: once plain (wall time, ru_maxrss growth), once under tracemalloc."""
     capture.read_manifest(folder)  # warm imports and the file cache for both runs alike
-    reads = read_only(folder)
+    reads = {key.replace("seconds", "s"): value for key, value in read_only(folder).items()}
     rss_before = current_rss()
     start = time.perf_counter()
     tensor = capture.ingest(folder)

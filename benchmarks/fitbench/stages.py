@@ -11,7 +11,7 @@ command is run as a child process (``python -m subedit_tools.main fit ... --json
 reported with and without the interpreter's start (the wall time of ``subedit fit --help``).
 
 Only library calls that existed before issue 16 are used, so the same script measures the code
-before the change (run it with that checkout's ``python`` on ``PYTHONPATH``).
+before the change (``SUBEDIT_BENCH_PYTHON=OLD/python``; the child command uses the same library).
 """
 
 from __future__ import annotations
@@ -74,15 +74,18 @@ def staged_fit(folder: Path, layer: Path, device: str, segments: int) -> dict:
 
 
 def tools_path() -> list[str]:
-    """``PYTHONPATH`` entries for a child that runs ``subedit_tools`` (the installed one, else ``tools/`` here)."""
-    paths = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+    """``PYTHONPATH`` of a child running ``subedit fit``: the library measured here, then ``subedit_tools``
+    (the installed one, else this checkout's ``tools/`` under that name)."""
+    from . import LIBRARY
+
+    paths = [LIBRARY, *(p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p)]
     try:
         import subedit_tools  # noqa: F401
         return paths
     except ImportError:
         link = Path(tempfile.mkdtemp(prefix="subedit-tools-")) / "subedit_tools"
         link.symlink_to(REPO / "tools", target_is_directory=True)
-        return [str(link.parent), str(REPO / "python"), *paths]
+        return [*paths, str(link.parent)]
 
 
 def command_wall(folder: Path, layer: Path, device: str, segments: int) -> dict:
