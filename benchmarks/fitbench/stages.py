@@ -2,13 +2,15 @@
 ``subedit fit`` command's own wall time, on one capture.
 
 Stages, as the issue names them: ``read`` (only decoding the capture's images, serially and with a
-pool of threads: the floor ingest is measured against), ``ingest``, ``prep`` (host or device
-preparation of the targets and weights), ``solve`` (device set-up and PCG, every outer step), ``post``
-(everything else in :func:`subedit.fit.fit_tensor`: the outer steps' retargeting, tails, filling,
-re-parameterisation and both error evaluations), ``write`` (the USD layer and its EXR textures, as
-``subedit fit`` writes them) and ``total`` (folder to layer, in this process, kernels compiled). The
-command is run as a child process (``python -m subedit_tools.main fit ... --json``) and its wall time
-reported with and without the interpreter's start (the wall time of ``subedit fit --help``).
+pool of threads: the floor ingest is measured against), ``ingest``, ``prep`` (preparation of the
+targets and weights), ``solve`` (device set-up and PCG, every outer step), ``retarget`` (the outer
+steps' forward model, targets and factors on the device; inside ``post`` for the code before
+issue 16, which does not time it), ``post`` (the rest of :func:`subedit.fit.fit_tensor`: tails,
+filling, re-parameterisation, both error evaluations, the outer steps' host work), ``write`` (the
+USD layer and its EXR textures, as ``subedit fit`` writes them) and ``total`` (folder to layer, in
+this process, kernels compiled). The command is run as a child process (``python -m
+subedit_tools.main fit ... --json``) and its wall time reported with and without the interpreter's
+start (the wall time of ``subedit fit --help``).
 
 Only library calls that existed before issue 16 are used, so the same script measures the code
 before the change (``SUBEDIT_BENCH_PYTHON=OLD/python``; the child command uses the same library).
@@ -31,7 +33,7 @@ from subedit import capture, fit
 from .common import Capture, Context, fit_tensor_timed, log
 from .report import print_table, pyplot, save_figure
 
-STAGES = ("ingest", "prep", "solve", "post", "write")
+STAGES = ("ingest", "prep", "solve", "retarget", "post", "write")
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -68,7 +70,11 @@ def staged_fit(folder: Path, layer: Path, device: str, segments: int) -> dict:
     layer.parent.mkdir(parents=True, exist_ok=True)
     material_io.write_material(result.material, layer, error_map=result.error_map, config=config, force=True)
     write = time.perf_counter() - start
-    return {"ingest": ingest, "prep": result.prep_seconds, "solve": result.seconds, "post": post, "write": write,
+    # post: what fit_tensor spends outside prep and the solves; the outer steps' retargeting (device
+    # kernels, FitResult.retarget_seconds where the library reports it) is shown apart from it.
+    retarget = getattr(result, "retarget_seconds", 0.0)
+    return {"ingest": ingest, "prep": result.prep_seconds, "solve": result.seconds, "retarget": retarget,
+            "post": post - retarget, "write": write,
             "total": time.perf_counter() - begin, "iterations": result.iterations,
             "outer_iterations": result.outer_iterations, "error": result.error, "model_error": result.model_error}
 
@@ -109,10 +115,11 @@ def command_wall(folder: Path, layer: Path, device: str, segments: int) -> dict:
 def stages_chart(path: Path, rows: list[dict], title: str) -> Path:
     """One horizontal bar per capture, split into the stages, with the command's wall time beside it."""
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(10, 1.6 + 0.9 * len(rows)), layout="constrained")
+    fig, ax = plt.subplots(figsize=(10, 1.6 + 0.9 * len(rows)))
     labels = [r["label"] for r in rows]
     left = np.zeros(len(rows))
-    for stage, colour in zip(STAGES, ("tab:blue", "tab:orange", "tab:red", "tab:purple", "tab:green"), strict=True):
+    colours = ("tab:blue", "tab:orange", "tab:red", "tab:pink", "tab:purple", "tab:green")
+    for stage, colour in zip(STAGES, colours, strict=True):
         widths = np.array([r[stage] for r in rows])
         ax.barh(labels, widths, left=left, color=colour, label=stage)
         left += widths

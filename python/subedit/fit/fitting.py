@@ -122,6 +122,7 @@ class FitResult:
     outer_iterations: int = 0        # pixel-model / noise-aware steps after the first solve
     noise_floor: tuple[float, float, float] | None = None   # per channel, 1/mm^2 (section 2.8)
     floor_fraction: float = 0.0      # observed pairs at or below the noise floor
+    retarget_seconds: float = 0.0    # outer steps' forward model, targets, weights and factors (device)
 
     def summary(self) -> dict:
         """The ``subedit fit --json`` record."""
@@ -136,7 +137,7 @@ class FitResult:
                 "filled_error": None if self.filled_error is None else dict(zip(("min", "avg", "max"),
                                                                                 self.filled_error, strict=True)),
                 "noise_floor": None if self.noise_floor is None else list(self.noise_floor),
-                "floor_fraction": self.floor_fraction}
+                "floor_fraction": self.floor_fraction, "retarget_seconds": self.retarget_seconds}
 
 
 def restrict_radius(tensor: StencilTensor, max_radius: float) -> StencilTensor:
@@ -352,9 +353,13 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     unmeasured = ~tensor.captured
     # Each step's albedos are the next step's "before" (computed once), over the measured points only.
     before = _albedo(x, measured, rs) if refine and options.outer_iters > 0 else None
+    retarget = 0.0
     while refine and outer < options.outer_iters:
+        begin = time.perf_counter()
         x_device = _device(x, system)  # one upload: the targets' linearisation point and the solve's start
         forward.retarget(x_device, options.weights, floor, local=local)
+        solver.wp.synchronize_device(system.device)
+        retarget += time.perf_counter() - begin
         step, result = solve_step(x_device, relative_to_start=True)
         # A trust region: no knot moves by more than a factor e per step (the fixed point is unchanged).
         x, outer = x + np.clip(step - x, -MAX_STEP, MAX_STEP), outer + 1
@@ -397,7 +402,7 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
                      device=str(system.device), phat=phat, history=history, warnings=notes,
                      measured=int(measured.sum()), interpolated=int(unmeasured.sum()), filled_error=filled_error,
                      outer_iterations=outer, noise_floor=tuple(float(f) for f in floor),
-                     floor_fraction=floor_fraction)
+                     floor_fraction=floor_fraction, retarget_seconds=retarget)
 
 
 def _albedo(x: np.ndarray, points: np.ndarray, max_radius: float) -> np.ndarray:
