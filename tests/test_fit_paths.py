@@ -23,15 +23,6 @@ def tensor(tmp_path_factory):
 
 # The formulas the fast paths replaced, kept here as the reference.
 
-def reference_noise_floor(tensor) -> np.ndarray:
-    floors = np.ones(3)
-    for c in range(3):
-        values = tensor.rd[..., c][tensor.valid[..., c]]
-        if values.size:
-            floors[c] = max(float(values.min()), 1e-7 * float(values.max()))
-    return floors
-
-
 def reference_targets(tensor) -> np.ndarray:
     valid = tensor.valid
     return np.where(valid, 2.0 * np.log(np.where(valid, tensor.rd, 1.0)), 0.0).astype(np.float32)
@@ -43,7 +34,6 @@ def reference_floor_fraction(rd, observed, floor) -> float:
 
 def test_preparation_equals_the_reference_formulas(tensor):
     assert tensor.zero.any() and tensor.valid.any()
-    np.testing.assert_array_equal(fitting.noise_floor(tensor), reference_noise_floor(tensor))   # min/max: exact
     np.testing.assert_array_equal(fitting.log_targets(tensor), reference_targets(tensor))       # same float32 ops
     observed = tensor.observed()
     floor = fitting.noise_floor(tensor)
@@ -78,7 +68,6 @@ def test_the_fast_fit_gives_the_reference_material(tensor, monkeypatch):
     options = fit.FitOptions(segments=8, outer_iters=3)
     fast = fit.fit_tensor(tensor, options)
     with monkeypatch.context() as patch:
-        patch.setattr(fitting, "noise_floor", reference_noise_floor)
         patch.setattr(fitting, "log_targets", reference_targets)
         patch.setattr(fitting, "at_floor_fraction", reference_floor_fraction)
         patch.setattr(solver.ForwardModel, "point_support",

@@ -269,12 +269,12 @@ def noise_floor(tensor: StencilTensor) -> np.ndarray:
     model (docs/design.md section 2.8). It is at least 1e-7 of the largest value (float32's
     resolution of the peak), so noise-free data do not give a floor of zero.
     """
-    rd = tensor.rd.reshape(-1, 3)
-    valid = tensor.valid.reshape(-1, 3)
-    # One pass each over the tensor (min and max are exact, whatever the order).
-    low = np.min(rd, axis=0, where=valid, initial=np.inf).astype(np.float64)
-    high = np.max(rd, axis=0, where=valid, initial=-np.inf).astype(np.float64)
-    return np.where(np.isfinite(low), np.maximum(low, 1e-7 * high), 1.0)
+    floors = np.ones(3)
+    for c in range(3):
+        values = tensor.rd[..., c][tensor.valid[..., c]]
+        if values.size:
+            floors[c] = max(float(values.min()), 1e-7 * float(values.max()))
+    return floors
 
 
 def at_floor_fraction(rd: np.ndarray, observed: np.ndarray, floor: np.ndarray) -> float:
