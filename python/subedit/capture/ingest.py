@@ -15,6 +15,7 @@ import os
 from collections import deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import numpy as np
 
@@ -139,26 +140,22 @@ def repeat_rounds(rows: np.ndarray) -> list[np.ndarray]:
 
 
 def _accumulate(rd: np.ndarray, counts: np.ndarray, seen: np.ndarray, beams: np.ndarray, image_of: np.ndarray,
-                images: np.ndarray, dark: np.ndarray | None, saturation: float | None, offsets: np.ndarray,
-                width: int, height: int) -> None:
-    """Add the beam windows of a batch of images ``(B, H W, 3)`` into the running sums, all at once.
+                encoded: np.ndarray, offsets: np.ndarray, width: int, height: int) -> None:
+    """Add the beam windows of a batch of encoded images ``(B, H W + 1, 3)`` into the running sums, all at once.
 
     ``beams`` ``(N, 2)`` are the batch's beams in image order and ``image_of`` ``(N,)`` the batch
-    image each lies in: one gather of every window's exit pixels, one classification, and one
-    masked update per round of :func:`repeat_rounds` (one round unless a pixel is a beam in two
-    images of the batch). ``seen`` ``(m,)`` marks the rows written so far, and is updated.
+    image each lies in: one gather of every window's exit pixels and one update per round of
+    :func:`repeat_rounds` (one round unless a pixel is a beam in two images of the batch).
+    ``seen`` ``(m,)`` marks the rows written so far, and is updated.
     """
     rows = beams[:, 1].astype(np.intp) * width + beams[:, 0]
-    # One more pixel per image holds 0: exits outside the sample read it, so no mask is applied.
-    pixels = images.shape[1] + 1
-    encoded = np.zeros((len(images), pixels, images.shape[2]), dtype=np.float32)
-    encoded[:, :-1] = encode_samples(images, dark, saturation)
+    pixels = encoded.shape[1]
     flat = window_pixels(beams, offsets, width, height, sentinel=pixels - 1)
-    if len(images) * pixels >= 2**31:
+    if len(encoded) * pixels >= 2**31:
         flat = flat.astype(np.int64)
     flat += (image_of * pixels).astype(flat.dtype)[:, None]
-    g = encoded.reshape(-1, images.shape[2])[flat]                                   # (N, K, 3)
-    del encoded, flat
+    g = encoded.reshape(-1, encoded.shape[2])[flat]                                  # (N, K, 3)
+    del flat
     for chosen in repeat_rounds(rows):
         picked = rows[chosen]
         _add_windows(rd, counts, picked, g[chosen], fresh=not seen[picked].any())
@@ -194,55 +191,68 @@ def chunk_entries(tensor_entries: int) -> int:
     return max(MIN_CHUNK_ENTRIES, min(MAX_CHUNK_ENTRIES, tensor_entries // 16))
 
 
-def read_images(manifest: CaptureManifest, threads: int | None = None) -> Iterator[np.ndarray]:
+def read_images(manifest: CaptureManifest, threads: int | None = None,
+                transform: Callable[[np.ndarray], np.ndarray] | None = None) -> Iterator[np.ndarray]:
     """The capture's images ``(H, W, 3)`` in manifest order, decoded by ``threads`` threads a few images ahead.
 
-    ``threads`` defaults to the machine's cores; 1 decodes in this thread. A read error is raised
-    here, for the image it names, in manifest order.
+    ``threads`` defaults to the machine's cores; 1 decodes in this thread. ``transform``, when
+    given, is applied to each image in its decoding thread (numpy, like OpenImageIO, releases the
+    GIL). A read error is raised here, for the image it names, in manifest order.
     """
     folder, width, height = capture_folder(manifest), manifest.width, manifest.height
     paths = [folder / image.file for image in manifest.images]
     threads = max(1, os.cpu_count() or 1) if threads is None else max(1, int(threads))
+
+    def load(path: Path) -> np.ndarray:
+        raw = read_capture_image(path, width, height)
+        return raw if transform is None else transform(raw)
+
     if threads == 1:
-        yield from (read_capture_image(path, width, height) for path in paths)
+        yield from (load(path) for path in paths)
         return
     with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="subedit-ingest") as pool:
         pending: deque = deque()
         upcoming = iter(paths)
         try:
             for path in upcoming:
-                pending.append(pool.submit(read_capture_image, path, width, height))
+                pending.append(pool.submit(load, path))
                 if len(pending) >= threads * READ_AHEAD:
                     break
             while pending:
                 raw = pending.popleft().result()
                 path = next(upcoming, None)
                 if path is not None:
-                    pending.append(pool.submit(read_capture_image, path, width, height))
+                    pending.append(pool.submit(load, path))
                 yield raw
         finally:
             for future in pending:
                 future.cancel()
 
 
-def _batches(manifest: CaptureManifest, max_beams: int, threads: int | None, progress: Progress | None
-             ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """``(beams, image_of, images (B, H W, 3))``: whole images, about ``max_beams`` beams a batch.
+def _batches(manifest: CaptureManifest, max_beams: int, threads: int | None, progress: Progress | None,
+             dark: np.ndarray | None) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """``(beams, image_of, encoded (B, H W + 1, 3))``: whole images, about ``max_beams`` beams a batch.
 
-    ``progress(done, total)`` is called as each image is decoded, before its batch is added.
+    Each image is encoded (:func:`encode_samples`) in its decoding thread; one more pixel per image
+    holds 0, which exits outside the sample read, so no mask is applied. ``progress(done, total)``
+    is called as each image is decoded, before its batch is added.
     """
+    encode = lambda raw: encode_samples(raw, dark, manifest.saturation).reshape(-1, raw.shape[-1])  # noqa: E731
     held: list[np.ndarray] = []
     beams: list[np.ndarray] = []
     count = 0
-    for j, raw in enumerate(read_images(manifest, threads)):
-        held.append(raw.reshape(-1, raw.shape[-1]))
+    for j, encoded in enumerate(read_images(manifest, threads, encode)):
+        held.append(encoded)
         beams.append(manifest.images[j].beams)
         count += len(beams[-1])
         if progress is not None:
             progress(j + 1, len(manifest.images))
         if count >= max_beams or j + 1 == len(manifest.images):
             image_of = np.repeat(np.arange(len(beams)), [len(b) for b in beams])
-            yield np.concatenate(beams), image_of, np.stack(held)
+            batch = np.zeros((len(held), held[0].shape[0] + 1, held[0].shape[1]), dtype=np.float32)
+            for b, encoded in enumerate(held):
+                batch[b, :-1] = encoded
+            yield np.concatenate(beams), image_of, batch
             held, beams, count = [], [], 0
 
 
@@ -297,13 +307,11 @@ def ingest(capture: str | os.PathLike | CaptureManifest, progress: Progress | No
     dark = read_dark_frame(manifest)
     rd = np.zeros((manifest.num_points, len(offsets), len(CHANNELS)), dtype=np.float32)
     counts = np.zeros(rd.shape, dtype=np.uint8)
-    dark_samples = None if dark is None else dark.reshape(-1, dark.shape[-1])
     seen = np.zeros(manifest.num_points, dtype=bool)
     max_beams = max(1, chunk_entries(rd.size) // (len(offsets) * len(CHANNELS)))
-    for beams, image_of, images in _batches(manifest, max_beams, threads, progress):
-        _accumulate(rd, counts, seen, beams, image_of, images, dark_samples, manifest.saturation, offsets, width,
-                    height)
-        del images
+    for beams, image_of, encoded in _batches(manifest, max_beams, threads, progress, dark):
+        _accumulate(rd, counts, seen, beams, image_of, encoded, offsets, width, height)
+        del encoded
     zero = np.zeros(rd.shape, dtype=bool)
     tallies = _finish(rd, counts, zero, repeats=bool(coverage.max(initial=0) > 1))
     return StencilTensor(width=width, height=height, pixel_pitch_mm=pitch, max_radius_mm=rs, offsets=offsets,
