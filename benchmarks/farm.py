@@ -16,7 +16,10 @@ Modes:
 
 ``cpu`` (default): a 16-frame shot (:func:`subedit.testing.scenes.animated_shot`, 6,400 shading
 points, 64 x 64) with a local cluster of 1 and of 2 workers (``--workers``); goals: throughput ratio
->= 1.8, overhead <= 5 % of a frame.
+>= 1.8, overhead <= 5 % of a frame. A worker's CPU launches run on ``SUBEDIT_CPU_THREADS`` threads
+(``render.tiling``); so that the ratio measures workers, not threads, every run gives each worker
+the same share, ``--threads`` (default: the cores over the largest worker count, one core each on
+this machine). A last row renders with one worker on every core, as a farm node would.
 
 ``gpu``: one GPU worker started with Dask's CLI (``dask worker --resources GPU=1``, as on a farm)
 rendering 48 frames of the demo shot at 1920 x 1080 to EXR (``--device cuda``); goal >= 20 frames/s
@@ -207,6 +210,7 @@ def main() -> int:
     parser.add_argument("--frames", type=int, help="frames (default: cpu 16, gpu 48, gpus 240)")
     parser.add_argument("--resolution", help="image size (default: cpu 64x64, gpu and gpus 1920x1080)")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="cpu: worker counts (default 1 2)")
+    parser.add_argument("--threads", type=int, help="cpu: CPU threads per worker (default: cores / largest count)")
     parser.add_argument("--gpus", type=int, nargs="+", default=[1, 2, 4, 8],
                         help="gpus: GPU worker counts, those above the host's GPUs dropped (default 1 2 4 8)")
     parser.add_argument("--kill", action="store_true", help="gpus: kill one worker mid-job at every count")
@@ -226,15 +230,24 @@ def main() -> int:
             shot = cpu_shot(work / "shot", frames)
             run_subedit("render", shot, "-o", work / "warm.exr", "--frames", "1", "--resolution", "8x8")  # kernel cache
             rows = []
+            cores = len(os.sched_getaffinity(0))
+            threads = args.threads or max(1, cores // max(args.workers))
             for n in args.workers:
+                os.environ["SUBEDIT_CPU_THREADS"] = str(threads)
                 record = farm_render(shot, work / f"cpu{n}", f"1:{frames}", resolution, device, ["--workers", str(n)])
-                rows.append(figures(record))
-                show(f"cpu, {n} worker(s)", rows[-1])
+                rows.append({**figures(record), "threads_per_worker": threads})
+                show(f"cpu, {n} worker(s), {threads} thread(s) each", rows[-1])
+            os.environ["SUBEDIT_CPU_THREADS"] = str(cores)
+            node = {**figures(farm_render(shot, work / "node", f"1:{frames}", resolution, device, ["--workers", "1"])),
+                    "threads_per_worker": cores}
+            show(f"cpu, 1 worker, {cores} threads (every core)", node)
+            os.environ.pop("SUBEDIT_CPU_THREADS")
             if len(rows) > 1:
                 print(f"throughput ratio {rows[1]['workers']}:{rows[0]['workers']} workers: "
                       f"{rows[1]['fps_job'] / rows[0]['fps_job']:.2f} (job), "
                       f"{rows[1]['fps_wall'] / rows[0]['fps_wall']:.2f} (whole command)")
-            (args.out / "farm_cpu.json").write_text(json.dumps(rows, indent=2))
+            (args.out / "farm_cpu.json").write_text(json.dumps({"workers": rows, "one_worker_every_core": node},
+                                                               indent=2))
             chart(rows, args.out / "farm_cpu.png", f"farm, CPU workers, {frames} frames at {resolution}")
             return 0
         shot = args.shot or demo_shot(work / "demo", frames, resolution)

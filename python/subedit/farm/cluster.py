@@ -43,8 +43,13 @@ def local_cluster(workers: int, gpu: bool = False):
         # and warns on stderr when another process holds it; any free port serves a local job.
         warnings.filterwarnings("ignore", message="Port .* is already in use", category=UserWarning)
         if not gpu:
+            # The cores are shared out: each worker's CPU launches run on its share of them
+            # (render.tiling), so N workers on N cores do not each start a thread per core. A
+            # SUBEDIT_CPU_THREADS already set is the user's and is inherited as it is.
+            share = max(1, len(os.sched_getaffinity(0)) // workers)
+            threads = os.environ.get("SUBEDIT_CPU_THREADS", "").strip() or str(share)
             return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                                host=LOCALHOST, silence_logs=logging.ERROR)
+                                host=LOCALHOST, silence_logs=logging.ERROR, env={"SUBEDIT_CPU_THREADS": threads})
         return _gpu_cluster(workers)
 
 
