@@ -227,7 +227,9 @@ def choose_landmarks(m: int, scribbled: np.ndarray, rank: int, seed: int) -> np.
     (``k > rank``).
     """
     rng = np.random.default_rng(seed)
-    others = np.setdiff1d(np.arange(m), scribbled, assume_unique=False)
+    free = np.ones(m, bool)  # the texels not scribbled, in order: setdiff1d's result without its sort
+    free[scribbled] = False
+    others = np.flatnonzero(free)
     extra = rng.choice(others, size=min(max(rank - len(scribbled), 0), len(others)), replace=False)
     return np.concatenate([scribbled, np.sort(extra)]).astype(np.int64)
 

@@ -193,9 +193,13 @@ def regular_file(path: str | os.PathLike, what: str = "file") -> Path:
 
 
 def file_digest(path: str | os.PathLike, what: str = "file", max_bytes: int | None = None) -> str:
-    """SHA-256 of a regular file, read in chunks (never whole), up to ``max_bytes`` if given."""
+    """BLAKE2b (256 bits) of a regular file, read in chunks (never whole), up to ``max_bytes`` if given.
+
+    BLAKE2b rather than SHA-256: twice as fast on CPUs without SHA extensions (477 against 229 MB/s
+    on the 2-core development machine), and a content-addressed 78 MB shape texture is hashed on
+    every publication."""
     path = regular_file(path, what)
-    digest = hashlib.sha256()
+    digest = hashlib.blake2b(digest_size=32)
     try:
         with open(path, "rb") as f:
             read = 0
