@@ -160,3 +160,13 @@ def test_tiled_passes_are_bitwise_one_launch(plane, small_material, monkeypatch)
     for other in results[1:]:
         for x, y in zip(results[0], other, strict=True):
             np.testing.assert_array_equal(x, y)
+
+
+def test_a_thread_count_that_is_not_a_number_is_an_input_error(monkeypatch):
+    from subedit.errors import InputError
+
+    monkeypatch.setenv("SUBEDIT_CPU_THREADS", "abc")
+    with pytest.raises(InputError, match="SUBEDIT_CPU_THREADS='abc'"):
+        tiling.cpu_workers()
+    monkeypatch.setenv("SUBEDIT_CPU_THREADS", "0")
+    assert tiling.cpu_workers() == 1  # 0 or less: one thread, tiling off

@@ -16,6 +16,7 @@ import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
+from ..errors import InputError
 from ..kernels.device import wp
 
 #: Tiles per worker thread: small enough that an uneven tile (shadowed points, background pixels)
@@ -34,7 +35,10 @@ def cpu_workers() -> int:
     overrides; 1 turns tiling off)."""
     env = os.environ.get("SUBEDIT_CPU_THREADS", "").strip()
     if env:
-        return max(1, int(env))
+        try:
+            return max(1, int(env))
+        except ValueError:
+            raise InputError(f"SUBEDIT_CPU_THREADS={env!r}: not a whole number of threads") from None
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not Linux
