@@ -23,26 +23,22 @@ from pathlib import Path
 from pxr import Sdf, Usd
 
 from .. import __version__
+from ..io import atomic
 
 #: Header attribute of a rendered output holding its render key (EXR attribute, PNG text chunk).
 KEY_ATTRIBUTE = "subedit:renderKey"
-#: Bytes read at a time when hashing a file: memory stays bounded whatever the file's size.
-CHUNK_BYTES = 1 << 20
 _ASSET_TYPES = (Sdf.ValueTypeNames.Asset, Sdf.ValueTypeNames.AssetArray)
 
 
 def file_digest(path: str | os.PathLike) -> str:
-    """SHA-256 of a file's contents (read in :data:`CHUNK_BYTES` pieces); ``missing`` when absent."""
-    h = hashlib.sha256()
-    try:
-        with open(path, "rb") as f:
-            while chunk := f.read(CHUNK_BYTES):
-                h.update(chunk)
-    except FileNotFoundError:
-        return "missing"
-    except IsADirectoryError:
+    """The content digest of a file (:func:`subedit.io.atomic.file_digest`: in chunks, regular files
+    only); ``missing`` when absent and ``directory`` for a folder, so the key still says what changed."""
+    path = Path(path)
+    if path.is_dir():
         return "directory"
-    return h.hexdigest()
+    if not path.exists():
+        return "missing"
+    return atomic.file_digest(path, "asset")
 
 
 class DigestCache:
