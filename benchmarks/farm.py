@@ -14,12 +14,17 @@ outputs written), split into what the user waits for:
 
 Modes:
 
-``cpu`` (default): a 16-frame shot (:func:`subedit.testing.scenes.animated_shot`, 6,400 shading
+``cpu`` (default): 16-frame shots (:func:`subedit.testing.scenes.animated_shot`, 6,400 shading
 points, 64 x 64) with a local cluster of 1 and of 2 workers (``--workers``); goals: throughput ratio
->= 1.8, overhead <= 5 % of a frame. A worker's CPU launches run on ``SUBEDIT_CPU_THREADS`` threads
-(``render.tiling``); so that the ratio measures workers, not threads, every run gives each worker
-the same share, ``--threads`` (default: the cores over the largest worker count, one core each on
-this machine). A last row renders with one worker on every core, as a farm node would.
+>= 1.8, overhead <= 5 % of a frame. Two shots (``--shots``), because a worker's kept state decides
+the ratio: ``static`` (a still plane under a turning key light: each worker's first frame sets up
+its device scene and evaluates the profiles while it stores the pair table, and every later frame
+sums the table, about 20x cheaper, so the first frame is a fixed cost that a second worker pays
+again) and ``deforming`` (the plane ripples: every frame has its own device scene and evaluates
+its profiles). A worker's CPU launches run on ``SUBEDIT_CPU_THREADS`` threads (``render.tiling``);
+so that the ratio measures workers, not threads, every run gives each worker the same share,
+``--threads`` (default: the cores over the largest worker count, one core each on this machine). A
+last row renders with one worker on every core, as a farm node would.
 
 ``gpu``: one GPU worker started with Dask's CLI (``dask worker --resources GPU=1``, as on a farm)
 rendering 48 frames of the demo shot at 1920 x 1080 to EXR (``--device cuda``); goal >= 20 frames/s
@@ -34,6 +39,7 @@ first-frame cost and the frame count per worker; with ``--kill`` one worker is k
 mid-job at every count and no frame may be lost.
 
     python benchmarks/farm.py cpu
+    python benchmarks/farm.py cpu --shots deforming
     python benchmarks/farm.py gpu
     python benchmarks/farm.py gpus --gpus 1 2 4 8 --kill
     python benchmarks/farm.py gpu --frames 3 --resolution 64x36 --device cpu   # a quick check of the path
@@ -122,7 +128,7 @@ def dask_cluster(gpus: list[int | None], folder: Path):
         address = json.loads(info.read_text())["address"]
         for gpu in gpus:
             args = [*DASK, "worker", address, "--host", "127.0.0.1", "--nthreads", "1", "--nworkers", "1",
-                    "--no-dashboard"]
+                    "--no-dashboard", "--preload", "subedit.farm.preload"]
             env = dict(quiet)
             if gpu is not None:
                 args += ["--resources", "GPU=1", "--name", f"gpu-{gpu}"]
@@ -144,11 +150,11 @@ def dask_cluster(gpus: list[int | None], folder: Path):
                 p.kill()
 
 
-def cpu_shot(folder: Path, frames: int) -> Path:
+def cpu_shot(folder: Path, frames: int, deform: bool) -> Path:
     import subedit  # noqa: F401
     from subedit.testing import scenes
 
-    return Path(scenes.animated_shot(folder, (1, frames), count=80, dome_switch=frames // 2))
+    return Path(scenes.animated_shot(folder, (1, frames), count=80, dome_switch=frames // 2, deform=deform))
 
 
 def demo_shot(folder: Path, frames: int, resolution: str) -> Path:
@@ -184,16 +190,19 @@ def show(label: str, fig: dict) -> None:
           f"first frame per worker {first} s; {after} frames/s after; per worker {fig['frames_per_worker']}")
 
 
-def chart(rows: list[dict], path: Path, title: str) -> None:
+def chart(series: dict[str, list[dict]], path: Path, title: str) -> None:
+    """Frames per second against workers, one line per shot, each with its linear scaling."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    workers = [r["workers"] for r in rows]
     fig, ax = plt.subplots(figsize=(5, 3.4))
-    ax.plot(workers, [r["fps_job"] for r in rows], "o-", label="measured (job)")
-    ax.plot(workers, [rows[0]["fps_job"] * w / workers[0] for w in workers], "k--", lw=0.8, label="linear")
+    for label, rows in series.items():
+        workers = [r["workers"] for r in rows]
+        line, = ax.plot(workers, [r["fps_job"] for r in rows], "o-", label=f"{label} (job)")
+        ax.plot(workers, [rows[0]["fps_job"] * w / workers[0] for w in workers], "--", color=line.get_color(),
+                lw=0.8, label=f"{label}, linear")
     ax.set_xlabel("workers")
     ax.set_ylabel("frames per second")
     ax.set_xticks(workers)
@@ -211,6 +220,8 @@ def main() -> int:
     parser.add_argument("--resolution", help="image size (default: cpu 64x64, gpu and gpus 1920x1080)")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="cpu: worker counts (default 1 2)")
     parser.add_argument("--threads", type=int, help="cpu: CPU threads per worker (default: cores / largest count)")
+    parser.add_argument("--shots", nargs="+", choices=("static", "deforming"), default=["static", "deforming"],
+                        help="cpu: the shots (default both: a still plane under turning lights, a rippling one)")
     parser.add_argument("--gpus", type=int, nargs="+", default=[1, 2, 4, 8],
                         help="gpus: GPU worker counts, those above the host's GPUs dropped (default 1 2 4 8)")
     parser.add_argument("--kill", action="store_true", help="gpus: kill one worker mid-job at every count")
@@ -227,28 +238,32 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     try:
         if args.mode == "cpu":
-            shot = cpu_shot(work / "shot", frames)
-            run_subedit("render", shot, "-o", work / "warm.exr", "--frames", "1", "--resolution", "8x8")  # kernel cache
-            rows = []
             cores = len(os.sched_getaffinity(0))
             threads = args.threads or max(1, cores // max(args.workers))
-            for n in args.workers:
-                os.environ["SUBEDIT_CPU_THREADS"] = str(threads)
-                record = farm_render(shot, work / f"cpu{n}", f"1:{frames}", resolution, device, ["--workers", str(n)])
-                rows.append({**figures(record), "threads_per_worker": threads})
-                show(f"cpu, {n} worker(s), {threads} thread(s) each", rows[-1])
-            os.environ["SUBEDIT_CPU_THREADS"] = str(cores)
-            node = {**figures(farm_render(shot, work / "node", f"1:{frames}", resolution, device, ["--workers", "1"])),
-                    "threads_per_worker": cores}
-            show(f"cpu, 1 worker, {cores} threads (every core)", node)
-            os.environ.pop("SUBEDIT_CPU_THREADS")
-            if len(rows) > 1:
-                print(f"throughput ratio {rows[1]['workers']}:{rows[0]['workers']} workers: "
-                      f"{rows[1]['fps_job'] / rows[0]['fps_job']:.2f} (job), "
-                      f"{rows[1]['fps_wall'] / rows[0]['fps_wall']:.2f} (whole command)")
-            (args.out / "farm_cpu.json").write_text(json.dumps({"workers": rows, "one_worker_every_core": node},
-                                                               indent=2))
-            chart(rows, args.out / "farm_cpu.png", f"farm, CPU workers, {frames} frames at {resolution}")
+            series, report = {}, {}
+            for kind in args.shots:
+                shot = cpu_shot(work / kind, frames, deform=kind == "deforming")
+                run_subedit("render", shot, "-o", work / "warm.exr", "--frames", "1", "--resolution", "8x8")  # kernels
+                rows = []
+                for n in args.workers:
+                    os.environ["SUBEDIT_CPU_THREADS"] = str(threads)
+                    record = farm_render(shot, work / f"{kind}{n}", f"1:{frames}", resolution, device,
+                                         ["--workers", str(n)])
+                    rows.append({**figures(record), "threads_per_worker": threads})
+                    show(f"cpu, {kind} shot, {n} worker(s), {threads} thread(s) each", rows[-1])
+                os.environ["SUBEDIT_CPU_THREADS"] = str(cores)
+                node = {**figures(farm_render(shot, work / f"{kind}-node", f"1:{frames}", resolution, device,
+                                              ["--workers", "1"])), "threads_per_worker": cores}
+                show(f"cpu, {kind} shot, 1 worker, {cores} threads (every core)", node)
+                os.environ.pop("SUBEDIT_CPU_THREADS")
+                ratio = rows[-1]["fps_job"] / rows[0]["fps_job"] if len(rows) > 1 else None
+                if ratio is not None:
+                    print(f"{kind} shot: throughput ratio {rows[-1]['workers']}:{rows[0]['workers']} workers: "
+                          f"{ratio:.2f} (job), {rows[-1]['fps_wall'] / rows[0]['fps_wall']:.2f} (whole command)")
+                series[kind] = rows
+                report[kind] = {"workers": rows, "one_worker_every_core": node, "ratio_job": ratio}
+            (args.out / "farm_cpu.json").write_text(json.dumps(report, indent=2))
+            chart(series, args.out / "farm_cpu.png", f"farm, CPU workers, {frames} frames at {resolution}")
             return 0
         shot = args.shot or demo_shot(work / "demo", frames, resolution)
         if args.mode == "gpu":
@@ -275,7 +290,8 @@ def main() -> int:
             if fig["lost_frames"]:
                 print(f"LOST {fig['lost_frames']} frames")
         (args.out / f"farm_gpus_{device}.json").write_text(json.dumps(rows, indent=2))
-        chart(rows, args.out / f"farm_gpus_{device}.png", f"farm, GPU workers, {frames} frames at {resolution}")
+        chart({"demo shot": rows}, args.out / f"farm_gpus_{device}.png",
+              f"farm, GPU workers, {frames} frames at {resolution}")
         for r in rows:
             print(f"  {r['workers']} workers: {r['fps_job']:.2f} frames/s "
                   f"({r['fps_job'] / (rows[0]['fps_job'] * r['workers'] / rows[0]['workers']):.0%} of linear)")

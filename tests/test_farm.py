@@ -228,12 +228,13 @@ def test_dask_cli_scheduler_and_worker_serve_the_job(shot, serial, tmp_path):
         address = json.loads(info.read_text())["address"]
         assert address.startswith("tcp://127.0.0.1:")
         procs.append(subprocess.Popen([str(BIN / "dask"), "worker", address, "--host", "127.0.0.1", "--nthreads", "1",
-                                       "--nworkers", "1", "--no-dashboard"], env=env, stdout=subprocess.DEVNULL,
-                                      stderr=subprocess.DEVNULL))
+                                       "--nworkers", "1", "--no-dashboard", "--preload", farm_cluster.PRELOAD], env=env,
+                                      stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         from distributed import Client
 
         with Client(address, timeout=30) as client:
             client.wait_for_workers(1, timeout=120)  # a loaded machine takes a while to start a worker
+            assert list(client.run(_renderer_loaded).values()) == [True]  # before any task: the preload's work
         out = tmp_path / "out"
         code, record, err = _farm_json(shot, "-o", out / "s.####.exr", "--frames", "1:2", *RES, "--scheduler",
                                        address)
@@ -245,6 +246,16 @@ def test_dask_cli_scheduler_and_worker_serve_the_job(shot, serial, tmp_path):
         for p in reversed(procs):
             p.terminate()
             p.wait(timeout=30)
+
+
+# Run on a worker: the renderer imported and Warp initialised (subedit.farm.preload). A lambda, so that
+# Dask ships it by value (a worker need not import this test module).
+_renderer_loaded = lambda: "subedit.render.shot" in sys.modules and sys.modules["subedit.farm.tasks"]._Worker.warp_ready  # noqa: E731
+
+
+def test_local_workers_preload_the_renderer():
+    with farm_cluster.connect(workers=1) as client:
+        assert list(client.run(_renderer_loaded).values()) == [True]
 
 
 def test_unreachable_scheduler_is_one_line_and_exit_2(shot, tmp_path, monkeypatch):

@@ -116,6 +116,22 @@ def test_pair_table_gives_the_same_bits(plane, small_material):
     np.testing.assert_array_equal(ds.scatter(e2)[0].numpy(), ref)
 
 
+def test_a_sequence_stores_the_table_in_its_first_call(plane, small_material):
+    """``sequence``: the counting kernel sizes the table, the first call stores it while it sums, the
+    second reads it, and both are the direct sum's bits, with the same pair counts."""
+    sc, pts = plane
+    e = _irradiance(len(pts))
+    direct = [x.numpy() for x in DeviceScene(pts, [small_material], MPU, "cpu").scatter(e)]
+    ds = DeviceScene(pts, [small_material], MPU, "cpu", sequence=True)
+    first = [x.numpy() for x in ds.scatter(e)]
+    sp = ds.scatter_pass
+    assert sp.table is not None and sp.table_bytes == int(direct[1].sum()) * scatter.PAIR_BYTES
+    second = [x.numpy() for x in ds.scatter(e)]
+    for b, pairs in (first, second):
+        np.testing.assert_array_equal(b, direct[0])
+        np.testing.assert_array_equal(pairs, direct[1])
+
+
 def test_pair_table_over_budget_is_not_built(plane, small_material, monkeypatch):
     """A table larger than its share of free memory is refused: every call then sums directly."""
     sc, pts = plane

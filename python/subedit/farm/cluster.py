@@ -5,6 +5,8 @@ farm; :func:`connect` with its address submits to it. Without an address a local
 started for the job and shut down after it: ``workers`` worker processes of one thread each
 (Warp runs a CPU launch on one thread, so one worker per core), or with ``gpus`` one worker per
 GPU, each owning its card through ``CUDA_VISIBLE_DEVICES`` and offering the resource ``GPU=1``.
+Local workers preload :mod:`subedit.farm.preload` (the renderer imported and Warp initialised as the
+worker starts, not in its first task); a farm's ``dask worker`` should name it with ``--preload``.
 """
 
 from __future__ import annotations
@@ -24,6 +26,8 @@ LOCALHOST = "127.0.0.1"
 CONNECT_TIMEOUT = 10.0
 #: Seconds to wait for a job's first worker (a local cluster's workers import the toolkit first).
 WORKER_TIMEOUT = 60.0
+#: What every local worker preloads (and what ``dask worker --preload`` should name on a farm).
+PRELOAD = "subedit.farm.preload"
 
 
 def default_workers(gpu: bool) -> int:
@@ -49,7 +53,8 @@ def local_cluster(workers: int, gpu: bool = False):
             share = max(1, len(os.sched_getaffinity(0)) // workers)
             threads = os.environ.get("SUBEDIT_CPU_THREADS", "").strip() or str(share)
             return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                                host=LOCALHOST, silence_logs=logging.ERROR, env={"SUBEDIT_CPU_THREADS": threads})
+                                host=LOCALHOST, silence_logs=logging.ERROR, env={"SUBEDIT_CPU_THREADS": threads},
+                                preload=[PRELOAD])
         return _gpu_cluster(workers)
 
 
@@ -59,7 +64,7 @@ def _gpu_cluster(workers: int):
 
     spec = {f"gpu-{i}": {"cls": Nanny, "options": {"nthreads": 1, "resources": {"GPU": 1}, "host": LOCALHOST,
                                                     "env": {"CUDA_VISIBLE_DEVICES": str(i)},
-                                                    "silence_logs": logging.ERROR}}
+                                                    "preload": [PRELOAD], "silence_logs": logging.ERROR}}
             for i in range(workers)}
     scheduler = {"cls": Scheduler, "options": {"dashboard_address": None, "host": LOCALHOST}}
     return SpecCluster(workers=spec, scheduler=scheduler, silence_logs=logging.ERROR)

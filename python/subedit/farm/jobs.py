@@ -199,7 +199,7 @@ def plan_render(stage: str | os.PathLike, frames: list[float], outputs: list[lis
     todo = [w for w, d in zip(work, done, strict=True) if not d]
     job = RenderJob(stage=stage_path, options=options, stage_key=stage_keys.stage,
                     prims=tuple(prims) if prims else None, camera=camera, settings=settings, display=display,
-                    view=view, half=half)
+                    view=view, half=half, sequence=len(todo) > 1)
     return RenderPlan(job, work, todo, skipped)
 
 

@@ -30,7 +30,8 @@ from .keys import KEY_ATTRIBUTE
 @dataclass(frozen=True)
 class RenderJob:
     """What every task of a render job shares: the stage (an absolute path all workers can read),
-    what to compose and how to render and write it, and the job's stage key."""
+    what to compose and how to render and write it, the job's stage key, and whether the job has
+    more than one frame (``sequence``: a worker's scenes then store their pair tables at once)."""
 
     stage: str
     options: RenderOptions
@@ -41,6 +42,7 @@ class RenderJob:
     display: str | None = None
     view: str | None = None
     half: bool = False
+    sequence: bool = False
 
 
 @dataclass(frozen=True)
@@ -97,7 +99,14 @@ def _quiet_warp(device: str) -> None:
         finally:
             os.dup2(saved, 2)
             os.close(saved)
+    else:
+        wp.init()
     _Worker.warp_ready = True
+
+
+def warm_worker(device: str) -> None:
+    """Warp initialised for ``device`` tasks before the first arrives (:mod:`subedit.farm.preload`)."""
+    _quiet_warp(device)
 
 
 def worker_address() -> str:
@@ -117,7 +126,7 @@ def _session(job: RenderJob) -> RenderSession:
     if _Worker.session_key != key:
         _Worker.session = _Worker.session_key = None  # release the last stage and device arrays first
         session = RenderSession(job.stage, list(job.prims) if job.prims else None, job.camera, job.settings,
-                                job.options)
+                                job.options, sequence=job.sequence)
         _Worker.config = material_io.stage_colour_config(session.stage)
         _Worker.session, _Worker.session_key = session, key
     return _Worker.session

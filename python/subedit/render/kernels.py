@@ -23,7 +23,8 @@ Kernels, in the order a frame runs them:
 3. :func:`scatter_points_kernel` (the records, once per scene), :func:`scatter_kernel`:
    ``B(x_o) = 1/pi sum_j Rd(x_j, x_o) E_j A_j`` over a ``wp.HashGrid`` (step 3, paper eq. 3-4; the
    quadrature of :mod:`subedit.render.quadrature`), storing the pair weights on request, and
-   :func:`scatter_cached_kernel`, the same sum from the stored weights (section 5.10).
+   :func:`scatter_cached_kernel`, the same sum from the stored weights, sized by
+   :func:`scatter_count_kernel` when the first scatter stores them (section 5.10).
 4. :func:`camera_kernel`: one ray per pixel, ``B`` interpolated, plus mirror reflection (step 4);
    ordinary surfaces shaded at the hit (docs/design.md section 5.6).
 
@@ -644,6 +645,24 @@ def scatter_kernel(grid: wp.uint64, pts: wp.array(dtype=ScatterPoint), log_shape
     if offsets.shape[0] > 1:
         k -= offsets[g]
     pairs[scene_index[g]] = k
+
+
+@wp.kernel
+def scatter_count_kernel(grid: wp.uint64, pts: wp.array(dtype=ScatterPoint), query_radius: wp.array(dtype=float),
+                         cell: float, first: int, counts: wp.array(dtype=wp.int32)):
+    """The pairs scatter_kernel sums at each point (itself and every candidate within its radius, by the
+    same query and the same comparison), without a profile evaluated: the table's sizes before the
+    first scatter, when that scatter is to store it (docs/design.md section 5.10). Grid order."""
+    g = wp.hash_grid_point_id(grid, wp.tid() + first)
+    p = pts[g].position
+    own_r = query_radius[g]
+    k = int(0)
+    query = wp.hash_grid_query(grid, p, wp.max(cell, own_r))
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if j == g or not (wp.length(pts[j].position - p) > own_r):  # scatter_kernel's test, negated
+            k += 1
+    counts[g] = k
 
 
 @wp.kernel

@@ -301,12 +301,14 @@ class DeviceScene:
     (``materials`` None: all index-matched SubEdit, no profiles). With ``profiles`` off only the
     materials' ``ior`` is uploaded, for the irradiance and camera passes alone. ``cutoff`` scales
     every point's gather radius (1 gathers the whole profile, which is zero beyond its range).
-    ``points.color`` (when set) is the points' ``displayColor``, else mid grey.
+    ``points.color`` (when set) is the points' ``displayColor``, else mid grey. ``sequence`` says that
+    more frames will scatter on this scene: its first scatter stores the pair table (render.scatter).
     """
 
     def __init__(self, points: ShadingPoints, materials: list | None, meters_per_unit: float,
-                 device: str = "cpu", cutoff: float = 1.0, profiles: bool = True):
+                 device: str = "cpu", cutoff: float = 1.0, profiles: bool = True, sequence: bool = False):
         self.points = points
+        self.sequence = sequence  # more frames follow: scatter passes store their pair table at once
         self.dev = resolve_device(device)
         self.mm_per_unit = float(meters_per_unit) * 1000.0
         self.mesh = points.mesh(device)
@@ -395,7 +397,7 @@ class DeviceScene:
     def _gather(self, cutoff: float) -> None:
         """The scatter pass's records, gather radii, self terms and hash grid (render.scatter)."""
         self.scatter_pass = ScatterPass(self.surface, self.profiles, self.subedit_points, self.points.position,
-                                        cutoff, self.max_range_mm, self.mm_per_unit, self.dev)
+                                        cutoff, self.max_range_mm, self.mm_per_unit, self.dev, sequence=self.sequence)
 
     def cull(self, camera) -> dict[str, int]:
         """Restrict the irradiance and scattering passes to what ``camera`` needs (:func:`camera_culling`;
@@ -426,7 +428,7 @@ class DeviceScene:
             culled.looks = _copy_struct(self.looks, kernels.Looks)
             culled.looks.kind = _ints(np.append(self.looks.kind.numpy(), CULLED))
             culled.scatter_pass = ScatterPass(self.surface, self.profiles, needed, self.points.position, self.cutoff,
-                                              self.max_range_mm, self.mm_per_unit, self.dev)
+                                              self.max_range_mm, self.mm_per_unit, self.dev, sequence=self.sequence)
         self.culled = culled
         return {"points": total, "irradiance": culled.needed, "scatter": culled.visible}
 

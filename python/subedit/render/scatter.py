@@ -14,8 +14,12 @@ the lights. :class:`ScatterPass` therefore
   the stored weights, a plain sparse gather, to the same bits.
 
 A one-off render (review, a single frame) pays nothing for the table; a preview or a shot whose
-points and materials do not change reads it from the third frame on. New points or materials make
-a new pass (``DeviceScene`` builds one), so the table never outlives what it was computed from.
+points and materials do not change reads it from the third frame on. A caller that knows more
+frames follow (``sequence``: a multi-frame render, a farm job) has the first run store the table,
+sized by :func:`~subedit.render.kernels.scatter_count_kernel` (the same candidates, no profile
+evaluated), and reads it from the second frame on: one evaluation of every pair fewer per shot.
+New points or materials make a new pass (``DeviceScene`` builds one), so the table never outlives
+what it was computed from.
 """
 
 from __future__ import annotations
@@ -68,16 +72,18 @@ class ScatterPass:
 
     ``surface`` and ``profiles`` are the scene's records, ``cutoff`` the gather radius in ranges,
     ``max_range_mm`` the largest scaled range. ``cache`` False always evaluates the profiles (no
-    table), as an animated scene would every frame.
+    table), as an animated scene would every frame; ``sequence`` stores the table in the first run
+    (module notes).
     """
 
     def __init__(self, surface: kernels.Surface, profiles: kernels.Profiles, subset: np.ndarray,
                  position: np.ndarray, cutoff: float, max_range_mm: float, mm_per_unit: float, device,
-                 cache: bool = True):
+                 cache: bool = True, sequence: bool = False):
         self.dev = wp.get_device(device)
         self.mm_per_unit = float(mm_per_unit)
         self.log_shape = profiles.log_shape
         self.cache = cache
+        self.sequence = sequence
         self.calls = 0
         self.table: tuple[wp.array, wp.array, wp.array] | None = None  # offsets, slots, weights
         self._first_pairs: wp.array | None = None
@@ -122,26 +128,34 @@ class ScatterPass:
                           device=self.dev)
         else:
             offsets, slots, weights = self._none_i, self._none_i, self._none_v
+            # CUDA queries every point with the cell's radius: one cell's lanes then walk the same candidates.
+            cell = self.cell if self.dev.is_cuda else 0.0
+            counts = None
             if self.cache and self._first_pairs is not None:
-                table = self._allocate_table(self._first_pairs)
+                counts = self._first_pairs.numpy()[self.scene_index.numpy()]  # scene order to grid order
+            elif self.cache and self.sequence and self.calls == 0:
+                counted = wp.empty(self.size, dtype=wp.int32, device=self.dev)
+                tiling.launch(kernels.scatter_count_kernel, self.size,
+                              inputs=[self.grid.id, self.points, self.radius, cell], outputs=[counted],
+                              device=self.dev)
+                counts = counted.numpy()
+            if counts is not None:
+                table = self._allocate_table(counts)
                 if table is not None:
                     offsets, slots, weights = self.table = table
                 self._first_pairs = None
-            # CUDA queries every point with the cell's radius: one cell's lanes then walk the same candidates.
-            cell = self.cell if self.dev.is_cuda else 0.0
             tiling.launch(kernels.scatter_kernel, self.size,
                           inputs=[self.grid.id, self.points, self.log_shape, self.self_weight, self.radius,
                                   self.scene_index, e_grid, self.mm_per_unit, cell, offsets],
                           outputs=[out, pairs, slots, weights], device=self.dev)
-            if self.calls == 0 and self.cache:
+            if self.calls == 0 and self.cache and self.table is None:
                 self._first_pairs = wp.clone(pairs)  # the table's sizes: the caller owns ``pairs``
         self.calls += 1
 
-    def _allocate_table(self, pairs: wp.array):
-        """Offsets and empty slot and weight arrays for the pair counts of the first run, or None when
-        the table would take more than :func:`table_budget`."""
-        counts = pairs.numpy()[self.scene_index.numpy()].astype(np.int64)
-        offsets = np.concatenate([[0], np.cumsum(counts)])
+    def _allocate_table(self, counts: np.ndarray):
+        """Offsets and empty slot and weight arrays for ``counts`` pairs per point (grid order), or None
+        when the table would take more than :func:`table_budget`."""
+        offsets = np.concatenate([[0], np.cumsum(counts.astype(np.int64))])
         total = int(offsets[-1])
         if total >= 2**31 or total * PAIR_BYTES > table_budget(self.dev):
             self.cache = False

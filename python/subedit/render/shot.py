@@ -278,9 +278,12 @@ class DeviceSceneCache:
     """The last frame's shading points and :class:`DeviceScene`, used again while the next frame has
     the same meshes, materials and options: static geometry uploads its BVH, hash grid, profiles and
     textures once per shot, and only the lights and the camera change from frame to frame
-    (docs/design.md section 5.8). Also keeps each light's emitters (:class:`LightCache`)."""
+    (docs/design.md section 5.8). Also keeps each light's emitters (:class:`LightCache`). ``sequence``:
+    more frames follow (a multi-frame render, a farm job), so each new scene stores its pair table in
+    its first frame (render.scatter)."""
 
-    def __init__(self) -> None:
+    def __init__(self, sequence: bool = False) -> None:
+        self.sequence = sequence
         self._key: tuple | None = None
         self._scene: DeviceScene | None = None
         self._warnings: list[str] | None = None
@@ -306,7 +309,8 @@ class DeviceSceneCache:
         last = self._scene
         if last is None or key != self._key or (last.points is not points and not _same_geometry(last.points, points)):
             self._scene = None  # release the old device arrays before allocating the new ones
-            self._scene = DeviceScene(points, materials, meters_per_unit, options.device, options.cutoff)
+            self._scene = DeviceScene(points, materials, meters_per_unit, options.device, options.cutoff,
+                                      sequence=self.sequence)
             self._key, self._warnings = key, None
         return self._scene
 
@@ -392,7 +396,7 @@ def render_frames(path: str | os.PathLike, frames: list[float | None], prims: li
                   progress: Callable[[float | None, int, int], None] | None = None):
     """Render the stage at ``path`` at each of ``frames`` (None: the default time code), yielding
     a :class:`Frame` per frame as it completes. ``progress(frame, done, total)`` reports passes."""
-    session = RenderSession(path, prims, camera_path, settings_path, options)
+    session = RenderSession(path, prims, camera_path, settings_path, options, sequence=len(frames) > 1)
     for f in frames:
         yield session.render(f, progress)
 
@@ -400,15 +404,16 @@ def render_frames(path: str | os.PathLike, frames: list[float | None], prims: li
 class RenderSession:
     """A stage opened once to render many of its frames, in order or not (a farm worker keeps one):
     the composed stage, its materials with their edit stacks baked, and the device scene while the
-    geometry does not change. The stage's files are read when the session opens."""
+    geometry does not change. The stage's files are read when the session opens. ``sequence``: the
+    session will render more than one frame (:class:`DeviceSceneCache`)."""
 
     def __init__(self, path: str | os.PathLike, prims: list[str] | None = None, camera_path: str | None = None,
-                 settings_path: str | None = None, options: RenderOptions | None = None):
+                 settings_path: str | None = None, options: RenderOptions | None = None, sequence: bool = False):
         self.stage, self.camera_path = scene.open_render_stage(path, prims, camera_path, settings_path)
         self.settings_path = settings_path
         self.options = options or RenderOptions()
         self.materials = MaterialCache()
-        self.scenes = DeviceSceneCache()
+        self.scenes = DeviceSceneCache(sequence)
         self.meshes = scene.MeshCache()
         self.notes: list[str] = []
         self.refine = subdivision_hook(self.stage, self.materials, self.notes)  # static cages refined once

@@ -30,14 +30,16 @@ def define_grid_mesh(stage: Usd.Stage, path: str, size: float, count: int, z: fl
 
 
 def animated_shot(folder, frames: tuple[int, int] = (1, 4), count: int = 30, size_mm: float = 40.0,
-                  dome_switch: int | None = None, material_size: int = 16) -> str:
+                  dome_switch: int | None = None, material_size: int = 16, deform: bool = False) -> str:
     """Write a small animated shot in ``folder`` and return the path of its ``shot.usda``.
 
     A ``size_mm`` plane of ``count x count`` vertices carrying the demo wax
     (:func:`subedit.model.analytic.demo_material`, in ``wax.usda`` with its textures), a distant key
     light turning over ``frames`` (every frame differs), a perspective camera above, and a dome whose
     latlong texture is ``dome_a.exr`` and, from frame ``dome_switch`` on, ``dome_b.exr`` (a
-    time-sampled asset: only those frames depend on that file). For the farm's tests and benchmarks.
+    time-sampled asset: only those frames depend on that file). With ``deform`` the plane's points are
+    time-sampled too, a travelling ripple of 2 % of ``size_mm``, so that every frame has geometry of
+    its own (nothing of the device scene carries over). For the farm's tests and benchmarks.
     """
     from pathlib import Path
 
@@ -58,7 +60,13 @@ def animated_shot(folder, frames: tuple[int, int] = (1, 4), count: int = 30, siz
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
     stage.SetStartTimeCode(frames[0])
     stage.SetEndTimeCode(frames[1])
-    define_grid_mesh(stage, "/Plane", size_mm, count, x0=-size_mm / 2, y0=-size_mm / 2)
+    flat = define_grid_mesh(stage, "/Plane", size_mm, count, x0=-size_mm / 2, y0=-size_mm / 2)
+    if deform:
+        points = UsdGeom.Mesh(stage.GetPrimAtPath("/Plane")).GetPointsAttr()
+        for f in range(frames[0], frames[1] + 1):
+            ripple = flat.copy()
+            ripple[:, 2] = 0.02 * size_mm * np.sin(2.0 * np.pi * (flat[:, 0] / size_mm + 0.1 * (f - frames[0])))
+            points.Set(Vt.Vec3fArray.FromNumpy(ripple.astype(np.float32)), f)
     material = UsdShade.Material.Define(stage, "/Looks/Wax")
     material.GetPrim().GetReferences().AddReference("./wax.usda")
     UsdShade.MaterialBindingAPI.Apply(stage.GetPrimAtPath("/Plane")).Bind(material)
