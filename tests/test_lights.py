@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import OpenImageIO as oiio
@@ -163,6 +164,36 @@ def test_dome_texture_orientation_and_rotation(tmp_path):
         plus, minus = e[:4].mean(), e[4:].mean()
         lit, dark = (plus, minus) if bright == 0 else (minus, plus)
         assert lit > 0 and dark < 1e-3 * lit
+
+
+def test_a_light_texture_is_read_once_while_its_file_is_unchanged(tmp_path, monkeypatch):
+    """A turning dome derives its emitters every frame from one read of its texture; rewriting the
+    file reads it again; a texture beyond the memory bound is refused before it is decoded."""
+    path = _write_texture(tmp_path / "sky.exr", np.ones((8, 16, 3), np.float32))
+    reads = []
+    real = lights._read_texture
+    monkeypatch.setattr(lights, "_read_texture", lambda *a: reads.append(a) or real(*a))
+    stage = _stage()
+    scenes.define_grid_mesh(stage, "/Plane", 1.0, 2)
+    dome = UsdLux.DomeLight.Define(stage, "/Dome")
+    dome.CreateTextureFileAttr(Sdf.AssetPath(path))
+    turn = dome.AddRotateYOp()
+    for frame in (1, 2, 3):
+        turn.Set(30.0 * frame, frame)
+    for frame in (1, 2, 3):
+        sc = scene.load_scene(stage, Usd.TimeCode(frame), require_camera=False)
+        lights.emitters(sc.lights, dome_samples=64)
+    assert len(reads) == 1
+    image = lights.read_texture(path, *reads[0][1:])
+    assert not image.flags.writeable
+    before = os.stat(path).st_mtime_ns
+    _write_texture(tmp_path / "sky.exr", np.full((8, 16, 3), 2.0, np.float32))
+    os.utime(path, ns=(before + 10**9, before + 10**9))  # a later write, whatever the clock's tick
+    assert lights.read_texture(path, *reads[0][1:])[0, 0, 0] == pytest.approx(2.0, rel=1e-6)  # float32 filter
+    assert len(reads) == 2
+    monkeypatch.setattr(lights.limits, "available_memory", lambda: 1024)
+    with pytest.raises(InputError, match="sky.exr: light texture: a 16x8 image needs"):
+        lights.read_texture(path, 4, 2)
 
 
 def test_dome_texture_formats_other_than_latlong_are_refused(tmp_path):

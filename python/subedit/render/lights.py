@@ -27,11 +27,14 @@ latlong image.
 from __future__ import annotations
 
 import math
+import os
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
 
 from ..errors import InputError
+from ..io import limits
 
 #: Emitter kinds of the irradiance kernel.
 DIRECTIONAL, POINT, AREA = 0, 1, 2
@@ -108,14 +111,43 @@ def latlong_coordinates(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (math.pi - lon) / (2.0 * math.pi), (0.5 * math.pi - lat) / math.pi
 
 
+#: Light textures read, by file (and its size and modification time) and the size asked, most recent
+#: last: a light whose transform is animated (a turning dome) derives its emitters again every frame
+#: (render.shot.LightCache) and reads its texture once.
+_TEXTURES: OrderedDict[tuple, np.ndarray] = OrderedDict()
+#: How many light textures :data:`_TEXTURES` keeps.
+TEXTURE_CACHE = 8
+
+
 def read_texture(path: str, width: int | None = None, height: int | None = None) -> np.ndarray:
-    """An RGB float image (H, W, 3) through OpenImageIO, resized (area-filtered) when asked."""
+    """An RGB float image (H, W, 3, read-only) through OpenImageIO, resized (area-filtered) when asked;
+    read once while the file keeps its size and modification time (:data:`_TEXTURES`)."""
+    try:
+        st = os.stat(path)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read light texture ({exc.strerror})") from None
+    key = (os.path.realpath(path), st.st_mtime_ns, st.st_size, width, height)
+    image = _TEXTURES.get(key)
+    if image is None:
+        image = _read_texture(path, width, height)
+        image.setflags(write=False)
+        _TEXTURES[key] = image
+        while len(_TEXTURES) > TEXTURE_CACHE:
+            _TEXTURES.popitem(last=False)
+    else:
+        _TEXTURES.move_to_end(key)
+    return image
+
+
+def _read_texture(path: str, width: int | None, height: int | None) -> np.ndarray:
     import OpenImageIO as oiio
 
     buf = oiio.ImageBuf(path)
     if buf.has_error or buf.spec().nchannels < 1:
         raise InputError(f"{path}: cannot read light texture ({buf.geterror().strip() or 'no channels'})")
     spec = buf.spec()
+    # The whole source is decoded, even to be resized: bound it before it is read (design 6.5).
+    limits.check_image_size(spec.width, spec.height, 4.0 * spec.nchannels, f"{path}: light texture")
     if width and height and (spec.width, spec.height) != (width, height):
         roi = oiio.ROI(0, width, 0, height, 0, 1, 0, spec.nchannels)
         buf = oiio.ImageBufAlgo.resize(buf, roi=roi)
