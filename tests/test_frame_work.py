@@ -132,6 +132,32 @@ def test_close_up_culls_points_and_keeps_visible_pixels(tmp_path, wax):
     assert full.culled["scatter"] == COUNT * COUNT and full.culled["irradiance"] >= full.culled["scatter"]
 
 
+def test_review_renders_cull_per_material_set(tmp_path, wax):
+    """A review renderer culls for each set of materials it renders: a wider-ranged override needs more
+    points than the default, each render equals its unculled review render, and the default rendered
+    again after the override reuses no irradiance computed for the other set of points."""
+    from subedit.review.renders import ReviewRenderer
+
+    path = close_up_stage(tmp_path, wax)
+    stage = Usd.Stage.Open(path)
+    wide = {"/Looks/Wax": dataclasses.replace(wax, range=wax.range * 2.0)}
+    images, needed = {}, {}
+    for cull in (True, False):
+        renderer = ReviewRenderer(stage, None, "/CloseUp", shot.RenderOptions(resolution=(16, 16), cull=cull))
+        for name, overrides in (("default", None), ("wide", wide), ("again", None)):
+            renderer._images.clear()  # render every time, as distinct materials would
+            images[cull, name] = renderer.render(overrides).image.rgb
+            needed[cull, name] = renderer.device_scene.culled.needed if renderer.device_scene.culled else None
+    total = COUNT * COUNT
+    assert needed[True, "default"] == needed[True, "again"] < needed[True, "wide"] <= total
+    assert needed[True, "default"] < 0.5 * total
+    assert needed[False, "default"] is None
+    for name in ("default", "wide", "again"):
+        off = images[False, name]
+        np.testing.assert_allclose(images[True, name], off, rtol=1e-5, atol=1e-6 * float(off.max()))
+    assert not np.allclose(images[True, "wide"], images[True, "default"])
+
+
 def test_mirror_rays_turn_culling_off(tmp_path, wax):
     """With ior > 1 a visible surface's mirror rays may read any surface's radiance: nothing is culled."""
     frame = render(close_up_stage(tmp_path, wax, ior=1.4), "/CloseUp", True)

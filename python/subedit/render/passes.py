@@ -50,6 +50,7 @@ kernels run on ``cpu`` and ``cuda``.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -269,6 +270,7 @@ class _Culled:
     key: tuple
     visible: int
     needed: int
+    digest: str = ""  # of the needed points' indices: irradiance computed for one set serves only that set
     surface: kernels.Surface | None = None
     looks: kernels.Looks | None = None
     scatter_pass: ScatterPass | None = None  # over the needed points
@@ -418,7 +420,8 @@ class DeviceScene:
             self.culled = _Culled(key, total, total)
             return full
         visible, needed = found
-        culled = _Culled(key, len(visible), len(needed))
+        culled = _Culled(key, len(visible), len(needed),
+                         hashlib.blake2b(np.ascontiguousarray(needed, np.int64).tobytes(), digest_size=16).hexdigest())
         with wp.ScopedDevice(self.dev):
             material = np.full(len(self.points), len(self.scatters), np.int32)
             material[needed] = self.points.material[needed]

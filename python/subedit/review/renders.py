@@ -112,12 +112,16 @@ class ReviewRenderer:
         if key != self._loaded:
             ds.set_materials(materials)
             self._loaded = key
-            lap("setup")
+        # Culling depends on the materials' ranges and ior, so each material set is culled afresh
+        # (render.passes.DeviceScene.cull), and irradiance is kept per ior and per set of needed points.
+        ds.cull(self.camera if self.options.cull else None)
+        lap("setup")
         iors = tuple(float(m.ior) if isinstance(m, SubEditMaterial) else 1.0 for m in materials)
-        if iors not in self._irradiance:
-            self._irradiance[iors] = ds.irradiance(self.emitters)
+        needs = (iors, ds.culled.digest if ds.culled else "")
+        if needs not in self._irradiance:
+            self._irradiance[needs] = ds.irradiance(self.emitters)
             lap("irradiance")
-        b, _ = ds.scatter(self._irradiance[iors])
+        b, _ = ds.scatter(self._irradiance[needs])
         lap("scatter")
         rgb, alpha = ds.camera(b, self.camera, self.width, self.height, self.targets, self.environment,
                                self.options.background)
