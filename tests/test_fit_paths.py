@@ -79,3 +79,77 @@ def test_the_fast_fit_gives_the_reference_material(tensor, monkeypatch):
     np.testing.assert_allclose(fast.error_map, slow.error_map, rtol=1e-6, atol=1e-9)
     assert fast.floor_fraction == slow.floor_fraction and fast.filled == slow.filled
     assert fast.noise_floor == slow.noise_floor
+
+
+def _system(tensor, segments=8):
+    stencil = solver.build_stencil(tensor.offsets, tensor.radii_mm, tensor.max_radius_mm, segments)
+    weights = fitting.pair_weights(tensor, "signal")  # uneven weights: the coupling must pair the right ones
+    return solver.NormalSystem(fitting.log_targets(tensor), weights, stencil, tensor.width, tensor.height, 0.01,
+                               "cpu", mean_weight=1.0)
+
+
+def test_one_pass_product_equals_pairs_and_gather(tensor):
+    """The CPU's per-point product (coupling weights and diagonal blocks, docs/design.md section 2.5) is the
+    per-pair product followed by the per-knot gather, to float32 rounding of reordered sums (1e-5 of the
+    largest entry: the stencil's 49 terms of similar size)."""
+    system = _system(tensor)
+    assert system.one_pass
+    rng = np.random.default_rng(3)
+    x = solver.wp.array(rng.normal(size=(*system.shape, 3)).astype(np.float32), dtype=solver.wp.vec3, device="cpu")
+    one, two = system.zeros(), system.zeros()
+    system.apply(x, one)
+    system.forward(x, system.pairs)
+    system.launch(solver.gather_normal, system.shape[0] * system.shape[1], [
+        system.pairs, x, system.offsets, system.knot_start, system.knot_entry, system.knot_coef, system.width,
+        system.height, system.reg, system.ridge], [two])
+    a, b = one.numpy(), two.numpy()
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-5 * np.abs(b).max())
+    # The blocks the product uses are the preconditioner's, as the generic per-knot assembly gives them.
+    generic = [system.zeros() for _ in range(3)]
+    s = system.stencil
+    system.launch(solver.assemble_bands, system.shape[0] * system.shape[1], [
+        system.omega, system.offsets, system.coef, system.first, system.count, system.knot_start, system.knot_entry,
+        system.knot_coef, s.zero, 4.0, system.width, system.height, system.reg, system.ridge], generic)
+    for mine, theirs in zip(system.bands, generic, strict=True):
+        np.testing.assert_allclose(mine.numpy(), theirs.numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_fit_is_independent_of_the_thread_count(tensor, monkeypatch):
+    """Every fit kernel is split into tiles on the CPU (kernels.tiling); each item writes only its own
+    outputs in a fixed order, so 1, 2 and 3 threads give the same material bit for bit."""
+    from subedit.kernels import tiling
+
+    monkeypatch.setattr(tiling, "MIN_TILED", 8)
+    for name in ("TILE_POINTS", "TILE_KNOTS", "TILE_ITEMS"):
+        monkeypatch.setattr(solver, name, 8)  # tile even this small capture
+    options = fit.FitOptions(segments=8, outer_iters=3)
+    results = []
+    for threads in ("1", "2", "3"):
+        monkeypatch.setenv("SUBEDIT_CPU_THREADS", threads)
+        results.append(fit.fit_tensor(tensor, options))
+    for other in results[1:]:
+        assert other.iterations == results[0].iterations
+        for name in ("albedo", "range", "shape"):
+            np.testing.assert_array_equal(getattr(other.material, name), getattr(results[0].material, name))
+        np.testing.assert_array_equal(other.error_map, results[0].error_map)
+
+
+def test_inexact_outer_steps(tensor, monkeypatch):
+    """The forcing terms (docs/design.md section 2.5) start at FORCING_MAX and follow the slowest channel's
+    squared ratio of starting residuals within [tol, FORCING_MAX]; the inexact outer steps need far fewer
+    PCG iterations than exact ones (how far the material moves is measured on benchmark captures,
+    docs/benchmarks.md; tests/test_fit_accuracy.py holds it to the truth)."""
+    first, rule = fitting.inexact_steps(1e-4)
+    assert first == fitting.FORCING_MAX
+    step = lambda norm: solver.SolveResult(x=None, iterations=1, residual=0.0, history=[], seconds=0.0,  # noqa: E731
+                                           converged=True, start_residual=np.array(norm))
+    assert rule(step([1.0, 1.0, 1.0])) == fitting.FORCING_MAX            # the first step sets the scale
+    assert rule(step([0.01, 0.1, 0.001])) == pytest.approx(0.9 * 0.1**2)  # the slowest channel decides
+    assert rule(step([1e-9, 1e-9, 1e-9])) == 1e-4                        # never below tol
+    options = fit.FitOptions(segments=8, outer_iters=4)
+    inexact = fit.fit_tensor(tensor, options)
+    monkeypatch.setattr(fitting, "FORCING_MAX", options.tol)
+    monkeypatch.setattr(fitting, "START_TOL", options.tol)
+    exact = fit.fit_tensor(tensor, options)
+    assert inexact.outer_iterations == exact.outer_iterations == 4
+    assert 4 * inexact.iterations < exact.iterations

@@ -1,5 +1,5 @@
 """The scatter pass (subedit.render.scatter; docs/design.md section 5.10) and tiled CPU launches
-(subedit.render.tiling; section 5.11): the sum against an independent numpy quadrature, the pair
+(subedit.kernels.tiling; section 5.11): the sum against an independent numpy quadrature, the pair
 table against the direct sum, and tiled launches against one launch, on the ``cpu`` device."""
 
 from __future__ import annotations
@@ -9,9 +9,10 @@ import math
 import numpy as np
 import pytest
 from pxr import Gf, Usd, UsdGeom, UsdLux
+from subedit.kernels import tiling
 from subedit.model import profile
 from subedit.model.material import SubEditMaterial
-from subedit.render import lights, quadrature, scatter, tiling
+from subedit.render import lights, quadrature, scatter
 from subedit.render.passes import DeviceScene
 from subedit.render.points import shading_points
 from subedit.testing import scenes

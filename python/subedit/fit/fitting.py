@@ -46,6 +46,14 @@ NEAR_PIXELS = 1.5
 MAX_STEP = 1.0
 #: Outer iterations stop once no measured point's albedo changes by more than this (relative).
 OUTER_TOL = 1e-3
+#: Inexact outer steps (docs/design.md section 2.10): each outer step's PCG stops once its residual has
+#: fallen by the forcing term eta, at most FORCING_MAX (the first step's), then
+#: ``eta = FORCING_GAMMA (||r0_k|| / ||r0_k-1||)^2`` from the steps' starting residuals (the objective's
+#: gradient; Eisenstat and Walker 1996, choice 2, with their safeguard), never below ``--tol``.
+FORCING_MAX = 0.1
+FORCING_GAMMA = 0.9
+#: The first solve only starts the outer steps when they follow: solved to this (or ``--tol``, if looser).
+START_TOL = 1e-2
 #: A warning is given when more than this fraction of the observed pairs sits at the noise floor.
 FLOOR_WARNING_FRACTION = 0.5
 #: Most profile segments a fit accepts: each point solves 3 (n + 1) unknowns and its shape texture
@@ -332,35 +340,37 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     # as if its neighbours shared its profile, and the others are interpolated (section 2.8).
     local = not tensor.captured.all()
 
-    def solve_step(start_x, **kwargs) -> tuple[np.ndarray, solver.SolveResult]:
+    def solve_step(start_x, tol: float, **kwargs) -> tuple[np.ndarray, solver.SolveResult]:
         if local:
             begin = time.perf_counter()
             x_local = system.local_estimate().numpy()
             return x_local, solver.SolveResult(x=x_local, iterations=0, residual=0.0, history=[],
                                                seconds=time.perf_counter() - begin, converged=True)
-        out = solver.solve(system, x0=start_x, tol=options.tol, max_iters=options.max_iters,
+        out = solver.solve(system, x0=start_x, tol=tol, max_iters=options.max_iters,
                            precondition=options.precondition, **kwargs)
         return out.x, out
 
-    x, result = solve_step(x0, progress=progress)
+    refine = (options.forward == "pixel" or options.weights == "poisson") and options.outer_iters > 0
+    x, result = solve_step(x0, max(options.tol, START_TOL) if refine else options.tol, progress=progress)
     iterations, history, seconds = result.iterations, list(result.history), setup + result.seconds
 
     min_pairs = options.min_pairs if options.min_pairs is not None else n + 1
     supported = (forward.point_support(observed_device) >= min_pairs).all(axis=1)
     measured = supported & tensor.captured
     outer = 0
-    refine = options.forward == "pixel" or options.weights == "poisson"
     unmeasured = ~tensor.captured
     # Each step's albedos are the next step's "before" (computed once), over the measured points only.
-    before = _albedo(x, measured, rs) if refine and options.outer_iters > 0 else None
+    before = _albedo(x, measured, rs) if refine else None
     retarget = 0.0
+    forcing, gradient = inexact_steps(options.tol)
     while refine and outer < options.outer_iters:
         begin = time.perf_counter()
         x_device = _device(x, system)  # one upload: the targets' linearisation point and the solve's start
         forward.retarget(x_device, options.weights, floor, local=local)
         solver.wp.synchronize_device(system.device)
         retarget += time.perf_counter() - begin
-        step, result = solve_step(x_device, relative_to_start=True)
+        step, result = solve_step(x_device, forcing, relative_to_start=True)
+        forcing = gradient(result)
         # A trust region: no knot moves by more than a factor e per step (the fixed point is unchanged).
         x, outer = x + np.clip(step - x, -MAX_STEP, MAX_STEP), outer + 1
         iterations, seconds = iterations + result.iterations, seconds + result.seconds
@@ -403,6 +413,30 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
                      measured=int(measured.sum()), interpolated=int(unmeasured.sum()), filled_error=filled_error,
                      outer_iterations=outer, noise_floor=tuple(float(f) for f in floor),
                      floor_fraction=floor_fraction, retarget_seconds=retarget)
+
+
+def inexact_steps(tol: float) -> tuple[float, Callable[[solver.SolveResult], float]]:
+    """The first outer step's forcing term and the rule for the next ones (:data:`FORCING_MAX`).
+
+    The rule takes the step just solved (its starting residual, per channel, is the gradient of the
+    objective at the step's start) and returns the next step's tolerance relative to its start.
+    """
+    state = {"eta": FORCING_MAX, "norm": None}
+
+    def next_forcing(result: solver.SolveResult) -> float:
+        norm = result.start_residual
+        if norm is None or state["norm"] is None:
+            state["norm"] = norm
+            return state["eta"]
+        ratio = float(np.max(norm / np.maximum(state["norm"], 1e-300)))
+        eta = FORCING_GAMMA * ratio**2
+        guard = FORCING_GAMMA * state["eta"] ** 2
+        if guard > 0.1:  # keep eta from falling faster than the outer steps converge
+            eta = max(eta, guard)
+        state["eta"], state["norm"] = float(np.clip(eta, tol, FORCING_MAX)), norm
+        return state["eta"]
+
+    return FORCING_MAX, next_forcing
 
 
 def _albedo(x: np.ndarray, points: np.ndarray, max_radius: float) -> np.ndarray:

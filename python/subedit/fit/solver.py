@@ -29,11 +29,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..kernels import tiling
 from ..kernels.device import resolve_device, wp
 from ..model import profile
 
 #: Elements each thread of a dot-product reduction sums, sequentially, in float64.
 REDUCE_CHUNK = 256
+#: Smallest launches split into tiles on the CPU (kernels.tiling): items that run a point's whole
+#: stencil pay for a tile from a few dozen; items of a few operations (the PCG's vector updates) only
+#: from many thousands, where a tile's ~30 us launch is small against its work.
+TILE_POINTS = 64
+TILE_KNOTS = 1024   # a knot's list of stencil entries, a reduction's chunk
+TILE_ITEMS = 65536
 
 
 @dataclass
@@ -57,6 +64,8 @@ class Stencil:
     coef: np.ndarray | None = None    # (K, n + 1) float32 coefficients of each entry on the knots
     first: np.ndarray | None = None   # (K,) int32 first knot with a non-zero coefficient
     count: np.ndarray | None = None   # (K,) int32 how many knots from there
+    mirror: np.ndarray | None = None  # (K,) int32 the entry of offset -d_k (-1 where the stencil lacks it)
+    radii: np.ndarray | None = None   # (K,) float64 r_k, mm
 
 
 def hat_coefficients(radii_mm: np.ndarray, max_radius: float, segments: int) -> np.ndarray:
@@ -88,10 +97,13 @@ def build_stencil(offsets: np.ndarray, radii_mm: np.ndarray, max_radius: float, 
                 entries[q].append((k, float(coef[k, q])))
     start = np.cumsum([0] + [len(e) for e in entries]).astype(np.int32)
     flat = [pair for e in entries for pair in e]
+    index = {(int(dx), int(dy)): k for k, (dx, dy) in enumerate(offsets)}
+    mirror = np.array([index.get((-int(dx), -int(dy)), -1) for dx, dy in offsets], np.int32)
     return Stencil(offsets=np.ascontiguousarray(offsets, np.int32), segment=seg, weight=w, zero=int(zero[0]),
                    knot_start=start, knot_entry=np.array([k for k, _ in flat], np.int32),
                    knot_coef=np.array([c for _, c in flat], np.float32), segments=segments,
-                   max_radius=float(max_radius), coef=coef, first=first, count=count)
+                   max_radius=float(max_radius), coef=coef, first=first, count=count, mirror=mirror,
+                   radii=np.asarray(radii_mm, np.float64))
 
 
 # --------------------------------------------------------------------------- kernels
@@ -120,9 +132,12 @@ def pair_value(x: wp.array2d(dtype=wp.vec3), coef: wp.array2d(dtype=float), firs
 @wp.kernel
 def apply_pairs(x: wp.array2d(dtype=wp.vec3), omega: wp.array2d(dtype=wp.vec3),
                 offsets: wp.array2d(dtype=wp.int32), coef: wp.array2d(dtype=float), first: wp.array(dtype=wp.int32),
-                count: wp.array(dtype=wp.int32), width: int, height: int, z: wp.array2d(dtype=wp.vec3)):
-    """z_ik = w_ik (A x)_ik: the modelled 2 ln Rd of every pair, weighted (paper eq. 8)."""
-    i, k = wp.tid()
+                count: wp.array(dtype=wp.int32), width: int, height: int, first_item: int,
+                z: wp.array2d(dtype=wp.vec3)):
+    """z_ik = w_ik (A x)_ik: the modelled 2 ln Rd of every pair, weighted (paper eq. 8). Pair e = tid + first_item."""
+    e = wp.tid() + first_item
+    i = e // z.shape[1]
+    k = e - i * z.shape[1]
     j = neighbour(i % width, i // width, offsets[k, 0], offsets[k, 1], width, height)
     om = omega[i, k]
     if j < 0 or (om[0] == 0.0 and om[1] == 0.0 and om[2] == 0.0):
@@ -141,9 +156,11 @@ def second_difference(x: wp.array2d(dtype=wp.vec3), i: int, t: int) -> wp.vec3:
 def gather_normal(z: wp.array2d(dtype=wp.vec3), x: wp.array2d(dtype=wp.vec3),
                   offsets: wp.array2d(dtype=wp.int32), knot_start: wp.array(dtype=wp.int32),
                   knot_entry: wp.array(dtype=wp.int32), knot_coef: wp.array(dtype=float),
-                  width: int, height: int, reg: float, ridge: float, out: wp.array2d(dtype=wp.vec3)):
+                  width: int, height: int, reg: float, ridge: float, first_item: int, out: wp.array2d(dtype=wp.vec3)):
     """out_iq = (A^T z)_iq + lambda^2 (L^T L x_i)_q + mu x_iq, gathering entry and exit pairs of point i."""
-    i, q = wp.tid()
+    e0 = wp.tid() + first_item
+    i = e0 // out.shape[1]
+    q = e0 - i * out.shape[1]
     n = x.shape[1] - 1
     px = i % width
     py = i // width
@@ -167,12 +184,129 @@ def gather_normal(z: wp.array2d(dtype=wp.vec3), x: wp.array2d(dtype=wp.vec3),
 
 
 @wp.kernel
+def point_gather(z: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int32),
+                 segment: wp.array(dtype=wp.int32), coef: wp.array2d(dtype=float), width: int, height: int,
+                 first_item: int, out: wp.array2d(dtype=wp.vec3)):
+    """out_i = (A^T z)_i: point i gathers its entry pairs (i, k) and exit pairs (i - d_k, k) in one pass
+    over its stencil (gather_normal without the regulariser, one thread per point: the CPU's)."""
+    i = wp.tid() + first_item
+    for q in range(out.shape[1]):
+        out[i, q] = wp.vec3(0.0)
+    px = i % width
+    py = i // width
+    for k in range(offsets.shape[0]):
+        t = z[i, k]
+        p = neighbour(px, py, -offsets[k, 0], -offsets[k, 1], width, height)
+        if p >= 0:
+            t = t + z[p, k]
+        s = segment[k]
+        out[i, s] = out[i, s] + coef[k, s] * t
+        out[i, s + 1] = out[i, s + 1] + coef[k, s + 1] * t
+
+
+@wp.kernel
+def point_blocks(omega: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int32),
+                 mirror: wp.array(dtype=wp.int32), segment: wp.array(dtype=wp.int32), coef: wp.array2d(dtype=float),
+                 zero: int, self_factor: float, width: int, height: int, reg: float, ridge: float, first_item: int,
+                 coupling: wp.array2d(dtype=wp.vec3), band0: wp.array2d(dtype=wp.vec3),
+                 band1: wp.array2d(dtype=wp.vec3), band2: wp.array2d(dtype=wp.vec3)):
+    """Point i's coupling weights and diagonal block in one pass over its stencil (the CPU's assemble_bands).
+
+    c_ik = w_ik + w_jk' (j = i + d_k, d_k' = -d_k; 0 for the self pair): pair (i, k) and pair (j, k')
+    join the same two points with the same coefficients a_k (equal radii), so the normal matrix's
+    block (i, j) is c_ik a_k a_k^T and the data part of block (i, i) is sum_k c_ik a_k a_k^T plus the
+    self pair's ``self_factor`` w_i0 (section 2.5); then lambda^2 L^T L and the ridge.
+    """
+    i = wp.tid() + first_item
+    n1 = band0.shape[1]
+    n = n1 - 1
+    for q in range(n1):
+        band0[i, q] = wp.vec3(0.0)
+        band1[i, q] = wp.vec3(0.0)
+        band2[i, q] = wp.vec3(0.0)
+    px = i % width
+    py = i // width
+    for k in range(offsets.shape[0]):
+        c = wp.vec3(0.0)
+        s = segment[k]
+        a0 = coef[k, s]
+        a1 = coef[k, s + 1]
+        if k == zero:
+            band0[i, s] = band0[i, s] + (self_factor * a0 * a0) * omega[i, k]
+        else:
+            j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
+            if j >= 0:
+                c = omega[i, k] + omega[j, mirror[k]]
+                band0[i, s] = band0[i, s] + (a0 * a0) * c
+                band0[i, s + 1] = band0[i, s + 1] + (a1 * a1) * c
+                band1[i, s] = band1[i, s] + (a0 * a1) * c
+        coupling[i, k] = c
+    # lambda^2 L^T L (rows t of L are (1, -2, 1) at t, t + 1, t + 2) and the ridge, as in assemble_bands.
+    for q in range(n1):
+        count0 = float(0)
+        if q >= 2:
+            count0 += 1.0
+        if q >= 1 and q - 1 <= n - 2:
+            count0 += 4.0
+        if q <= n - 2:
+            count0 += 1.0
+        count1 = float(0)
+        if q <= n - 2:
+            count1 -= 2.0
+        if q >= 1 and q <= n - 1:
+            count1 -= 2.0
+        band0[i, q] = band0[i, q] + wp.vec3(reg * count0 + ridge)
+        band1[i, q] = band1[i, q] + wp.vec3(reg * count1)
+        band2[i, q] = band2[i, q] + wp.vec3(wp.where(q <= n - 2, reg, 0.0))
+
+
+@wp.kernel
+def normal_product(x: wp.array2d(dtype=wp.vec3), coupling: wp.array2d(dtype=wp.vec3),
+                   band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.vec3),
+                   band2: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int32),
+                   segment: wp.array(dtype=wp.int32), coef: wp.array2d(dtype=float), width: int, height: int,
+                   first_item: int, out: wp.array2d(dtype=wp.vec3)):
+    """out_i = B_i x_i + sum_k c_ik a_k (a_k . x_{i + d_k}): the normal product of point i in one pass.
+
+    B_i is point i's pentadiagonal diagonal block (data, lambda^2 L^T L and ridge; assemble_bands),
+    c the coupling weights (symmetric_weights). One thread per point sums its stencil in order, so
+    the result does not depend on how the points are split into tiles (section 2.5, 2.10).
+    """
+    i = wp.tid() + first_item
+    n1 = x.shape[1]
+    for q in range(n1):
+        v = wp.cw_mul(band0[i, q], x[i, q])
+        if q + 1 < n1:
+            v = v + wp.cw_mul(band1[i, q], x[i, q + 1])
+        if q >= 1:
+            v = v + wp.cw_mul(band1[i, q - 1], x[i, q - 1])
+        if q + 2 < n1:
+            v = v + wp.cw_mul(band2[i, q], x[i, q + 2])
+        if q >= 2:
+            v = v + wp.cw_mul(band2[i, q - 2], x[i, q - 2])
+        out[i, q] = v
+    px = i % width
+    py = i // width
+    for k in range(offsets.shape[0]):
+        c = coupling[i, k]
+        if c[0] == 0.0 and c[1] == 0.0 and c[2] == 0.0:
+            continue  # the self pair (in B_i), a pair outside the sample, or no data
+        j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
+        s = segment[k]
+        a0 = coef[k, s]
+        a1 = coef[k, s + 1]
+        v = wp.cw_mul(c, a0 * x[j, s] + a1 * x[j, s + 1])
+        out[i, s] = out[i, s] + a0 * v
+        out[i, s + 1] = out[i, s + 1] + a1 * v
+
+
+@wp.kernel
 def assemble_bands(omega: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int32),
                    coef: wp.array2d(dtype=float), first: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32),
                    knot_start: wp.array(dtype=wp.int32), knot_entry: wp.array(dtype=wp.int32),
                    knot_coef: wp.array(dtype=float), zero: int, self_factor: float, width: int, height: int,
-                   reg: float, ridge: float, band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.vec3),
-                   band2: wp.array2d(dtype=wp.vec3)):
+                   reg: float, ridge: float, first_item: int, band0: wp.array2d(dtype=wp.vec3),
+                   band1: wp.array2d(dtype=wp.vec3), band2: wp.array2d(dtype=wp.vec3)):
     """Point i's diagonal block of the normal matrix as bands B[q, q], B[q, q+1], B[q, q+2].
 
     Data: sum over entry and exit pairs of w a_k a_k^T (a_k has 1 - w_k, w_k on s_k, s_k + 1);
@@ -182,7 +316,9 @@ def assemble_bands(omega: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=w
     diagonal as absolute values, which keeps the pentadiagonal block positive definite and above
     the exact one.
     """
-    i, q = wp.tid()
+    e0 = wp.tid() + first_item
+    i = e0 // band0.shape[1]
+    q = e0 - i * band0.shape[1]
     n = band0.shape[1] - 1
     px = i % width
     py = i // width
@@ -233,10 +369,10 @@ def cw_sqrt(v: wp.vec3) -> wp.vec3:
 
 @wp.kernel
 def factor_bands(band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.vec3),
-                 band2: wp.array2d(dtype=wp.vec3), l0: wp.array2d(dtype=wp.vec3), l1: wp.array2d(dtype=wp.vec3),
-                 l2: wp.array2d(dtype=wp.vec3)):
+                 band2: wp.array2d(dtype=wp.vec3), first_item: int, l0: wp.array2d(dtype=wp.vec3),
+                 l1: wp.array2d(dtype=wp.vec3), l2: wp.array2d(dtype=wp.vec3)):
     """Banded Cholesky B = L L^T of every point's pentadiagonal block (l1, l2: first and second sub-diagonals)."""
-    i = wp.tid()
+    i = wp.tid() + first_item
     n1 = band0.shape[1]
     for q in range(n1):
         a2 = wp.vec3(0.0)
@@ -255,9 +391,9 @@ def factor_bands(band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.ve
 
 @wp.kernel
 def solve_bands(l0: wp.array2d(dtype=wp.vec3), l1: wp.array2d(dtype=wp.vec3), l2: wp.array2d(dtype=wp.vec3),
-                rhs: wp.array2d(dtype=wp.vec3), out: wp.array2d(dtype=wp.vec3)):
+                rhs: wp.array2d(dtype=wp.vec3), first_item: int, out: wp.array2d(dtype=wp.vec3)):
     """out_i = B_i^-1 rhs_i by forward and back substitution with the banded factor."""
-    i = wp.tid()
+    i = wp.tid() + first_item
     n1 = l0.shape[1]
     for q in range(n1):
         v = rhs[i, q]
@@ -277,10 +413,10 @@ def solve_bands(l0: wp.array2d(dtype=wp.vec3), l1: wp.array2d(dtype=wp.vec3), l2
 
 
 @wp.kernel
-def dot_partials(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), chunk: int,
+def dot_partials(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), chunk: int, first_item: int,
                  partial: wp.array(dtype=wp.vec3d)):
     """Per-channel sums of a * b over fixed chunks, in float64 (deterministic, no atomics)."""
-    t = wp.tid()
+    t = wp.tid() + first_item
     acc = wp.vec3d(0.0)
     end = wp.min((t + 1) * chunk, a.shape[0])
     for e in range(t * chunk, end):
@@ -309,18 +445,19 @@ def channel_ratio(num: wp.vec3d, den: wp.vec3d) -> wp.vec3:
 
 @wp.kernel
 def cg_step(x: wp.array(dtype=wp.vec3), r: wp.array(dtype=wp.vec3), p: wp.array(dtype=wp.vec3),
-            q: wp.array(dtype=wp.vec3), dots: wp.array(dtype=wp.vec3d)):
+            q: wp.array(dtype=wp.vec3), dots: wp.array(dtype=wp.vec3d), first_item: int):
     """x += alpha p, r -= alpha q with alpha = <r, z> / <p, q> per channel (dots[0], dots[1])."""
-    e = wp.tid()
+    e = wp.tid() + first_item
     alpha = channel_ratio(dots[0], dots[1])
     x[e] = x[e] + wp.cw_mul(alpha, p[e])
     r[e] = r[e] - wp.cw_mul(alpha, q[e])
 
 
 @wp.kernel
-def cg_direction(p: wp.array(dtype=wp.vec3), z: wp.array(dtype=wp.vec3), dots: wp.array(dtype=wp.vec3d)):
+def cg_direction(p: wp.array(dtype=wp.vec3), z: wp.array(dtype=wp.vec3), dots: wp.array(dtype=wp.vec3d),
+                 first_item: int):
     """p = z + beta p with beta = <r, z>_new / <r, z>_old per channel (dots[2], dots[0])."""
-    e = wp.tid()
+    e = wp.tid() + first_item
     p[e] = z[e] + wp.cw_mul(channel_ratio(dots[2], dots[0]), p[e])
 
 
@@ -371,6 +508,7 @@ class SolveResult:
     history: list[float]
     seconds: float
     converged: bool
+    start_residual: np.ndarray | None = None  # ||b - N x0|| per channel (the outer steps' forcing, section 2.8)
 
 
 class NormalSystem:
@@ -404,46 +542,87 @@ class NormalSystem:
             count = np.count_nonzero(omega)
             mean_weight = float(omega.sum(dtype=np.float64) / count) if count else 1.0
         self.ridge = ridge_scale * mean_weight * 2.0 * k / (stencil.segments + 1)
-        self.factor = self._factor(self_factor=4.0)
+        # The one-pass product (normal_product) pays on the CPU, where a launch is a loop on one core
+        # and a thread per point reads its stencil's weights once; on CUDA the per-pair product and the
+        # per-knot gather keep every lane busy (section 2.10). Both need a symmetric stencil.
+        mirror = stencil.mirror
+        self.one_pass = (not self.device.is_cuda and mirror is not None and bool((mirror >= 0).all())
+                         and bool((stencil.count <= 2).all()))
+        if self.one_pass:
+            self.mirror = arr(mirror, wp.int32)
+            self.coupling = wp.zeros((m, k), dtype=wp.vec3, device=dev)
+        self.update_weights()
         self._valid, self._valid_source = None, None  # the validity mask, uploaded once by errors()
 
     def zeros(self) -> wp.array:
         return wp.zeros(self.shape, dtype=wp.vec3, device=self.device)
 
-    def _factor(self, self_factor: float) -> tuple[wp.array, wp.array, wp.array]:
+    def launch(self, kernel, dim: int, inputs: list, outputs: list = (), min_items: int = TILE_ITEMS) -> None:
+        """A 1-D launch of ``kernel`` (its ``first_item`` after ``inputs``), split into tiles on every CPU core
+        from ``min_items`` items."""
+        tiling.launch(kernel, dim, list(inputs), list(outputs), device=self.device, min_items=min_items)
+
+    def _bands(self, self_factor: float) -> list[wp.array]:
         bands = [self.zeros() for _ in range(3)]
-        factor = [self.zeros() for _ in range(3)]
         s = self.stencil
-        wp.launch(assemble_bands, dim=self.shape, device=self.device, inputs=[
+        if self.one_pass:  # the coupling weights come with them
+            self.launch(point_blocks, self.shape[0], [
+                self.omega, self.offsets, self.mirror, self.segment, self.coef, s.zero, self_factor, self.width,
+                self.height, self.reg, self.ridge], [self.coupling, *bands], min_items=TILE_POINTS)
+            return bands
+        self.launch(assemble_bands, self.shape[0] * self.shape[1], [
             self.omega, self.offsets, self.coef, self.first, self.count, self.knot_start, self.knot_entry,
-            self.knot_coef, s.zero, self_factor, self.width, self.height, self.reg, self.ridge, *bands])
-        wp.launch(factor_bands, dim=self.shape[0], device=self.device, inputs=[*bands, *factor])
+            self.knot_coef, s.zero, self_factor, self.width, self.height, self.reg, self.ridge], bands,
+            min_items=TILE_KNOTS)
+        return bands
+
+    def _factor(self, self_factor: float, bands: list[wp.array] | None = None) -> tuple[wp.array, wp.array, wp.array]:
+        bands = bands or self._bands(self_factor)
+        factor = [self.zeros() for _ in range(3)]
+        self.launch(factor_bands, self.shape[0], bands, factor, min_items=4096)
         return tuple(factor)
+
+    def update_weights(self) -> None:
+        """Refresh what depends on the pair weights :attr:`omega`: the preconditioner and the coupling weights."""
+        bands = self._bands(self_factor=4.0)
+        self.factor = self._factor(4.0, bands)
+        if self.one_pass:
+            self.bands = bands
 
     def forward(self, x: wp.array, out: wp.array) -> None:
         """``out = W A x`` over all pairs."""
-        wp.launch(apply_pairs, dim=self.pairs.shape, device=self.device, inputs=[
-            x, self.omega, self.offsets, self.coef, self.first, self.count, self.width, self.height, out])
+        self.launch(apply_pairs, self.pairs.size, [
+            x, self.omega, self.offsets, self.coef, self.first, self.count, self.width, self.height], [out])
 
     def gather(self, z: wp.array, x: wp.array, reg: float, ridge: float, out: wp.array) -> None:
         """``out = A^T z + reg L^T L x + ridge x``."""
-        wp.launch(gather_normal, dim=self.shape, device=self.device, inputs=[
+        if self.one_pass and reg == 0.0 and ridge == 0.0:
+            self.launch(point_gather, self.shape[0], [z, self.offsets, self.segment, self.coef, self.width,
+                                                      self.height], [out], min_items=TILE_POINTS)
+            return
+        self.launch(gather_normal, self.shape[0] * self.shape[1], [
             z, x, self.offsets, self.knot_start, self.knot_entry, self.knot_coef, self.width, self.height,
-            reg, ridge, out])
+            reg, ridge], [out], min_items=TILE_KNOTS)
 
     def apply(self, x: wp.array, out: wp.array) -> None:
         """``out = (A^T W A + lambda^2 L^T L + mu I) x``."""
+        if self.one_pass:
+            self.launch(normal_product, self.shape[0], [
+                x, self.coupling, *self.bands, self.offsets, self.segment, self.coef, self.width, self.height], [out],
+                min_items=TILE_POINTS)
+            return
         self.forward(x, self.pairs)
         self.gather(self.pairs, x, self.reg, self.ridge, out)
 
     def rhs(self, out: wp.array) -> None:
         """``out = A^T W y``."""
-        wp.launch(scale_pairs, dim=self.pairs.shape, device=self.device, inputs=[self.y, self.omega, 1.0, self.pairs])
+        self.launch(scale_pairs, self.pairs.size, [self.y.flatten(), self.omega.flatten(), 1.0],
+                    [self.pairs.flatten()])
         self.gather(self.pairs, out, 0.0, 0.0, out)
 
     def precondition(self, r: wp.array, out: wp.array, factor=None) -> None:
         """``out = M^-1 r`` with the per-point diagonal blocks."""
-        wp.launch(solve_bands, dim=self.shape[0], device=self.device, inputs=[*(factor or self.factor), r, out])
+        self.launch(solve_bands, self.shape[0], [*(factor or self.factor), r], [out], min_items=4096)
 
     def local_estimate(self) -> wp.array:
         """Local-homogeneous start: each point's profile fitted as if its neighbours shared it.
@@ -452,7 +631,8 @@ class NormalSystem:
         block system assembled like the preconditioner but without the self-pair's cross term.
         """
         rhs, x = self.zeros(), self.zeros()
-        wp.launch(scale_pairs, dim=self.pairs.shape, device=self.device, inputs=[self.y, self.omega, 0.5, self.pairs])
+        self.launch(scale_pairs, self.pairs.size, [self.y.flatten(), self.omega.flatten(), 0.5],
+                    [self.pairs.flatten()])
         self.gather(self.pairs, rhs, 0.0, 0.0, rhs)
         self.precondition(rhs, x, factor=self._factor(self_factor=2.0))
         return x
@@ -469,11 +649,11 @@ class NormalSystem:
 
 
 @wp.kernel
-def scale_pairs(y: wp.array2d(dtype=wp.vec3), omega: wp.array2d(dtype=wp.vec3), factor: float,
-                out: wp.array2d(dtype=wp.vec3)):
-    """out = factor * W y."""
-    i, k = wp.tid()
-    out[i, k] = factor * wp.cw_mul(omega[i, k], y[i, k])
+def scale_pairs(y: wp.array(dtype=wp.vec3), omega: wp.array(dtype=wp.vec3), factor: float, first_item: int,
+                out: wp.array(dtype=wp.vec3)):
+    """out = factor * W y, over the flattened pairs."""
+    e = wp.tid() + first_item
+    out[e] = factor * wp.cw_mul(omega[e], y[e])
 
 
 class _Dots:
@@ -485,8 +665,8 @@ class _Dots:
         self.slots = wp.zeros(4, dtype=wp.vec3d, device=device)
 
     def __call__(self, a: wp.array, b: wp.array, slot: int) -> None:
-        wp.launch(dot_partials, dim=self.parts.shape[0], device=self.device,
-                  inputs=[a.flatten(), b.flatten(), REDUCE_CHUNK, self.parts])
+        tiling.launch(dot_partials, self.parts.shape[0], [a.flatten(), b.flatten(), REDUCE_CHUNK], [self.parts],
+                      device=self.device, min_items=TILE_KNOTS)
         wp.launch(dot_total, dim=1, device=self.device, inputs=[self.parts, self.slots, slot])
 
 
@@ -508,7 +688,7 @@ def solve(system: NormalSystem, x0: wp.array | None = None, tol: float = 1e-4, m
         wp.copy(x, x0)
     r, z, p, q = system.zeros(), system.zeros(), system.zeros(), system.zeros()
     system.apply(x, q)
-    wp.launch(subtract, dim=b.size, device=dev, inputs=[b.flatten(), q.flatten(), r.flatten()])
+    system.launch(subtract, b.size, [b.flatten(), q.flatten()], [r.flatten()])
     dots = _Dots(b.size, dev)
     dots(b, b, 3)
     b_norm = np.sqrt(np.maximum(dots.slots.numpy()[3], 1e-300))
@@ -523,18 +703,18 @@ def solve(system: NormalSystem, x0: wp.array | None = None, tol: float = 1e-4, m
     wp.copy(p, z)
     dots(r, z, 0)
     history, iterations, converged = [], 0, False
+    start_norm = np.sqrt(np.abs(_dot_host(r, r, dots)))
     if relative_to_start:
-        b_norm = np.sqrt(np.maximum(np.abs(_dot_host(r, r, dots)), 1e-300))
-    rel = float(np.max(np.sqrt(np.abs(_dot_host(r, r, dots))) / b_norm))
+        b_norm = np.maximum(start_norm, 1e-150)
+    rel = float(np.max(start_norm / b_norm))
     history.append(rel)
     while iterations < max_iters and rel > tol:
         system.apply(p, q)
         dots(p, q, 1)
-        wp.launch(cg_step, dim=x.size, device=dev, inputs=[x.flatten(), r.flatten(), p.flatten(), q.flatten(),
-                                                            dots.slots])
+        system.launch(cg_step, x.size, [x.flatten(), r.flatten(), p.flatten(), q.flatten(), dots.slots])
         apply_m(r, z)
         dots(r, z, 2)
-        wp.launch(cg_direction, dim=x.size, device=dev, inputs=[p.flatten(), z.flatten(), dots.slots])
+        system.launch(cg_direction, x.size, [p.flatten(), z.flatten(), dots.slots])
         wp.launch(copy_dot, dim=1, device=dev, inputs=[dots.slots, 2, 0])
         iterations += 1
         rel = float(np.max(np.sqrt(np.abs(_dot_host(r, r, dots))) / b_norm))
@@ -544,7 +724,7 @@ def solve(system: NormalSystem, x0: wp.array | None = None, tol: float = 1e-4, m
     converged = rel <= tol
     result = x.numpy()
     return SolveResult(x=result, iterations=iterations, residual=rel, history=history,
-                       seconds=time.perf_counter() - start, converged=converged)
+                       seconds=time.perf_counter() - start, converged=converged, start_residual=start_norm)
 
 
 def _dot_host(a: wp.array, b: wp.array, dots: _Dots) -> np.ndarray:
@@ -554,8 +734,8 @@ def _dot_host(a: wp.array, b: wp.array, dots: _Dots) -> np.ndarray:
 
 
 @wp.kernel
-def subtract(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.vec3)):
-    e = wp.tid()
+def subtract(a: wp.array(dtype=wp.vec3), b: wp.array(dtype=wp.vec3), first_item: int, out: wp.array(dtype=wp.vec3)):
+    e = wp.tid() + first_item
     out[e] = a[e] - b[e]
 
 
@@ -591,14 +771,19 @@ def node_log_profile(table: wp.array2d(dtype=wp.vec3), scale: wp.array(dtype=wp.
 @wp.kernel
 def pixel_pairs(table: wp.array2d(dtype=wp.vec3), scale: wp.array(dtype=wp.vec3), offset: wp.array(dtype=wp.vec3),
                 cut: int, offsets: wp.array2d(dtype=wp.int32), node_r: wp.array2d(dtype=float),
-                node_w: wp.array2d(dtype=float), local: int, width: int, height: int, out: wp.array2d(dtype=wp.vec3)):
+                node_w: wp.array2d(dtype=float), nodes: wp.array(dtype=wp.int32), entries: wp.array(dtype=wp.int32),
+                local: int, width: int, height: int, first_item: int, out: wp.array2d(dtype=wp.vec3)):
     """out_ik = 2 ln mean_pixel Rd = 2 ln sum_q w_kq exp((ln P_i(rho_kq) + ln P_j(rho_kq)) / 2), j = i + d_k.
 
     The pixel-area model of docs/design.md section 2.8, by a running log-sum-exp (no overflow);
     LOG_ZERO where j leaves the sample or the model is 0 there. ``local``: the exit's profile is
-    taken to be the entry's (the local-homogeneous model of sparse captures).
+    taken to be the entry's (the local-homogeneous model of sparse captures). ``nodes[k]``: entry k's
+    nodes are its first ones (one, the centre, beyond the near pixels). Item e is point e // E and
+    stencil entry ``entries[e % E]`` (E entries: all, or only the pixel-area ones).
     """
-    i, k = wp.tid()
+    e = wp.tid() + first_item
+    i = e // entries.shape[0]
+    k = entries[e - i * entries.shape[0]]
     j = neighbour(i % width, i // width, offsets[k, 0], offsets[k, 1], width, height)
     res = wp.vec3(LOG_ZERO)
     if j >= 0:
@@ -607,7 +792,7 @@ def pixel_pairs(table: wp.array2d(dtype=wp.vec3), scale: wp.array(dtype=wp.vec3)
         for c in range(3):
             top = float(LOG_ZERO)
             acc = float(0.0)
-            for q in range(node_r.shape[1]):
+            for q in range(nodes[k]):
                 wq = node_w[k, q]
                 if wq > 0.0:
                     rho = node_r[k, q]
@@ -619,72 +804,100 @@ def pixel_pairs(table: wp.array2d(dtype=wp.vec3), scale: wp.array(dtype=wp.vec3)
                     else:
                         acc = acc + wq * wp.exp(f - top)
             if top > 0.25 * LOG_ZERO:
-                res[c] = 2.0 * (top + wp.log(acc))
+                res[c] = 2.0 * top
+                if acc != 1.0:  # a pixel of many nodes (one node of weight 1 beyond the near pixels: ln 1 = 0)
+                    res[c] = 2.0 * (top + wp.log(acc))
     out[i, k] = res
 
 
-@wp.kernel
-def log_targets(model: wp.array2d(dtype=wp.vec3), x: wp.array2d(dtype=wp.vec3), y_meas: wp.array2d(dtype=wp.vec3),
-                offsets: wp.array2d(dtype=wp.int32), coef: wp.array2d(dtype=float), first: wp.array(dtype=wp.int32),
-                count: wp.array(dtype=wp.int32), local: int, width: int, height: int, y: wp.array2d(dtype=wp.vec3)):
-    """y_ik = 2 ln Rd_meas - g_ik with the pixel gain g = 2 ln mu_ik - (A x)_ik (deferred correction, section 2.8)."""
-    i, k = wp.tid()
-    j = neighbour(i % width, i // width, offsets[k, 0], offsets[k, 1], width, height)
-    out = wp.vec3(0.0)
-    if j >= 0:
-        if local != 0:
-            j = i
-        centre = pair_value(x, coef, first, count, i, j, k)
-        m = model[i, k]
-        for c in range(3):
-            if m[c] > 0.25 * LOG_ZERO:
-                out[c] = y_meas[i, k][c] - (m[c] - centre[c])
-            else:
-                out[c] = y_meas[i, k][c]
-    y[i, k] = out
+@wp.func
+def pair_model(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32), centre: wp.vec3, i: int,
+               k: int) -> wp.vec3:
+    """2 ln mu_ik: the pixel-area model where entry k has one (pixel_pairs), else the centre sample (A x)_ik.
+
+    An entry modelled at its pixel's centre has one node of weight 1 at its own radius, where
+    ln P_i + ln P_j is the centre operator's row (section 2.8), so only the near pixels are evaluated.
+    """
+    if pixel[k] != 0:
+        return model[i, k]
+    return centre
 
 
 @wp.kernel
-def poisson_targets(model: wp.array2d(dtype=wp.vec3), x: wp.array2d(dtype=wp.vec3), rd: wp.array2d(dtype=wp.vec3),
-                    observed: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int32),
+def log_targets(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32), x: wp.array2d(dtype=wp.vec3),
+                y_meas: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int32), coef: wp.array2d(dtype=float),
+                first: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), local: int, width: int,
+                height: int, first_item: int, y: wp.array2d(dtype=wp.vec3)):
+    """y_ik = 2 ln Rd_meas - g_ik with the pixel gain g = 2 ln mu_ik - (A x)_ik (deferred correction, section 2.8).
+
+    One thread per point i, over its stencil.
+    """
+    i = wp.tid() + first_item
+    px = i % width
+    py = i // width
+    for k in range(y.shape[1]):
+        j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
+        out = wp.vec3(0.0)
+        if j >= 0:
+            if local != 0:
+                j = i
+            centre = pair_value(x, coef, first, count, i, j, k)
+            m = pair_model(model, pixel, centre, i, k)
+            for c in range(3):
+                if m[c] > 0.25 * LOG_ZERO:
+                    out[c] = y_meas[i, k][c] - (m[c] - centre[c])
+                else:
+                    out[c] = y_meas[i, k][c]
+        y[i, k] = out
+
+
+@wp.kernel
+def poisson_targets(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32), x: wp.array2d(dtype=wp.vec3),
+                    rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3),
+                    offsets: wp.array2d(dtype=wp.int32),
                     coef: wp.array2d(dtype=float), first: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32),
-                    floor: wp.vec3, local: int, width: int, height: int, y: wp.array2d(dtype=wp.vec3),
-                    omega: wp.array2d(dtype=wp.vec3)):
+                    floor: wp.vec3, local: int, width: int, height: int, first_item: int,
+                    y: wp.array2d(dtype=wp.vec3), omega: wp.array2d(dtype=wp.vec3)):
     """One Fisher-scoring step of the noise-aware objective (docs/design.md section 2.8), per pair and channel:
 
     y = (A x) + 2 (Rd - mu) / mu (the working response, zeros included), omega = mu^2 / (f (mu + f)),
-    the inverse variance of 2 ln Rd under shot noise of one-count level f plus a floor f^2.
+    the inverse variance of 2 ln Rd under shot noise of one-count level f plus a floor f^2. One
+    thread per point i, over its stencil.
     """
-    i, k = wp.tid()
-    j = neighbour(i % width, i // width, offsets[k, 0], offsets[k, 1], width, height)
-    yv = wp.vec3(0.0)
-    om = wp.vec3(0.0)
-    if j >= 0:
-        if local != 0:
-            j = i
-        centre = pair_value(x, coef, first, count, i, j, k)
-        m = model[i, k]
-        for c in range(3):
-            if observed[i, k][c] > 0.0 and m[c] > 0.25 * LOG_ZERO:
-                mu = wp.exp(0.5 * m[c])
-                if mu > MIN_PREDICTED:
-                    yv[c] = centre[c] + wp.min(2.0 * (rd[i, k][c] - mu) / mu, MAX_WORKING_RESIDUAL)
-                    om[c] = mu * mu / (floor[c] * (mu + floor[c]))
-    y[i, k] = yv
-    omega[i, k] = om
+    i = wp.tid() + first_item
+    px = i % width
+    py = i // width
+    for k in range(y.shape[1]):
+        j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
+        yv = wp.vec3(0.0)
+        om = wp.vec3(0.0)
+        seen = observed[i, k]
+        if j >= 0 and (seen[0] > 0.0 or seen[1] > 0.0 or seen[2] > 0.0):
+            if local != 0:
+                j = i
+            centre = pair_value(x, coef, first, count, i, j, k)
+            m = pair_model(model, pixel, centre, i, k)
+            for c in range(3):
+                if seen[c] > 0.0 and m[c] > 0.25 * LOG_ZERO:
+                    mu = wp.exp(0.5 * m[c])
+                    if mu > MIN_PREDICTED:
+                        yv[c] = centre[c] + wp.min(2.0 * (rd[i, k][c] - mu) / mu, MAX_WORKING_RESIDUAL)
+                        om[c] = mu * mu / (floor[c] * (mu + floor[c]))
+        y[i, k] = yv
+        omega[i, k] = om
 
 
 @wp.kernel
-def scale_channels(a: wp.array(dtype=wp.vec3), factor: wp.vec3):
-    e = wp.tid()
+def scale_channels(a: wp.array(dtype=wp.vec3), factor: wp.vec3, first_item: int):
+    e = wp.tid() + first_item
     a[e] = wp.cw_mul(a[e], factor)
 
 
 @wp.kernel
 def model_error(model: wp.array2d(dtype=wp.vec3), rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3),
-                err: wp.array(dtype=float)):
+                first_item: int, err: wp.array(dtype=float)):
     """e_i = ||Rd_meas(i, .) - mu(i, .)|| / ||Rd_meas(i, .)|| over i's observed pairs, channels summed (section 2.7)."""
-    i = wp.tid()
+    i = wp.tid() + first_item
     num = float(0.0)
     den = float(0.0)
     for k in range(model.shape[1]):
@@ -701,9 +914,9 @@ def model_error(model: wp.array2d(dtype=wp.vec3), rd: wp.array2d(dtype=wp.vec3),
 
 @wp.kernel
 def point_support(observed: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int32), zero: int, width: int,
-                  height: int, out: wp.array(dtype=wp.vec3)):
+                  height: int, first_item: int, out: wp.array(dtype=wp.vec3)):
     """Pairs each point takes part in, as entry (i, k) or as exit (i - d_k, k), per channel; the self pair once."""
-    i = wp.tid()
+    i = wp.tid() + first_item
     px = i % width
     py = i // width
     acc = wp.vec3(0.0)
@@ -730,6 +943,21 @@ class ForwardModel:
         self.system = system
         self.node_r = wp.array(np.ascontiguousarray(node_r, np.float32), dtype=float, device=dev)
         self.node_w = wp.array(np.ascontiguousarray(node_w, np.float32), dtype=float, device=dev)
+        # Each entry's nodes up to its last positive weight: one (the centre) beyond the near pixels.
+        positive = np.asarray(node_w) > 0
+        count = np.where(positive.any(axis=1), positive.shape[1] - np.argmax(positive[:, ::-1], axis=1), 0)
+        self.nodes = wp.array(count.astype(np.int32), dtype=wp.int32, device=dev)
+        # The entries whose pixel is not one node of weight 1 at the entry's own radius (the near pixels of
+        # the pixel-area model); the others' model is the centre operator's row, (A x)_ik.
+        node_r, node_w = np.asarray(node_r), np.asarray(node_w)
+        radii = system.stencil.radii
+        centred = (count == 1) & (node_w[:, 0] == 1.0) & (radii is not None)
+        if radii is not None:
+            centred &= np.isclose(node_r[:, 0], radii, rtol=1e-6, atol=1e-9)
+        pixel = ~centred
+        self.pixel = wp.array(pixel.astype(np.int32), dtype=wp.int32, device=dev)
+        self._all = wp.array(np.arange(len(count), dtype=np.int32), dtype=wp.int32, device=dev)
+        self._pixel_entries = wp.array(np.flatnonzero(pixel).astype(np.int32), dtype=wp.int32, device=dev)
         self.rd = wp.array(np.ascontiguousarray(rd, np.float32), dtype=wp.vec3, device=dev)
         self.observed = wp.array(np.ascontiguousarray(observed, np.float32), dtype=wp.vec3, device=dev)
         self.y_meas = wp.clone(system.y)
@@ -752,8 +980,9 @@ class ForwardModel:
         """
         s = self.system
         out = wp.zeros(s.shape[0], dtype=wp.vec3, device=self.device)
-        wp.launch(point_support, dim=s.shape[0], device=self.device, inputs=[
-            self.observed if mask is None else mask, s.offsets, s.stencil.zero, s.width, s.height, out])
+        s.launch(point_support, s.shape[0], [
+            self.observed if mask is None else mask, s.offsets, s.stencil.zero, s.width, s.height], [out],
+            min_items=TILE_POINTS)
         return np.rint(out.numpy()).astype(np.int64)
 
     def _dots_host(self, a: wp.array, b: wp.array) -> np.ndarray:
@@ -761,13 +990,16 @@ class ForwardModel:
         return self._dots.slots.numpy()[3]
 
     def predict(self, table: wp.array, scale: wp.array | None = None, offset: wp.array | None = None,
-                cut: bool = False, local: bool = False) -> wp.array:
-        """``2 ln mu`` of every pair into :attr:`model`, from fitted knots (default) or stored parameters."""
+                cut: bool = False, local: bool = False, pixel_only: bool = False) -> wp.array:
+        """``2 ln mu`` of every pair into :attr:`model`, from fitted knots (default) or stored parameters;
+        ``pixel_only``: only of the entries modelled over their pixel's area (:attr:`pixel`)."""
         s = self.system
         scale, offset = (scale, offset) if scale is not None else self._radial
-        wp.launch(pixel_pairs, dim=s.pairs.shape, device=self.device, inputs=[
-            table, scale, offset, int(cut), s.offsets, self.node_r, self.node_w, int(local), s.width, s.height,
-            self.model])
+        entries = self._pixel_entries if pixel_only else self._all
+        if entries.shape[0]:
+            s.launch(pixel_pairs, s.shape[0] * entries.shape[0], [
+                table, scale, offset, int(cut), s.offsets, self.node_r, self.node_w, self.nodes, entries, int(local),
+                s.width, s.height], [self.model])
         return self.model
 
     def retarget(self, x: wp.array, scheme: str, floor: np.ndarray, local: bool = False) -> None:
@@ -776,26 +1008,26 @@ class ForwardModel:
         ``local``: for :meth:`NormalSystem.local_estimate`, every exit sharing its entry's profile.
         """
         s = self.system
-        self.predict(x, local=local)
+        self.predict(x, local=local, pixel_only=True)
         if scheme == "poisson":
-            wp.launch(poisson_targets, dim=s.pairs.shape, device=self.device, inputs=[
-                self.model, x, self.rd, self.observed, s.offsets, s.coef, s.first, s.count,
-                wp.vec3(*np.asarray(floor, np.float32)), int(local), s.width, s.height, s.y, s.omega])
+            s.launch(poisson_targets, s.shape[0], [
+                self.model, self.pixel, x, self.rd, self.observed, s.offsets, s.coef, s.first, s.count,
+                wp.vec3(*np.asarray(floor, np.float32)), int(local), s.width, s.height], [s.y, s.omega],
+                min_items=TILE_POINTS)
             mean = self._dots_host(s.omega, self.observed) / self._count
             factor = np.where(mean > 0, 1.0 / np.maximum(mean, 1e-300), 1.0).astype(np.float32)
-            wp.launch(scale_channels, dim=s.omega.size, device=self.device,
-                      inputs=[s.omega.flatten(), wp.vec3(*factor)])
-            s.factor = s._factor(self_factor=4.0)
+            s.launch(scale_channels, s.omega.size, [s.omega.flatten(), wp.vec3(*factor)])
+            s.update_weights()
         else:
-            wp.launch(log_targets, dim=s.pairs.shape, device=self.device, inputs=[
-                self.model, x, self.y_meas, s.offsets, s.coef, s.first, s.count, int(local), s.width, s.height,
-                s.y])
+            s.launch(log_targets, s.shape[0], [
+                self.model, self.pixel, x, self.y_meas, s.offsets, s.coef, s.first, s.count, int(local), s.width,
+                s.height], [s.y], min_items=TILE_POINTS)
 
     def errors(self, table: wp.array, scale: wp.array | None = None, offset: wp.array | None = None,
                cut: bool = False) -> np.ndarray:
         """Per-point relative error of the predicted pixels against the observed ones (-1 where none)."""
         self.predict(table, scale, offset, cut)
         err = wp.zeros(self.system.shape[0], dtype=float, device=self.device)
-        wp.launch(model_error, dim=self.system.shape[0], device=self.device,
-                  inputs=[self.model, self.rd, self.observed, err])
+        self.system.launch(model_error, self.system.shape[0], [self.model, self.rd, self.observed], [err],
+                           min_items=TILE_POINTS)
         return err.numpy()

@@ -6,4 +6,5 @@ of them needs is here.
 
 * :mod:`~subedit.kernels.device` -- Warp device selection, :func:`resolve_device`
 * :mod:`~subedit.kernels.optics` -- Fresnel reflectance and transmittance as ``@wp.func``
+* :mod:`~subedit.kernels.tiling` -- CPU launches split into tiles run on every core (the renderer's passes, the fit)
 """

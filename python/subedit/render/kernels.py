@@ -459,7 +459,7 @@ def irradiance_kernel(surface: Surface, looks: Looks, em: EmitterArrays, far: fl
     max(0, n_l . -l) / d^2 for an area emitter (docs/design.md section 5 step 2; lights.py); V = 0 when
     the shadow ray from x_j + eps n hits the mesh (cut-outs let it through). Zero at ordinary surfaces'
     points, which take no part in the scattering (section 5.6). Point i = tid + ``first`` (a tile of
-    the points, render.tiling)."""
+    the points, kernels.tiling)."""
     i = wp.tid() + first
     m = surface.material[i]
     if looks.kind[m] != SUBEDIT:
@@ -877,7 +877,7 @@ def camera_kernel(surface: Surface, looks: Looks, b: wp.array(dtype=wp.vec3), em
     """Pixel = Ft(theta_o)/Ft(0) B(hit) + Fr(theta_o) L(reflected) (docs/design.md section 5 step 4), or an
     ordinary surface's radiance (section 5.6), for the ray through the pixel's centre, clipped to
     [near, far] in view depth t (d . forward), through cut-outs; rays that miss show the dome
-    (background on) or black, with alpha 0. Pixel tid + ``first`` (a tile of the image, render.tiling)."""
+    (background on) or black, with alpha 0. Pixel tid + ``first`` (a tile of the image, kernels.tiling)."""
     tid = wp.tid() + first
     o, d = pixel_ray(cam, tid)
     depth_per_t = wp.dot(d, -wp.normalize(cam.back))

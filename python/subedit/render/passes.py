@@ -55,10 +55,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
+from ..kernels import tiling
 from ..kernels.device import resolve_device, wp
 from ..model.material import SubEditMaterial
 from ..usd.preview import MID_GREY, PreviewSurface
-from . import kernels, tiling
+from . import kernels
 from .lights import Emitters, Environment, SpecularTargets, emitters, specular_targets
 from .points import ShadingPoints
 from .scatter import ScatterPass

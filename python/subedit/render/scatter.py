@@ -24,8 +24,9 @@ import os
 
 import numpy as np
 
+from ..kernels import tiling
 from ..kernels.device import wp
-from . import kernels, tiling
+from . import kernels
 
 #: Hash-grid cells per axis (cells wrap: a larger scene only puts more points in one hash bucket).
 GRID_DIM = 128

@@ -17,7 +17,7 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 
 from ..errors import InputError
-from ..kernels.device import wp
+from .device import wp
 
 #: Tiles per worker thread: small enough that an uneven tile (shadowed points, background pixels)
 #: does not leave a core idle at the end, large enough that the ~30 us per launch stays negligible.
@@ -56,22 +56,27 @@ def _executor(workers: int) -> ThreadPoolExecutor:
         return _pool[1]
 
 
-def tiles(count: int, workers: int) -> list[tuple[int, int]]:
-    """``(first, size)`` of the tiles of ``count`` items for ``workers`` threads (one tile when untiled)."""
-    n = 1 if workers <= 1 or count < MIN_TILED else min(count, workers * TILES_PER_CORE)
+def tiles(count: int, workers: int, min_items: int | None = None) -> list[tuple[int, int]]:
+    """``(first, size)`` of the tiles of ``count`` items for ``workers`` threads (one tile when untiled:
+    one thread, or fewer than ``min_items`` items, default :data:`MIN_TILED`)."""
+    small = count < (MIN_TILED if min_items is None else min_items)
+    n = 1 if workers <= 1 or small else min(count, workers * TILES_PER_CORE)
     edges = [count * k // n for k in range(n + 1)]
     return [(edges[k], edges[k + 1] - edges[k]) for k in range(n) if edges[k + 1] > edges[k]]
 
 
-def launch(kernel, dim: int, inputs: list, outputs: list, device=None, workers: int | None = None) -> None:
+def launch(kernel, dim: int, inputs: list, outputs: list, device=None, workers: int | None = None,
+           min_items: int | None = None) -> None:
     """``wp.launch(kernel, dim, inputs + [first], outputs)`` over tiles run concurrently on a CPU
-    device (module notes); one launch on CUDA. ``workers`` defaults to :func:`cpu_workers`."""
+    device (module notes); one launch on CUDA. ``workers`` defaults to :func:`cpu_workers`;
+    ``min_items`` (default :data:`MIN_TILED`) is the smallest launch worth tiling, lower for items of
+    much work (a point's whole stencil), higher for items of a few operations."""
     dev = wp.get_device(device)
     if dev.is_cuda:
         wp.launch(kernel, dim=dim, inputs=[*inputs, 0], outputs=outputs, device=dev)
         return
     workers = cpu_workers() if workers is None else workers
-    parts = tiles(int(dim), workers)
+    parts = tiles(int(dim), workers, min_items)
     if len(parts) <= 1:
         if dim > 0:
             wp.launch(kernel, dim=dim, inputs=[*inputs, 0], outputs=outputs, device=dev)
