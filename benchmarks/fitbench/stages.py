@@ -59,7 +59,7 @@ def staged_fit(folder: Path, layer: Path, device: str, segments: int) -> dict:
     from subedit.usd import material_io
 
     config = colour.resolve_config()
-    begin = time.perf_counter()
+    begin, cpu = time.perf_counter(), time.process_time()
     manifest = capture.read_manifest(folder)
     tensor = capture.ingest(manifest)
     ingest = time.perf_counter() - begin
@@ -75,7 +75,7 @@ def staged_fit(folder: Path, layer: Path, device: str, segments: int) -> dict:
     retarget = getattr(result, "retarget_seconds", 0.0)
     return {"ingest": ingest, "prep": result.prep_seconds, "solve": result.seconds, "retarget": retarget,
             "post": post - retarget, "write": write,
-            "total": time.perf_counter() - begin, "iterations": result.iterations,
+            "total": time.perf_counter() - begin, "cpu": time.process_time() - cpu, "iterations": result.iterations,
             "outer_iterations": result.outer_iterations, "error": result.error, "model_error": result.model_error}
 
 
@@ -151,12 +151,14 @@ def run_stages(ctx: Context, cap: Capture, segments: int, repeats: int, command:
         row.update(command_wall(cap.folder, ctx.folder("stages-command.fit") / "material.usda", ctx.device,
                                 segments))
     print_table(f"the fit, stage by stage: {row['label']} (n = {segments}), {ctx.device_name}, best of {len(runs)}",
-                ("read 1 s", "read pool s", *(f"{s} s" for s in STAGES), "total s", "ingest/read", "command s",
-                 "less start s", "outer", "iters"),
+                ("read 1 s", "read pool s", *(f"{s} s" for s in STAGES), "total s", "cpu s", "ingest/read",
+                 "command s", "less start s", "outer", "iters"),
                 [[reads["read_serial_seconds"], reads["read_pool_seconds"], *(best[s] for s in STAGES), best["total"],
-                  row["ingest_over_read_pool"], row.get("command_seconds"), row.get("command_less_startup_seconds"),
-                  best["outer_iterations"], best["iterations"]]],
+                  best.get("cpu"), row["ingest_over_read_pool"], row.get("command_seconds"),
+                  row.get("command_less_startup_seconds"), best["outer_iterations"], best["iterations"]]],
                 ["total: capture folder to written layer in this process, kernels compiled (the issue's goal); "
+                 "cpu: this process's CPU time over the same span (all its threads; on a shared machine the "
+                 "fairer figure); "
                  "command: `subedit fit --json` in a child process; less start: minus `subedit fit --help`'s wall "
                  "(interpreter start and imports).",
                  f"load average (1, 5, 15 min): {row['load_average']}"])

@@ -46,7 +46,7 @@ NEAR_PIXELS = 1.5
 MAX_STEP = 1.0
 #: Outer iterations stop once no measured point's albedo changes by more than this (relative).
 OUTER_TOL = 1e-3
-#: Inexact outer steps (docs/design.md section 2.10): each outer step's PCG stops once its residual has
+#: Inexact outer steps (docs/design.md section 2.5): each outer step's PCG stops once its residual has
 #: fallen by the forcing term eta, at most FORCING_MAX (the first step's), then
 #: ``eta = FORCING_GAMMA (||r0_k|| / ||r0_k-1||)^2`` from the steps' starting residuals (the objective's
 #: gradient; Eisenstat and Walker 1996, choice 2, with their safeguard), never below ``--tol``.
