@@ -15,7 +15,8 @@ Sub-commands (each prints tables, writes ``NAME.json`` and charts into ``--out``
   (``stability.png``, ``error_blocking_wall.png``, ``error_jade.png``).
 * ``stages``: the whole fit of one capture, stage by stage (read, ingest, prep, solve, post, write,
   folder to layer) and the ``subedit fit`` command's wall time (``stages_NAME_W.json`` and ``.png``;
-  ``benchmarks/fitbench/stages.py``, issue 16).
+  ``benchmarks/fitbench/stages.py``, issue 16); ``--kernels`` also profiles one fit by Warp kernel
+  (launches, the sum of their walls) with the PCG iterations of every solve.
 * ``all``: everything at the given scale (not ``stages``).
 
 Examples (the defaults, scale 1.0 and 4000 photons, are sized for a GPU)::
@@ -24,6 +25,7 @@ Examples (the defaults, scale 1.0 and 4000 photons, are sized for a GPU)::
     python benchmarks/fit.py speed --scale 0.3
     python benchmarks/fit.py all --device cuda
     python benchmarks/fit.py stages --material jade --device cuda --photons 1000
+    python benchmarks/fit.py stages --material yellow-wax --in-model --scale 0.364 --repeats 1 --no-command --kernels
 
 Timings use ``time.perf_counter``; Warp kernels are compiled and loaded by a tiny warm-up fit
 and simulation before anything is timed. Nothing here imports USD (GPU nodes have no usd-core);

@@ -80,6 +80,8 @@ def add_stages(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-command", dest="run_command", action="store_false",
                         help="skip timing the `subedit fit` command in a child process")
     parser.add_argument("--goal", type=float, help="the goal in seconds, drawn on the chart")
+    parser.add_argument("--kernels", action="store_true", help="also profile one fit by kernel: launches, the sum "
+                        "of their walls, PCG iterations per solve")
 
 
 def add_stability(parser: argparse.ArgumentParser) -> None:
@@ -134,7 +136,7 @@ def main(argv: Sequence[str] | None = None, description: str | None = None) -> i
             cap = given_capture(args.capture) if args.capture else speed_capture(
                 ctx, args.material, args.scale, args.photons, args.in_model)
             save_json(ctx, f"stages_{cap.name}_{cap.width}", run_stages(ctx, cap, args.segments, args.repeats,
-                                                                         args.run_command, args.goal))
+                                                                         args.run_command, args.goal, args.kernels))
         if args.command == "albedo":
             save_json(ctx, "albedo", run_albedo(ctx, args.pitches, args.photon_counts, args.photons, args.pitch,
                                                 args.max_radius, args.windows, args.segments))

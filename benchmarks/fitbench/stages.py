@@ -135,8 +135,43 @@ def stages_chart(path: Path, rows: list[dict], title: str) -> Path:
     return save_figure(fig, path)
 
 
+def profiled_fit(folder: Path, device: str, segments: int) -> dict:
+    """One fit of ``folder`` with every Warp launch timed: per kernel, its launches and the sum of their
+    walls (tiles run on all cores at once, so the sums exceed the wall), and the PCG iterations of the
+    first solve and of each outer step (docs/design.md sections 2.5, 2.10)."""
+    from subedit.fit import solver
+
+    tensor = capture.ingest(capture.read_manifest(folder))
+    kernels: dict[str, list] = {}
+    steps: list[int] = []
+    launch, solve = solver.wp.launch, solver.solve
+
+    def timed_launch(kernel, *args, **kwargs):
+        start = time.perf_counter()
+        launch(kernel, *args, **kwargs)
+        entry = kernels.setdefault(kernel.key, [0, 0.0])
+        entry[0] += 1
+        entry[1] += time.perf_counter() - start
+
+    def counted_solve(*args, **kwargs):
+        out = solve(*args, **kwargs)
+        steps.append(out.iterations)
+        return out
+
+    solver.wp.launch, solver.solve = timed_launch, counted_solve
+    try:
+        begin, cpu = time.perf_counter(), time.process_time()
+        result = fit.fit_tensor(tensor, fit.FitOptions(segments=segments, device=device))
+        wall, cpu = time.perf_counter() - begin, time.process_time() - cpu
+    finally:
+        solver.wp.launch, solver.solve = launch, solve
+    ranked = sorted(kernels.items(), key=lambda kv: -kv[1][1])
+    return {"wall": wall, "cpu": cpu, "iterations_per_solve": steps, "outer_iterations": result.outer_iterations,
+            "kernels": {name: {"launches": n, "launch_seconds": t} for name, (n, t) in ranked}}
+
+
 def run_stages(ctx: Context, cap: Capture, segments: int, repeats: int, command: bool,
-               goal: float | None = None) -> dict:
+               goal: float | None = None, kernels: bool = False) -> dict:
     """Time the stages ``repeats`` times (the fastest total is kept) and the command once; print and chart."""
     log(f"stages of the fit of {cap.name} {cap.width}x{cap.height} on {ctx.device_name}")
     reads = read_only(cap.folder)
@@ -162,6 +197,13 @@ def run_stages(ctx: Context, cap: Capture, segments: int, repeats: int, command:
                  "command: `subedit fit --json` in a child process; less start: minus `subedit fit --help`'s wall "
                  "(interpreter start and imports).",
                  f"load average (1, 5, 15 min): {row['load_average']}"])
+    if kernels:
+        row["profile"] = prof = profiled_fit(cap.folder, ctx.device, segments)
+        print_table(f"the fit's kernels: {row['label']}, {ctx.device_name} (wall {prof['wall']:.2f} s, CPU "
+                    f"{prof['cpu']:.2f} s; PCG iterations per solve {prof['iterations_per_solve']})",
+                    ("kernel", "launches", "sum of launch walls s"),
+                    [[name, k["launches"], k["launch_seconds"]] for name, k in prof["kernels"].items()],
+                    ["tiles of one launch run on all cores at once, so the sums can exceed the wall"])
     chart = stages_chart(ctx.out / f"stages_{cap.name}_{cap.width}.png", [row], "fit stages")
     return {**row, "chart": chart, "segments": segments}
 

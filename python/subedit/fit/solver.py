@@ -39,7 +39,7 @@ REDUCE_CHUNK = 256
 #: stencil pay for a tile from a few dozen; items of a few operations (the PCG's vector updates) only
 #: from many thousands, where a tile's ~30 us launch is small against its work.
 TILE_POINTS = 64
-TILE_KNOTS = 1024   # a knot's list of stencil entries, a reduction's chunk
+TILE_KNOTS = 1024   # a knot's list of stencil entries, a reduction's chunk, a point's banded solve
 TILE_ITEMS = 65536
 
 
@@ -268,9 +268,9 @@ def normal_product(x: wp.array2d(dtype=wp.vec3), coupling: wp.array2d(dtype=wp.v
                    first_item: int, out: wp.array2d(dtype=wp.vec3)):
     """out_i = B_i x_i + sum_k c_ik a_k (a_k . x_{i + d_k}): the normal product of point i in one pass.
 
-    B_i is point i's pentadiagonal diagonal block (data, lambda^2 L^T L and ridge; assemble_bands),
-    c the coupling weights (symmetric_weights). One thread per point sums its stencil in order, so
-    the result does not depend on how the points are split into tiles (section 2.5, 2.10).
+    B_i is point i's pentadiagonal diagonal block (data, lambda^2 L^T L and ridge) and c the coupling
+    weights, both from point_blocks. One thread per point sums its stencil in order, so the result
+    does not depend on how the points are split into tiles (docs/design.md sections 2.5, 5.11).
     """
     i = wp.tid() + first_item
     n1 = x.shape[1]
@@ -508,7 +508,7 @@ class SolveResult:
     history: list[float]
     seconds: float
     converged: bool
-    start_residual: np.ndarray | None = None  # ||b - N x0|| per channel (the outer steps' forcing, section 2.8)
+    start_residual: np.ndarray | None = None  # ||b - N x0|| per channel (the outer steps' forcing, section 2.5)
 
 
 class NormalSystem:
@@ -544,7 +544,7 @@ class NormalSystem:
         self.ridge = ridge_scale * mean_weight * 2.0 * k / (stencil.segments + 1)
         # The one-pass product (normal_product) pays on the CPU, where a launch is a loop on one core
         # and a thread per point reads its stencil's weights once; on CUDA the per-pair product and the
-        # per-knot gather keep every lane busy (section 2.10). Both need a symmetric stencil.
+        # per-knot gather keep every lane busy (section 2.5). Both need a symmetric stencil.
         mirror = stencil.mirror
         self.one_pass = (not self.device.is_cuda and mirror is not None and bool((mirror >= 0).all())
                          and bool((stencil.count <= 2).all()))
@@ -579,7 +579,7 @@ class NormalSystem:
     def _factor(self, self_factor: float, bands: list[wp.array] | None = None) -> tuple[wp.array, wp.array, wp.array]:
         bands = bands or self._bands(self_factor)
         factor = [self.zeros() for _ in range(3)]
-        self.launch(factor_bands, self.shape[0], bands, factor, min_items=4096)
+        self.launch(factor_bands, self.shape[0], bands, factor, min_items=TILE_KNOTS)
         return tuple(factor)
 
     def update_weights(self) -> None:
@@ -622,7 +622,7 @@ class NormalSystem:
 
     def precondition(self, r: wp.array, out: wp.array, factor=None) -> None:
         """``out = M^-1 r`` with the per-point diagonal blocks."""
-        self.launch(solve_bands, self.shape[0], [*(factor or self.factor), r], [out], min_items=4096)
+        self.launch(solve_bands, self.shape[0], [*(factor or self.factor), r], [out], min_items=TILE_KNOTS)
 
     def local_estimate(self) -> wp.array:
         """Local-homogeneous start: each point's profile fitted as if its neighbours shared it.
