@@ -153,3 +153,17 @@ def test_inexact_outer_steps(tensor, monkeypatch):
     exact = fit.fit_tensor(tensor, options)
     assert inexact.outer_iterations == exact.outer_iterations == 4
     assert 4 * inexact.iterations < exact.iterations
+
+
+def test_cuda_kernels_fit_the_same_material_on_the_cpu(tensor, monkeypatch):
+    """The per-pair product and per-knot gather that CUDA runs (solver.CPU_ONE_PASS off) fit the material the
+    CPU's one-pass kernels fit: the same sums in another order, so equal to float32 rounding carried
+    through the outer steps (1e-3 relative)."""
+    options = fit.FitOptions(segments=8, outer_iters=3)
+    one_pass = fit.fit_tensor(tensor, options)
+    monkeypatch.setattr(solver, "CPU_ONE_PASS", False)
+    pairs = fit.fit_tensor(tensor, options)
+    assert pairs.outer_iterations == one_pass.outer_iterations
+    for name in ("albedo", "range"):
+        np.testing.assert_allclose(getattr(pairs.material, name), getattr(one_pass.material, name), rtol=1e-3)
+    np.testing.assert_allclose(pairs.error, one_pass.error, rtol=1e-3)

@@ -39,6 +39,9 @@ REDUCE_CHUNK = 256
 #: stencil pay for a tile from a few dozen; items of a few operations (the PCG's vector updates) only
 #: from many thousands, where a tile's ~30 us launch is small against its work.
 TILE_POINTS = 64
+#: Whether a CPU system uses the one-pass per-point product (NormalSystem.one_pass); off, it runs the
+#: per-pair product and per-knot gather that CUDA runs (the tests fit both ways on the CPU).
+CPU_ONE_PASS = True
 TILE_KNOTS = 1024   # a knot's list of stencil entries, a reduction's chunk, a point's banded solve
 TILE_ITEMS = 65536
 
@@ -546,7 +549,7 @@ class NormalSystem:
         # and a thread per point reads its stencil's weights once; on CUDA the per-pair product and the
         # per-knot gather keep every lane busy (section 2.5). Both need a symmetric stencil.
         mirror = stencil.mirror
-        self.one_pass = (not self.device.is_cuda and mirror is not None and bool((mirror >= 0).all())
+        self.one_pass = (CPU_ONE_PASS and not self.device.is_cuda and mirror is not None and bool((mirror >= 0).all())
                          and bool((stencil.count <= 2).all()))
         if self.one_pass:
             self.mirror = arr(mirror, wp.int32)
