@@ -59,7 +59,7 @@ def staged_fit(folder: Path, layer: Path, device: str, segments: int) -> dict:
     from subedit.usd import material_io
 
     config = colour.resolve_config()
-    begin = time.perf_counter()
+    begin, cpu = time.perf_counter(), time.process_time()
     manifest = capture.read_manifest(folder)
     tensor = capture.ingest(manifest)
     ingest = time.perf_counter() - begin
@@ -75,7 +75,7 @@ def staged_fit(folder: Path, layer: Path, device: str, segments: int) -> dict:
     retarget = getattr(result, "retarget_seconds", 0.0)
     return {"ingest": ingest, "prep": result.prep_seconds, "solve": result.seconds, "retarget": retarget,
             "post": post - retarget, "write": write,
-            "total": time.perf_counter() - begin, "iterations": result.iterations,
+            "total": time.perf_counter() - begin, "cpu": time.process_time() - cpu, "iterations": result.iterations,
             "outer_iterations": result.outer_iterations, "error": result.error, "model_error": result.model_error}
 
 
@@ -135,8 +135,43 @@ def stages_chart(path: Path, rows: list[dict], title: str) -> Path:
     return save_figure(fig, path)
 
 
+def profiled_fit(folder: Path, device: str, segments: int) -> dict:
+    """One fit of ``folder`` with every Warp launch timed: per kernel, its launches and the sum of their
+    walls (tiles run on all cores at once, so the sums exceed the wall), and the PCG iterations of the
+    first solve and of each outer step (docs/design.md sections 2.5, 2.10)."""
+    from subedit.fit import solver
+
+    tensor = capture.ingest(capture.read_manifest(folder))
+    kernels: dict[str, list] = {}
+    steps: list[int] = []
+    launch, solve = solver.wp.launch, solver.solve
+
+    def timed_launch(kernel, *args, **kwargs):
+        start = time.perf_counter()
+        launch(kernel, *args, **kwargs)
+        entry = kernels.setdefault(kernel.key, [0, 0.0])
+        entry[0] += 1
+        entry[1] += time.perf_counter() - start
+
+    def counted_solve(*args, **kwargs):
+        out = solve(*args, **kwargs)
+        steps.append(out.iterations)
+        return out
+
+    solver.wp.launch, solver.solve = timed_launch, counted_solve
+    try:
+        begin, cpu = time.perf_counter(), time.process_time()
+        result = fit.fit_tensor(tensor, fit.FitOptions(segments=segments, device=device))
+        wall, cpu = time.perf_counter() - begin, time.process_time() - cpu
+    finally:
+        solver.wp.launch, solver.solve = launch, solve
+    ranked = sorted(kernels.items(), key=lambda kv: -kv[1][1])
+    return {"wall": wall, "cpu": cpu, "iterations_per_solve": steps, "outer_iterations": result.outer_iterations,
+            "kernels": {name: {"launches": n, "launch_seconds": t} for name, (n, t) in ranked}}
+
+
 def run_stages(ctx: Context, cap: Capture, segments: int, repeats: int, command: bool,
-               goal: float | None = None) -> dict:
+               goal: float | None = None, kernels: bool = False) -> dict:
     """Time the stages ``repeats`` times (the fastest total is kept) and the command once; print and chart."""
     log(f"stages of the fit of {cap.name} {cap.width}x{cap.height} on {ctx.device_name}")
     reads = read_only(cap.folder)
@@ -151,15 +186,24 @@ def run_stages(ctx: Context, cap: Capture, segments: int, repeats: int, command:
         row.update(command_wall(cap.folder, ctx.folder("stages-command.fit") / "material.usda", ctx.device,
                                 segments))
     print_table(f"the fit, stage by stage: {row['label']} (n = {segments}), {ctx.device_name}, best of {len(runs)}",
-                ("read 1 s", "read pool s", *(f"{s} s" for s in STAGES), "total s", "ingest/read", "command s",
-                 "less start s", "outer", "iters"),
+                ("read 1 s", "read pool s", *(f"{s} s" for s in STAGES), "total s", "cpu s", "ingest/read",
+                 "command s", "less start s", "outer", "iters"),
                 [[reads["read_serial_seconds"], reads["read_pool_seconds"], *(best[s] for s in STAGES), best["total"],
-                  row["ingest_over_read_pool"], row.get("command_seconds"), row.get("command_less_startup_seconds"),
-                  best["outer_iterations"], best["iterations"]]],
+                  best.get("cpu"), row["ingest_over_read_pool"], row.get("command_seconds"),
+                  row.get("command_less_startup_seconds"), best["outer_iterations"], best["iterations"]]],
                 ["total: capture folder to written layer in this process, kernels compiled (the issue's goal); "
+                 "cpu: this process's CPU time over the same span (all its threads; on a shared machine the "
+                 "fairer figure); "
                  "command: `subedit fit --json` in a child process; less start: minus `subedit fit --help`'s wall "
                  "(interpreter start and imports).",
                  f"load average (1, 5, 15 min): {row['load_average']}"])
+    if kernels:
+        row["profile"] = prof = profiled_fit(cap.folder, ctx.device, segments)
+        print_table(f"the fit's kernels: {row['label']}, {ctx.device_name} (wall {prof['wall']:.2f} s, CPU "
+                    f"{prof['cpu']:.2f} s; PCG iterations per solve {prof['iterations_per_solve']})",
+                    ("kernel", "launches", "sum of launch walls s"),
+                    [[name, k["launches"], k["launch_seconds"]] for name, k in prof["kernels"].items()],
+                    ["tiles of one launch run on all cores at once, so the sums can exceed the wall"])
     chart = stages_chart(ctx.out / f"stages_{cap.name}_{cap.width}.png", [row], "fit stages")
     return {**row, "chart": chart, "segments": segments}
 
