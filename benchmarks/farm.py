@@ -21,7 +21,7 @@ the ratio: ``static`` (a still plane under a turning key light: each worker's fi
 its device scene and evaluates the profiles while it stores the pair table, and every later frame
 sums the table, about 20x cheaper, so the first frame is a fixed cost that a second worker pays
 again) and ``deforming`` (the plane ripples: every frame has its own device scene and evaluates
-its profiles). A worker's CPU launches run on ``SUBEDIT_CPU_THREADS`` threads (``render.tiling``);
+its profiles). A worker's CPU launches run on ``SUBEDIT_CPU_THREADS`` threads (``kernels.tiling``);
 so that the ratio measures workers, not threads, every run gives each worker the same share,
 ``--threads`` (default: the cores over the largest worker count, one core each on this machine). A
 last row renders with one worker on every core, as a farm node would.

@@ -48,7 +48,7 @@ def local_cluster(workers: int, gpu: bool = False):
         warnings.filterwarnings("ignore", message="Port .* is already in use", category=UserWarning)
         if not gpu:
             # The cores are shared out: each worker's CPU launches run on its share of them
-            # (render.tiling), so N workers on N cores do not each start a thread per core. A
+            # (kernels.tiling), so N workers on N cores do not each start a thread per core. A
             # SUBEDIT_CPU_THREADS already set is the user's and is inherited as it is.
             share = max(1, len(os.sched_getaffinity(0)) // workers)
             threads = os.environ.get("SUBEDIT_CPU_THREADS", "").strip() or str(share)
