@@ -14,8 +14,6 @@ import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
-from tqdm import tqdm
-
 #: Exit codes of every verb (also listed in ``subedit --help`` and the README).
 EXIT_OK = 0
 EXIT_FINDINGS = 1
@@ -131,9 +129,15 @@ def progress_bar(description: str, unit: str, enabled: bool = True) -> Iterator[
     """A ``progress(done, total)`` callback for the library, drawn with tqdm on stderr.
 
     The bar shows only on an interactive terminal (tqdm's ``disable=None``), so logs and
-    ``--json`` pipelines stay clean.
+    ``--json`` pipelines stay clean. tqdm is imported only for a bar that shows: its package
+    reads its version through ``importlib.metadata``, a tenth of a second of every command's start-up.
     """
-    bar = tqdm(desc=description, unit=unit, disable=None if enabled else True, file=sys.stderr, leave=False)
+    if not enabled or (hasattr(sys.stderr, "isatty") and not sys.stderr.isatty()):  # tqdm's own test
+        yield lambda done, total: None
+        return
+    from tqdm import tqdm
+
+    bar = tqdm(desc=description, unit=unit, file=sys.stderr, leave=False)
 
     def update(done: int, total: int) -> None:
         bar.total = total

@@ -30,7 +30,7 @@ from ..io import atomic, colour, heatmaps, textures
 from ..model.material import SubEditMaterial
 from ..usd import material_io
 from ..usd.stage_io import save_stage, set_stage_metadata
-from . import materialx_doc, networks, openpbr, pxrsurface
+from . import networks, openpbr, pxrsurface
 from .burley import BurleyFit, fit_burley
 
 #: Export targets by ``--to`` name.
@@ -212,6 +212,8 @@ def write_layer(results: list[ExportResult], out_path: Path, config: colour.Colo
     space = config.role(colour.SCENE_LINEAR)
     mtlx_path = None
     if results[0].target == openpbr.NAME:
+        from . import materialx_doc  # MaterialX: only an OpenPBR export loads it
+
         mtlx_path = out_path.with_suffix(".mtlx")
         doc = materialx_doc.document({
             r.name: _network(r, {k: material_io.relative_asset(r.files[k], mtlx_path) for k in r.parameters},

@@ -3,7 +3,9 @@
 Nodes are looked up in MaterialX's own data libraries (node name and type of each ``ND_`` id), so
 the document names only what the installed library defines, and it is validated against that
 library (``Document.validate``) after a round trip through its XML text: what is checked is what
-is written.
+is written. The library is the document's *data library* (``Document.setDataLibrary``), not imported
+into it, so validation checks the document's own elements against it (the same findings) without
+validating the library's 800 node definitions again on every export (0.25 s).
 """
 
 from __future__ import annotations
@@ -88,7 +90,7 @@ def validate_text(text: str, where: str = "MaterialX document") -> None:
         mx.readFromXmlString(doc, text)
     except mx.Exception as exc:
         raise InputError(f"{where}: does not parse ({exc})") from exc
-    doc.importLibrary(standard_library())
+    doc.setDataLibrary(standard_library())
     valid, message = doc.validate()
     if not valid:
         raise InputError(f"{where}: invalid MaterialX ({' '.join(message.split())[:300]})")
