@@ -33,6 +33,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ..errors import InputError
 from ..model import profile
@@ -137,24 +138,58 @@ class _GridTables:
     """What every block of :func:`fit_shape_t` shares: knots, weights, the grid and Burley's annuli on it."""
 
     def __init__(self, n: int) -> None:
-        self.u = profile.shape_knots(n)
+        self.n = n
         self.w = annulus_weights(n)
         grid = _grid(n)
         self.x_grid = np.log(grid)
         self.step = self.x_grid[1] - self.x_grid[0]
-        table = _burley_annuli(grid[:, None], self.u)                           # (G, n)
-        # float32 is ample to locate the minimum on the grid (its neighbours differ by ~step^2 of F's
-        # scale, far above float32's resolution); the polish and the residual run in float64.
-        self.table_t = np.ascontiguousarray(table.T, dtype=np.float32)          # (n, G)
-        self.quadratic = (table**2 * self.w).sum(axis=1).astype(np.float32)     # (G,)
+        table = _burley_annuli(grid[:, None], profile.shape_knots(n))          # (G, n)
+        # The criterion F(t_g) - sum w e^2 = [w e, 1] @ [-2 b(t_g); sum w b(t_g)^2] for the whole grid: one
+        # matrix product. float32 is ample to locate the minimum on the grid (its neighbours differ by
+        # ~step^2 of F's scale, far above float32's resolution); the polish and the residual run in float64.
+        self.table = np.ascontiguousarray(
+            np.vstack([-2.0 * table.T, (table**2 * self.w).sum(axis=1)]), dtype=np.float32)  # (n + 1, G)
+        k = np.arange(n, dtype=np.float64)
+        self.k = k
+        self.sums = np.stack([np.ones(n), k], axis=1)                          # row sums of X, of k X
+        self.weighted_sums = np.stack([self.w, self.w * k, self.w * k * k], axis=1)  # of w X, w k X, w k^2 X
+
+
+def _powers(x: np.ndarray, g: _GridTables) -> tuple[np.ndarray, ...]:
+    """Burley's annuli at ``t = exp(x)`` as ``b_k = alpha p^k + beta q^k`` (section 7.9).
+
+    With ``q = exp(-t / (3 n))`` and ``p = q^3``, ``g(t u_k) = 1 - p^k / 4 - 3 q^k / 4`` on the knots
+    ``u_k = k / n``, so ``b_k = g(t u_(k+1)) - g(t u_k) = (1 - p) / 4 p^k + 3 (1 - q) / 4 q^k``: one
+    exponential per annulus and no difference of nearly equal energies. Returns ``lam = ln q``, ``q``,
+    ``p``, ``alpha``, ``beta`` per row and the ``(B, n)`` powers ``Q = q^k``, ``P = p^k``.
+    """
+    lam = np.exp(x) * (-1.0 / (3 * g.n))
+    powers_q = np.multiply.outer(lam, g.k)
+    np.exp(powers_q, out=powers_q)
+    powers_p = powers_q * powers_q
+    powers_p *= powers_q
+    q = np.exp(lam)
+    p = q * q * q
+    return lam, q, p, 0.25 * (1.0 - p), 0.75 * (1.0 - q), powers_q, powers_p
+
+
+def _residuals(e: np.ndarray, alpha: np.ndarray, beta: np.ndarray, powers_q: np.ndarray, powers_p: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """``r = e - b`` ``(B, n)``, and a scratch array of its shape."""
+    r = powers_p * alpha[:, None]
+    np.subtract(e, r, out=r)
+    scratch = powers_q * beta[:, None]
+    r -= scratch
+    return r, scratch
 
 
 def _fit_block(e: np.ndarray, g: _GridTables) -> tuple[np.ndarray, np.ndarray]:
     """:func:`fit_shape_t` of one block of rows ``(B, n)``."""
-    # F(t_g) less the row's constant sum w e^2, for the whole grid at once (in place, in float32).
-    criterion = (e * g.w).astype(np.float32) @ g.table_t
-    criterion *= -2.0
-    criterion += g.quadratic
+    rows, n = e.shape
+    weighted = np.empty((rows, n + 1), np.float32)
+    np.multiply(e, g.w, out=weighted[:, :n], casting="same_kind")
+    weighted[:, n] = 1.0
+    criterion = weighted @ g.table                                             # F(t_g) - sum w e^2
     best = np.clip(np.argmin(criterion, axis=1), 1, len(g.x_grid) - 2)
     f0, f1, f2 = (np.take_along_axis(criterion, (best + k)[:, None], axis=1)[:, 0].astype(np.float64)
                   for k in (-1, 0, 1))
@@ -162,24 +197,42 @@ def _fit_block(e: np.ndarray, g: _GridTables) -> tuple[np.ndarray, np.ndarray]:
     offset = np.where(bend > 0, 0.5 * (f0 - f2) / np.where(bend > 0, bend, 1.0), 0.0)
     lo, hi = g.x_grid[0], g.x_grid[-1]
     x = np.clip(g.x_grid[best] + np.clip(offset, -1.0, 1.0) * g.step, lo, hi)
-    # Gauss-Newton in x = ln t: F'(x) = -2 sum w (e - b) db/dx, db/dx = t (u1 g'(t u1) - u0 g'(t u0)),
-    # g'(y) = (exp(-y) + exp(-y / 3)) / 4.
     for _ in range(POLISH_STEPS):
-        t = np.exp(x)[:, None]
-        e3 = np.exp(-(t * g.u) / 3.0)
-        e1 = e3 * e3 * e3
-        residual = e - np.diff(-0.25 * e1 - 0.75 * e3, axis=-1)
-        slope = t * np.diff(g.u * 0.25 * (e1 + e3), axis=-1)
-        residual *= g.w
-        gradient = np.einsum("ij,ij->i", residual, slope)
-        slope *= slope
-        curvature = slope @ g.w
-        move = np.clip(gradient / np.maximum(curvature, 1e-300), -g.step, g.step)
-        x = np.clip(x + move, lo, hi)
-    t = np.exp(x)
-    residual = e - _burley_annuli(t[:, None], g.u)
-    residual *= residual
-    return t, residual @ g.w
+        x = np.clip(x + _gauss_newton_step(e, x, g), lo, hi)
+    *_, alpha, beta, powers_q, powers_p = _powers(x, g)
+    r, _ = _residuals(e, alpha, beta, powers_q, powers_p)
+    r *= r
+    return np.exp(x), r @ g.w
+
+
+def _gauss_newton_step(e: np.ndarray, x: np.ndarray, g: _GridTables) -> np.ndarray:
+    """The Gauss-Newton step in ``x = ln t`` for ``F = sum w r^2``, ``r = e - b(t)``, bounded to a grid step.
+
+    ``db_k / dx = (a0 + a1 k) p^k + (c0 + c1 k) q^k`` (``dq / dx = lam q``, ``dp / dx = 3 lam p``), so the
+    gradient ``sum w r db`` and the curvature ``sum w db^2`` are row sums of ``w r P``, ``w r Q`` and of
+    ``w P P``, ``w P Q``, ``w Q Q``, each with weights ``1, k, k^2``: small matrix products.
+    """
+    lam, q, p, alpha, beta, powers_q, powers_p = _powers(x, g)
+    r, scratch = _residuals(e, alpha, beta, powers_q, powers_p)
+    r *= g.w
+    a0, a1 = -0.75 * lam * p, 3.0 * lam * alpha
+    c0, c1 = -0.75 * lam * q, lam * beta
+    np.multiply(r, powers_p, out=scratch)
+    rp = scratch @ g.sums
+    np.multiply(r, powers_q, out=scratch)
+    rq = scratch @ g.sums
+    gradient = a0 * rp[:, 0] + a1 * rp[:, 1] + c0 * rq[:, 0] + c1 * rq[:, 1]
+    np.multiply(powers_p, powers_p, out=scratch)
+    pp = scratch @ g.weighted_sums
+    np.multiply(powers_p, powers_q, out=scratch)
+    pq = scratch @ g.weighted_sums
+    np.multiply(powers_q, powers_q, out=r)
+    qq = r @ g.weighted_sums
+    curvature = (a0 * a0 * pp[:, 0] + 2.0 * a0 * a1 * pp[:, 1] + a1 * a1 * pp[:, 2]
+                 + 2.0 * (a0 * c0 * pq[:, 0] + (a0 * c1 + a1 * c0) * pq[:, 1] + a1 * c1 * pq[:, 2])
+                 + c0 * c0 * qq[:, 0] + 2.0 * c0 * c1 * qq[:, 1] + c1 * c1 * qq[:, 2])
+    # F'(x) = -2 sum w r db, its Gauss-Newton curvature 2 sum w db^2: the step is their ratio.
+    return np.clip(gradient / np.maximum(curvature, 1e-300), -g.step, g.step)
 
 
 def fit_burley(material: SubEditMaterial) -> BurleyFit:
@@ -202,8 +255,10 @@ def fit_burley(material: SubEditMaterial) -> BurleyFit:
         norm2[start:start + CHUNK] = (energy**2 * w).sum(axis=1)
 
     # numpy releases the GIL in its array loops, so the rows' chunks run in parallel threads; each
-    # row's result depends on that row alone, so the threads change nothing but the time.
-    with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+    # row's result depends on that row alone, so the threads change nothing but the time. BLAS runs
+    # on one thread meanwhile: the chunks already fill the cores, and OpenBLAS's own threads, woken
+    # for every block's matrix products and spinning between them, took as much CPU as the fit itself.
+    with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
         list(pool.map(fit_rows, range(0, len(shapes), CHUNK)))
     grid = _grid(n)
     at_bound = int(np.count_nonzero((t <= grid[0] * (1 + 1e-9)) | (t >= grid[-1] * (1 - 1e-9))))
