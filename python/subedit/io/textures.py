@@ -118,15 +118,32 @@ def read_exr(path: str | os.PathLike, max_texels: int | None = None) -> tuple[np
     return pixels, list(spec.channelnames), spec
 
 
-def select_channels(path: Path, pixels: np.ndarray, names: list[str], wanted: list[str]) -> np.ndarray:
-    """Columns of ``pixels`` for the ``wanted`` channel names, in that order."""
+def channel_indices(path: Path, names: list[str], wanted: list[str]) -> list[int]:
+    """Where each of the ``wanted`` channel names is among ``names``; :class:`InputError` names those missing."""
     index = {name: i for i, name in enumerate(names)}
     missing = [name for name in wanted if name not in index]
     if missing:
         raise InputError(f"{path}: missing channel(s) {', '.join(missing[:6])}"
                          f"{' ...' if len(missing) > 6 else ''} (has {', '.join(names[:6])}"
                          f"{' ...' if len(names) > 6 else ''})")
-    return pixels[..., [index[name] for name in wanted]]
+    return [index[name] for name in wanted]
+
+
+def _take_channels(pixels: np.ndarray, indices: list[int]) -> np.ndarray:
+    """``pixels[..., indices]`` (a new array). Indices evenly spaced, as EXR's sorted channel order makes
+    them (``B, G, R``; a shape's ``sNN.R`` every third channel), are a strided slice copied at memory speed;
+    others a gather, several times slower on the last axis."""
+    steps = set(np.diff(indices).tolist())
+    if len(indices) > 1 and len(steps) == 1 and 0 not in steps:
+        step = steps.pop()
+        stop = indices[-1] + step
+        return pixels[..., indices[0]:stop if stop >= 0 else None:step].copy()
+    return pixels[..., indices]
+
+
+def select_channels(path: Path, pixels: np.ndarray, names: list[str], wanted: list[str]) -> np.ndarray:
+    """Columns of ``pixels`` for the ``wanted`` channel names, in that order (a new array)."""
+    return _take_channels(pixels, channel_indices(path, names, wanted))
 
 
 def write_rgb(path: str | os.PathLike, rgb: np.ndarray, half: bool = False) -> Path:
@@ -168,5 +185,10 @@ def read_shape(path: str | os.PathLike, segments: int | None = None) -> np.ndarr
     wanted = shape_channel_names(segments)
     if len(names) != len(wanted):
         raise InputError(f"{path}: {len(names)} channels, but {segments} segments need {len(wanted)}")
-    data = select_channels(path, pixels, names, wanted)
-    return data.reshape(spec.height, spec.width, segments + 1, 3).transpose(0, 1, 3, 2).copy()
+    indices = channel_indices(path, names, wanted)
+    # Straight into the (H, W, 3, n + 1) layout, a colour channel at a time: its knots are evenly
+    # spaced among the file's channels, so each is one strided copy (two copies and a gather before).
+    shape = np.empty((spec.height, spec.width, 3, segments + 1), np.float32)
+    for c in range(3):
+        shape[:, :, c] = _take_channels(pixels, indices[c::3])
+    return shape

@@ -190,20 +190,31 @@ def _shape_moments_block(s: np.ndarray) -> np.ndarray:
     """:func:`shape_segment_moments` of shapes ``(B, n + 1)``."""
     n = s.shape[-1] - 1
     h = 1.0 / n
+    k = np.arange(n, dtype=np.float64)
     s0, s1 = s[:, :-1], s[:, 1:]
+    # moment = s0 h (u0 E1(d) + h E2(d)) = s0 h^2 (k E1 + E2), u0 = k h, E1(d) = (e^d - 1) / d,
+    # E2(d) = (e^d (d - 1) + 1) / d^2, e^d = S_k+1 / S_k. E2's numerator is formed as ratio d - (ratio - 1):
+    # its cancellation costs O(eps / d), not the O(eps / d^2) of ratio (d - 1) + 1; in place, 15 passes.
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         ratio = s1 / s0
         d = np.log(ratio)
-    small = ~(np.abs(d) >= 1e-3)  # also nan (0 / 0): such shapes are redone below
-    x = np.nan_to_num(d[small], nan=0.0, posinf=0.0, neginf=0.0)
-    d[small] = 1.0
-    with np.errstate(invalid="ignore", over="ignore"):
-        e1 = (ratio - 1.0) / d                       # E1(s) = (e^s - 1) / s
-        e2 = (ratio * (d - 1.0) + 1.0) / (d * d)     # E2(s) = (e^s (s - 1) + 1) / s^2
-    e1[small] = 1.0 + x / 2.0 + x * x / 6.0 + x**3 / 24.0  # their series, exact to ~1e-14 here
-    e2[small] = 0.5 + x / 3.0 + x * x / 8.0 + x**3 / 30.0
-    u0 = np.arange(n) * h
-    moments = s0 * h * (u0 * e1 + h * e2)
+        excess = ratio - 1.0
+        moments = excess / d                          # E1
+        moments *= k
+        second = np.multiply(ratio, d, out=ratio)
+        second -= excess
+        second /= d
+        second /= d                                   # E2
+        moments += second
+        moments *= s0
+        moments *= h * h
+    small = np.abs(d) < 1e-3  # their series there, exact to ~1e-14 (nan d: an odd shape, redone below)
+    if np.any(small):
+        rows, cols = np.nonzero(small)
+        x = d[rows, cols]
+        e1 = 1.0 + x / 2.0 + x * x / 6.0 + x**3 / 24.0
+        e2 = 0.5 + x / 3.0 + x * x / 8.0 + x**3 / 30.0
+        moments[rows, cols] = s0[rows, cols] * (h * h) * (k[cols] * e1 + e2)
     odd = ~(np.all(s > 0.0, axis=-1) & np.all(np.isfinite(s), axis=-1))
     if np.any(odd):
         with np.errstate(divide="ignore", invalid="ignore"):
