@@ -20,12 +20,24 @@ from ..errors import InputError
 from ..io import atomic
 from .networks import Network
 
+#: MaterialX's definition files, within each of its data library folders: every library's node definitions
+#: and the surface shaders (``open_pbr_surface``), without the per-target implementations and node graphs
+#: that shader generators need and a document's validation does not (two thirds of the loading time).
+DEFINITION_FILES = ("*/*_defs.mtlx", "bxdf/*.mtlx")
+
 
 @functools.cache
 def standard_library() -> mx.Document:
-    """MaterialX's data libraries (standard nodes, ``open_pbr_surface``), loaded once."""
+    """MaterialX's node definitions (standard nodes, ``open_pbr_surface``), loaded once; the whole data
+    library where its folders do not hold :data:`DEFINITION_FILES`."""
     library = mx.createDocument()
-    mx.loadLibraries(mx.getDefaultDataLibraryFolders(), mx.getDefaultDataSearchPath(), library)
+    search = mx.getDefaultDataSearchPath()
+    folders = [Path(search.find(mx.FilePath(folder)).asString()) for folder in mx.getDefaultDataLibraryFolders()]
+    files = [path for folder in folders for pattern in DEFINITION_FILES for path in sorted(folder.glob(pattern))]
+    if not files:
+        mx.loadLibraries(mx.getDefaultDataLibraryFolders(), search, library)
+    for path in files:
+        mx.loadLibrary(mx.FilePath(str(path)), library)
     return library
 
 
