@@ -6,7 +6,8 @@ Sub-commands (each prints a table, writes ``export_NAME.json`` and a chart into 
 * ``time``: the whole ``subedit export`` command (as the user waits for it: start-up, reading,
   fitting, textures, layer) on an analytic ``--size`` x ``--size`` material (default 260, the
   jade sample's size), for both targets, ``--repeats`` times; the command's own per-stage seconds
-  from ``--json``; the machine's load average, since a shared CPU slows every figure.
+  from ``--json``; the machine's load average, since a shared CPU slows every figure; and, for the
+  start-up every verb shares, ``subedit --help`` and ``subedit check`` of the source material.
 * ``loss``: each library sample simulated by Monte Carlo at ``--scale`` of its paper size with
   ``--photons`` per beam, fitted (``--segments``, default 24), and Burley fitted to every texel: the distribution of
   the shape loss per sample (``export_shape_loss.png``, box plots with the 5th-95th percentiles).
@@ -81,8 +82,27 @@ def run_time(ctx: Context, size: int, repeats: int) -> dict:
                        "CPU: user + system seconds of the process (all its threads)",
                        f"machine: {os.cpu_count()} cores; a load average above that means shared cores"])
     best = {t: min(r["wall_seconds"] for r in records if r["target"] == t) for t in TARGETS}
-    return {"size": size, "repeats": repeats, "runs": records, "best_wall_seconds": best,
+    others = time_other_commands(source, repeats)
+    return {"size": size, "repeats": repeats, "runs": records, "best_wall_seconds": best, "other_commands": others,
             "cpus": os.cpu_count(), "machine": platform.processor() or platform.machine()}
+
+
+def time_other_commands(source, repeats: int) -> list[dict]:
+    """Wall and CPU seconds of ``subedit --help`` and ``subedit check SOURCE``: the start-up every verb pays."""
+    records, rows = [], []
+    for name, args in (("--help", ["--help"]), ("check", ["check", str(source)])):
+        for repeat in range(repeats):
+            before = resource.getrusage(resource.RUSAGE_CHILDREN)
+            start = time.perf_counter()
+            subprocess.run([sys.executable, "-m", "subedit_tools.main", *args], capture_output=True, check=True)
+            wall = time.perf_counter() - start
+            after = resource.getrusage(resource.RUSAGE_CHILDREN)
+            cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+            records.append({"command": name, "repeat": repeat, "wall_seconds": wall, "cpu_seconds": cpu,
+                            "load_average": os.getloadavg()[0]})
+            rows.append([f"subedit {name}", repeat, wall, cpu, records[-1]["load_average"]])
+    print_table("start-up of other verbs", ["command", "run", "command s", "CPU s", "load avg"], rows)
+    return records
 
 
 def run_loss(ctx: Context, materials: list[str], scale: float, photons: int, segments: int = 24) -> dict:
