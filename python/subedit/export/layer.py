@@ -107,15 +107,16 @@ def _materialx_space(name: str) -> str:
     return MATERIALX_SPACES.get(name, name)
 
 
-def _write_parameters(params: dict[str, np.ndarray], folder: Path, name: str) -> dict[str, Path]:
-    files = {}
-    for key, values in params.items():
-        path = folder / f"{name}_{key}.exr"
+def _parameter_writers(params: dict[str, np.ndarray], folder: Path, name: str
+                       ) -> dict[str, tuple[Path, Callable[[], Path]]]:
+    """Each target parameter's texture (an RGB map, or one channel for a scalar map): its path and its writer."""
+    def writer(path: Path, values: np.ndarray) -> Callable[[], Path]:
         if values.ndim == 2:
-            files[key] = textures.write_exr(path, values[..., None], SCALAR_CHANNELS)
-        else:
-            files[key] = textures.write_rgb(path, values)
-    return files
+            return lambda: textures.write_exr(path, values[..., None], SCALAR_CHANNELS)
+        return lambda: textures.write_rgb(path, values)
+
+    paths = {key: folder / f"{name}_{key}.exr" for key in params}
+    return {key: (paths[key], writer(paths[key], values)) for key, values in params.items()}
 
 
 def texture_stem(out_path: Path, name: str) -> str:
@@ -162,22 +163,32 @@ def export_material(prim: Usd.Prim, target: str, out_path: Path, out: atomic.Out
     name = prim.GetName()
     folder = out.staging  # written under their published names, then added to the set
     stem = texture_stem(out_path, name)
-    jobs = {
-        "subedit": lambda: material_io.write_textures(material, folder, stem),
-        "parameters": lambda: _write_parameters(params, folder, stem),
-        "shapeLoss": lambda: {"shapeLoss": textures.write_exr(
-            folder / f"{stem}_shapeLoss.exr", fit.shape_loss.astype(np.float32)[..., None], SCALAR_CHANNELS)},
-        "shapeLossPreview": lambda: {"shapeLossPreview": heatmaps.write_heatmap_png(
-            folder / f"{stem}_shapeLoss.png", fit.shape_loss, f"{name}: shape loss")},
+    loss_exr, loss_png = folder / f"{stem}_shapeLoss.exr", folder / f"{stem}_shapeLoss.png"
+    writers = {
+        **material_io.texture_writers(material, folder, stem),
+        **_parameter_writers(params, folder, stem),
+        "shapeLoss": (loss_exr, lambda: textures.write_exr(loss_exr, fit.shape_loss.astype(np.float32)[..., None],
+                                                           SCALAR_CHANNELS)),
+        "shapeLossPreview": (loss_png, lambda: heatmaps.write_heatmap_png(loss_png, fit.shape_loss,
+                                                                          f"{name}: shape loss")),
     }
-    # OpenImageIO encodes and compresses outside the GIL: the files are written side by side, and
-    # hashed (for their content-addressed names) side by side too.
-    with ThreadPoolExecutor(max_workers=min(len(jobs), os.cpu_count() or 1)) as pool:
-        futures = [pool.submit(job) for job in jobs.values()]
-        staged = {key: Path(path) for future in futures for key, path in future.result().items()}
-        entries = {key: out.add(path, Path(TEXTURE_DIR) / path.name, content_addressed=True,
-                                what=f"{key} texture") for key, path in staged.items()}
-        files = dict(zip(entries, pool.map(out.published_path, entries.values()), strict=True))
+    # Added to the set in this order before any is written; then each file is written and hashed (for its
+    # content-addressed name) by one job, the jobs side by side: OpenImageIO encodes and compresses outside
+    # the GIL, hashlib hashes outside it, and the shape texture, the largest, is hashed while the rest are
+    # still being written.
+    entries = {key: out.add(path, Path(TEXTURE_DIR) / path.name, content_addressed=True, what=f"{key} texture")
+               for key, (path, _) in writers.items()}
+
+    def write(key: str) -> Path:
+        if Path(writers[key][1]()) != entries[key].staged:
+            raise RuntimeError(f"{key} texture written elsewhere than staged")
+        return out.published_path(entries[key])
+
+    first = sorted(writers, key=lambda key: key != material_io.SHAPE)  # the longest job starts first
+    with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+        published = dict(zip(first, pool.map(write, first), strict=True))
+    files = {key: published[key] for key in writers}
+    staged = {key: entry.staged for key, entry in entries.items()}
     seconds["textures"] = time.perf_counter() - start
     return ExportResult(source=str(prim.GetPath()), name=name, target=target, material=material, fit=fit,
                         parameters=params, files=files, ops=[str(op.GetPath()) for op in ops], seconds=seconds,

@@ -9,6 +9,7 @@ renamed into place, textures first, so a layer never points at a half-written te
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -136,16 +137,25 @@ def author_material(stage: Usd.Stage, path: str | Sdf.Path, material: SubEditMat
 def write_textures(material: SubEditMaterial, folder: str | os.PathLike, name: str, half: bool = False,
                    error_map: np.ndarray | None = None) -> dict[str, Path]:
     """Write ``NAME_albedo.exr``, ``NAME_range.exr``, ``NAME_shape.exr`` (and ``NAME_fitError.exr``) into ``folder``."""
+    return {key: write() for key, (_, write) in texture_writers(material, folder, name, half, error_map).items()}
+
+
+def texture_writers(material: SubEditMaterial, folder: str | os.PathLike, name: str, half: bool = False,
+                    error_map: np.ndarray | None = None) -> dict[str, tuple[Path, Callable[[], Path]]]:
+    """What :func:`write_textures` writes, one texture at a time: its path and a call that writes it, for a
+    caller that writes them side by side (OpenImageIO encodes outside the GIL)."""
     folder = Path(folder)
-    files = {
-        ALBEDO: textures.write_rgb(folder / f"{name}_albedo.exr", material.albedo, half=half),
-        RANGE: textures.write_rgb(folder / f"{name}_range.exr", material.range, half=half),
-        SHAPE: textures.write_shape(folder / f"{name}_shape.exr", material.shape, material.max_radius, half=half),
+    paths = {key: folder / f"{name}_{kind}.exr" for key, kind in
+             ((ALBEDO, "albedo"), (RANGE, "range"), (SHAPE, "shape"), (FIT_ERROR_MAP, "fitError"))}
+    writers = {
+        ALBEDO: lambda: textures.write_rgb(paths[ALBEDO], material.albedo, half=half),
+        RANGE: lambda: textures.write_rgb(paths[RANGE], material.range, half=half),
+        SHAPE: lambda: textures.write_shape(paths[SHAPE], material.shape, material.max_radius, half=half),
     }
     if error_map is not None:
-        files[FIT_ERROR_MAP] = textures.write_exr(folder / f"{name}_fitError.exr",
-                                                  np.asarray(error_map, np.float32)[..., None], ["Y"])
-    return files
+        writers[FIT_ERROR_MAP] = lambda: textures.write_exr(paths[FIT_ERROR_MAP],
+                                                            np.asarray(error_map, np.float32)[..., None], ["Y"])
+    return {key: (paths[key], write) for key, write in writers.items()}
 
 
 def relative_asset(target: Path, layer_path: Path) -> str:
