@@ -109,6 +109,45 @@ def test_the_fit_is_the_least_squares_minimum():
     assert abs(np.log(grid[np.argmin(brute)] / t[0])) < 2.5e-4  # the grid's spacing
 
 
+def test_annulus_energies_hold_near_flat_segments():
+    """The annulus energies against a long-double evaluation of the same closed form (its series near d = 0),
+    for log steps d between knots of 1e-9 (the series), 1e-3 to 1e-2 (where E2's numerator cancels to d^2 / 2:
+    formed as ratio d - (ratio - 1) it loses at most 2 eps / d, 4e-13 at d = 1e-3; the older ratio (d - 1) + 1
+    lost 2 eps / d^2) and up to 0.5."""
+    rng = np.random.default_rng(3)
+    cancelling = rng.uniform(1e-3, 1e-2, (40, SEGMENTS)) * rng.choice([-1.0, 1.0], (40, SEGMENTS))
+    steps = np.concatenate([np.full((40, SEGMENTS), 1e-9), cancelling, rng.uniform(-0.5, 0.5, (40, SEGMENTS))])
+    shape = np.exp(np.concatenate([np.zeros((len(steps), 1)), np.cumsum(steps, axis=1)], axis=1))
+    s = shape.astype(np.longdouble)
+    d = np.log(s[:, 1:] / s[:, :-1])
+    flat = np.abs(d) < 1e-2
+    safe = np.where(flat, 1.0, d)
+    e1 = np.where(flat, 1 + d / 2 + d**2 / 6 + d**3 / 24 + d**4 / 120 + d**5 / 720, np.expm1(safe) / safe)
+    e2 = np.where(flat, 0.5 + d / 3 + d**2 / 8 + d**3 / 30 + d**4 / 144 + d**5 / 840,
+                  (np.exp(safe) * (safe - 1) + 1) / safe**2)
+    h = 1.0 / SEGMENTS
+    exact = 2 * np.pi * s[:, :-1] * h * h * (np.arange(SEGMENTS) * e1 + e2)
+    assert np.abs(burley.shape_annulus_energy(shape) / exact - 1).max() < 1e-12
+
+
+def test_the_power_form_is_burleys_annuli():
+    """The fit's b_k = (1 - p) / 4 p^k + 3 (1 - q) / 4 q^k is g(t u_k+1) - g(t u_k) (design 7.9), and its
+    Gauss-Newton step is the one the finite-difference derivative of b gives."""
+    tables = burley._GridTables(SEGMENTS)
+    x = np.log(np.array([0.3, 4.0, 22.0, 300.0]))
+    *_, alpha, beta, powers_q, powers_p = burley._powers(x, tables)
+    direct = burley._burley_annuli(np.exp(x)[:, None], profile.shape_knots(SEGMENTS))
+    assert np.allclose(alpha[:, None] * powers_p + beta[:, None] * powers_q, direct, rtol=1e-12, atol=1e-15)
+    energy = burley.shape_annulus_energy(two_lobe_material().shape[0, 0].astype(np.float64))[:1].repeat(4, 0)
+    step = burley._gauss_newton_step(energy, x, tables)
+    eps = 1e-6
+    slope = (burley._burley_annuli(np.exp(x + eps)[:, None], profile.shape_knots(SEGMENTS))
+             - burley._burley_annuli(np.exp(x - eps)[:, None], profile.shape_knots(SEGMENTS))) / (2 * eps)
+    residual = energy - direct
+    expected = np.clip((tables.w * residual * slope).sum(1) / (tables.w * slope**2).sum(1), -tables.step, tables.step)
+    assert np.allclose(step, expected, rtol=1e-6, atol=1e-12)
+
+
 def test_mappings_follow_christensen_burley():
     """OpenPBR's mean free path uses the searchlight fit, PxrSurface's dmfp the dmfp fit (values at A = 0.8)."""
     assert openpbr.mfp_scale(0.8) == pytest.approx(1.05)
