@@ -16,6 +16,7 @@ Sub-commands (each prints a table, writes ``export_NAME.json`` and a chart into 
 Examples::
 
     python benchmarks/export.py time                       # CPU, 260 x 260
+    python benchmarks/export.py time --baseline /tmp/before  # and an older tree's command, by turns
     python benchmarks/export.py loss --device cuda          # full-size samples on a GPU
     python benchmarks/export.py loss --scale 0.15 --photons 300 --materials yellow-wax,jade
 
@@ -33,6 +34,7 @@ import resource
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 from fitbench.cli import add_common, name_list
@@ -44,8 +46,31 @@ from subedit.simulate import volumes
 LOSS_MATERIALS = tuple(volumes.LIBRARY)
 
 
-def run_time(ctx: Context, size: int, repeats: int) -> dict:
-    """Time the ``subedit export`` command on a ``size`` x ``size`` analytic material, each target."""
+def baseline_path(tree: Path, work: Path) -> str:
+    """``PYTHONPATH`` that runs the ``subedit`` of the source tree ``tree`` (a ``git worktree`` of an older
+    commit) with this environment's packages: its ``python/``, and its ``tools/`` as ``subedit_tools``."""
+    tools = work / "baseline-tools"
+    tools.mkdir(parents=True, exist_ok=True)
+    link = tools / "subedit_tools"
+    if not link.exists():
+        link.symlink_to(tree.resolve() / "tools", target_is_directory=True)
+    return os.pathsep.join([str(tree.resolve() / "python"), str(tools)])
+
+
+def timed(args: list[str], env: dict | None = None) -> tuple[subprocess.CompletedProcess, float, float]:
+    """Run ``subedit ARGS`` in a new interpreter: the result, its wall and its CPU seconds (user + system)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    start = time.perf_counter()
+    done = subprocess.run([sys.executable, "-m", "subedit_tools.main", *args], capture_output=True, text=True,
+                          check=True, env=env)
+    wall = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return done, wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+
+
+def run_time(ctx: Context, size: int, repeats: int, baseline: Path | None = None) -> dict:
+    """Time the ``subedit export`` command on a ``size`` x ``size`` analytic material, each target; with
+    ``baseline`` (a source tree), that tree's command too, run by turns with this one."""
     from subedit.export.layer import TARGETS  # usd-core and MaterialX: only this sub-command needs them
     from subedit.model import analytic
     from subedit.usd import material_io
@@ -53,55 +78,52 @@ def run_time(ctx: Context, size: int, repeats: int) -> dict:
     log(f"analytic material {size}x{size}")
     material = analytic.demo_material(width=size, height=size, seed=7)
     source = material_io.write_material(material, ctx.work / "source" / "material.usda", name="Material")
+    versions = {"this": None}
+    if baseline is not None:
+        versions["baseline"] = {**os.environ, "PYTHONPATH": baseline_path(baseline, ctx.work)}
     rows, records = [], []
     for target in sorted(TARGETS):
         for repeat in range(repeats):
-            out = ctx.work / f"{target}-{repeat}" / "exported.usda"
-            before = resource.getrusage(resource.RUSAGE_CHILDREN)
-            start = time.perf_counter()
-            done = subprocess.run([sys.executable, "-m", "subedit_tools.main", "export", str(source), "-o", str(out),
-                                   "--to", target, "--json"], capture_output=True, text=True, check=True)
-            wall = time.perf_counter() - start
-            after = resource.getrusage(resource.RUSAGE_CHILDREN)
-            cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-            summary = json.loads(done.stdout)
-            stages = summary["materials"][0]["seconds"]
-            record = {"target": target, "repeat": repeat, "wall_seconds": wall, "cpu_seconds": cpu,
-                      "in_command_seconds": summary["seconds"], "stages": stages,
-                      "load_average": os.getloadavg()[0]}
-            records.append(record)
-            record["start_up_seconds"] = wall - summary["seconds"]
-            rows.append([target, repeat, wall, cpu, record["start_up_seconds"], summary["seconds"], stages["bake"],
-                         stages["fit"], stages["textures"], stages["layer"], record["load_average"]])
+            for version, env in versions.items():
+                out = ctx.work / f"{version}-{target}-{repeat}" / "exported.usda"
+                done, wall, cpu = timed(["export", str(source), "-o", str(out), "--to", target, "--json"], env)
+                summary = json.loads(done.stdout)
+                stages = summary["materials"][0]["seconds"]
+                record = {"version": version, "target": target, "repeat": repeat, "wall_seconds": wall,
+                          "cpu_seconds": cpu, "in_command_seconds": summary["seconds"], "stages": stages,
+                          "load_average": os.getloadavg()[0]}
+                records.append(record)
+                record["start_up_seconds"] = wall - summary["seconds"]
+                rows.append([version, target, repeat, wall, cpu, record["start_up_seconds"], summary["seconds"],
+                             stages["bake"], stages["fit"], stages["textures"], stages["layer"],
+                             record["load_average"]])
     print_table(f"subedit export of a {size}x{size} material (goal: <= 2 s on the CPU)",
-                ["target", "run", "command s", "CPU s", "start-up s", "in-command s", "read s", "fit s", "textures s",
-                 "layer s", "load avg"], rows,
+                ["version", "target", "run", "command s", "CPU s", "start-up s", "in-command s", "read s", "fit s",
+                 "textures s", "layer s", "load avg"], rows,
                 notes=["command: the whole process as the user waits, interpreter start and imports included",
                        "start-up: the command less its own timed part (interpreter, imports, argument parsing)",
                        "layer: the MaterialX document, the layer and publishing the output set (renames, fsyncs)",
                        "CPU: user + system seconds of the process (all its threads)",
                        f"machine: {os.cpu_count()} cores; a load average above that means shared cores"])
-    best = {t: min(r["wall_seconds"] for r in records if r["target"] == t) for t in TARGETS}
-    others = time_other_commands(source, repeats)
+    best = {f"{v}/{t}": min(r["wall_seconds"] for r in records if r["target"] == t and r["version"] == v)
+            for v in versions for t in TARGETS}
+    others = time_other_commands(source, repeats, versions)
     return {"size": size, "repeats": repeats, "runs": records, "best_wall_seconds": best, "other_commands": others,
-            "cpus": os.cpu_count(), "machine": platform.processor() or platform.machine()}
+            "baseline": str(baseline) if baseline else None, "cpus": os.cpu_count(),
+            "machine": platform.processor() or platform.machine()}
 
 
-def time_other_commands(source, repeats: int) -> list[dict]:
+def time_other_commands(source: Path, repeats: int, versions: dict) -> list[dict]:
     """Wall and CPU seconds of ``subedit --help`` and ``subedit check SOURCE``: the start-up every verb pays."""
     records, rows = [], []
     for name, args in (("--help", ["--help"]), ("check", ["check", str(source)])):
         for repeat in range(repeats):
-            before = resource.getrusage(resource.RUSAGE_CHILDREN)
-            start = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "subedit_tools.main", *args], capture_output=True, check=True)
-            wall = time.perf_counter() - start
-            after = resource.getrusage(resource.RUSAGE_CHILDREN)
-            cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-            records.append({"command": name, "repeat": repeat, "wall_seconds": wall, "cpu_seconds": cpu,
-                            "load_average": os.getloadavg()[0]})
-            rows.append([f"subedit {name}", repeat, wall, cpu, records[-1]["load_average"]])
-    print_table("start-up of other verbs", ["command", "run", "command s", "CPU s", "load avg"], rows)
+            for version, env in versions.items():
+                _, wall, cpu = timed(args, env)
+                records.append({"version": version, "command": name, "repeat": repeat, "wall_seconds": wall,
+                                "cpu_seconds": cpu, "load_average": os.getloadavg()[0]})
+                rows.append([version, f"subedit {name}", repeat, wall, cpu, records[-1]["load_average"]])
+    print_table("start-up of other verbs", ["version", "command", "run", "command s", "CPU s", "load avg"], rows)
     return records
 
 
@@ -143,13 +165,15 @@ def main(argv: list[str] | None = None) -> int:
     add_common(parser)  # --device, --out, --seed, --scale, --photons, --segments (of the loss fits), --work
     parser.add_argument("--size", type=int, default=260, help="time: material size in texels (default 260)")
     parser.add_argument("--repeats", type=int, default=3, help="time: runs per target (default 3)")
+    parser.add_argument("--baseline", type=Path, help="time: also time the subedit of this source tree (e.g. "
+                        "`git worktree add /tmp/before main`), by turns with this one, in this environment")
     parser.add_argument("--materials", type=name_list, default=list(LOSS_MATERIALS),
                         help="loss: comma-separated library samples (default: all)")
     args = parser.parse_args(argv)
     with run_context(args, "subedit-export-bench-") as ctx:
         if args.command in ("time", "all"):
             ctx.device_name = "cpu"
-            save_json(ctx, "export_time", run_time(ctx, args.size, args.repeats))
+            save_json(ctx, "export_time", run_time(ctx, args.size, args.repeats, args.baseline))
         if args.command in ("loss", "all"):
             ctx.device_name = warm_up(args.device)
             save_json(ctx, "export_shape_loss", run_loss(ctx, args.materials, args.scale, args.photons,

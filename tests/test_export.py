@@ -85,6 +85,14 @@ def test_an_exact_burley_material_gives_back_its_albedo_and_s():
     assert fit.at_bound == 0
 
 
+def test_the_fit_gives_blas_its_threads_back():
+    """BLAS runs on one thread during the fit only (design 7.9): a caller's setting is restored."""
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    before = [pool["num_threads"] for pool in threadpoolctl.threadpool_info()]
+    burley.fit_burley(burley_material())
+    assert [pool["num_threads"] for pool in threadpoolctl.threadpool_info()] == before
+
+
 def test_render_scale_divides_s():
     material = burley_material()
     scaled = burley.fit_burley(material.with_arrays(scale=2.0))

@@ -30,10 +30,15 @@ from __future__ import annotations
 
 import os
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import nullcontext
 from dataclasses import dataclass
 
 import numpy as np
-from threadpoolctl import threadpool_limits
+
+try:
+    from threadpoolctl import threadpool_limits
+except ImportError:  # a source checkout on a kernels-only node (the loss benchmark): BLAS keeps its threads
+    threadpool_limits = None
 
 from ..errors import InputError
 from ..model import profile
@@ -258,7 +263,8 @@ def fit_burley(material: SubEditMaterial) -> BurleyFit:
     # row's result depends on that row alone, so the threads change nothing but the time. BLAS runs
     # on one thread meanwhile: the chunks already fill the cores, and OpenBLAS's own threads, woken
     # for every block's matrix products and spinning between them, took as much CPU as the fit itself.
-    with threadpool_limits(limits=1, user_api="blas"), ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+    one_blas_thread = threadpool_limits(limits=1, user_api="blas") if threadpool_limits else nullcontext()
+    with one_blas_thread, ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
         list(pool.map(fit_rows, range(0, len(shapes), CHUNK)))
     grid = _grid(n)
     at_bound = int(np.count_nonzero((t <= grid[0] * (1 + 1e-9)) | (t >= grid[-1] * (1 - 1e-9))))
