@@ -3,7 +3,9 @@
 Nodes are looked up in MaterialX's own data libraries (node name and type of each ``ND_`` id), so
 the document names only what the installed library defines, and it is validated against that
 library (``Document.validate``) after a round trip through its XML text: what is checked is what
-is written.
+is written. The library is the document's *data library* (``Document.setDataLibrary``), not imported
+into it, so validation checks the document's own elements against it (the same findings) without
+validating the library's 800 node definitions again on every export (0.25 s).
 """
 
 from __future__ import annotations
@@ -18,12 +20,24 @@ from ..errors import InputError
 from ..io import atomic
 from .networks import Network
 
+#: MaterialX's definition files, within each of its data library folders: every library's node definitions
+#: and the surface shaders (``open_pbr_surface``), without the per-target implementations and node graphs
+#: that shader generators need and a document's validation does not (two thirds of the loading time).
+DEFINITION_FILES = ("*/*_defs.mtlx", "bxdf/*.mtlx")
+
 
 @functools.cache
 def standard_library() -> mx.Document:
-    """MaterialX's data libraries (standard nodes, ``open_pbr_surface``), loaded once."""
+    """MaterialX's node definitions (standard nodes, ``open_pbr_surface``), loaded once; the whole data
+    library where its folders do not hold :data:`DEFINITION_FILES`."""
     library = mx.createDocument()
-    mx.loadLibraries(mx.getDefaultDataLibraryFolders(), mx.getDefaultDataSearchPath(), library)
+    search = mx.getDefaultDataSearchPath()
+    folders = [Path(search.find(mx.FilePath(folder)).asString()) for folder in mx.getDefaultDataLibraryFolders()]
+    files = [path for folder in folders for pattern in DEFINITION_FILES for path in sorted(folder.glob(pattern))]
+    if not files:
+        mx.loadLibraries(mx.getDefaultDataLibraryFolders(), search, library)
+    for path in files:
+        mx.loadLibrary(mx.FilePath(str(path)), library)
     return library
 
 
@@ -88,7 +102,7 @@ def validate_text(text: str, where: str = "MaterialX document") -> None:
         mx.readFromXmlString(doc, text)
     except mx.Exception as exc:
         raise InputError(f"{where}: does not parse ({exc})") from exc
-    doc.importLibrary(standard_library())
+    doc.setDataLibrary(standard_library())
     valid, message = doc.validate()
     if not valid:
         raise InputError(f"{where}: invalid MaterialX ({' '.join(message.split())[:300]})")
