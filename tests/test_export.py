@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +15,7 @@ from subedit.export import burley, materialx_doc, openpbr, pxrsurface
 from subedit.io import heatmaps, textures
 from subedit.model import profile
 from subedit.model.material import SubEditMaterial
+from subedit.testing import kills
 from subedit.usd import material_io, stage_io, validation
 
 from .conftest import run_subedit
@@ -320,22 +319,6 @@ def exported_set(layer: Path) -> dict[str, bytes]:
     return files
 
 
-EXPORT_KILLER = """
-import os, sys
-from subedit.io import atomic
-kill_at, calls, real = int(sys.argv[1]), [0], atomic._rename
-def rename(src, dst):
-    if atomic.STAGING_PREFIX not in str(dst):  # a publishing rename (not one inside the staging folder)
-        calls[0] += 1
-        if calls[0] == kill_at:
-            os._exit(137)  # killed: no cleanup, no finally
-    real(src, dst)
-atomic._rename = rename
-from subedit_tools.main import main
-sys.exit(main(sys.argv[2:]))
-"""
-
-
 def test_a_killed_export_leaves_the_old_set_whole(tmp_path, burley_layer):
     """An export over an older one, killed at each of its publishing renames (textures, shape-loss map and
     preview, MaterialX document, layer): the layer still names the old files, all present and unchanged,
@@ -348,10 +331,10 @@ def test_a_killed_export_leaves_the_old_set_whole(tmp_path, burley_layer):
     files_before = sorted(p.name for p in (out.parent / "textures").iterdir())
     args = ["export", str(other), "-o", str(out), "--to", "openpbr"]
     for k in range(1, 40):
-        code = subprocess.run([sys.executable, "-c", EXPORT_KILLER, str(k), *args], capture_output=True).returncode
+        code = kills.killed_at_rename(k, kills.SUBEDIT, *args)
         if code == 0:
             break  # fewer publishing renames than k: this run finished
-        assert code == 137
+        assert code == kills.KILLED
         assert exported_set(out) == old, f"killed at rename {k}"  # the layer is the last rename
     assert k == 1 + len(files_before) + 2  # every texture, the MaterialX document and the layer was a kill point
     assert exported_set(out) != old

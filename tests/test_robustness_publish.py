@@ -18,6 +18,7 @@ from subedit.edit import bake
 from subedit.errors import InputError
 from subedit.io import atomic, images, textures
 from subedit.model import analytic
+from subedit.testing import kills
 from subedit.usd import material_io, stage_io
 
 from .conftest import run_subedit, texture_file
@@ -93,25 +94,15 @@ def test_a_failure_at_every_write_and_rename_keeps_the_old_fit(tmp_path, two_mat
 
 
 KILLER = """
-import os, sys
-from subedit.io import atomic
 from subedit.model import analytic
 from subedit.usd import material_io
-kill_at, calls, real = int(sys.argv[2]), [0], atomic._rename
-def rename(src, dst):
-    if atomic.STAGING_PREFIX not in str(dst):  # a publishing rename (not one inside the staging folder)
-        calls[0] += 1
-        if calls[0] == kill_at:
-            os._exit(137)  # killed: no cleanup, no finally
-    real(src, dst)
-atomic._rename = rename
 material_io.write_material(analytic.demo_material(width=8, height=6, seed=4), sys.argv[1], name="Wax")
 """
 
 
 def killed_at(k: int, layer: Path) -> int:
     """Write the new material over ``layer`` in a process killed at its k-th publishing rename; its exit code."""
-    return subprocess.run([sys.executable, "-c", KILLER, str(layer), str(k)], capture_output=True).returncode
+    return kills.killed_at_rename(k, KILLER, str(layer))
 
 
 def test_a_kill_at_every_rename_leaves_the_old_or_the_new_fit(tmp_path, two_materials):
@@ -127,7 +118,7 @@ def test_a_kill_at_every_rename_leaves_the_old_or_the_new_fit(tmp_path, two_mate
         code = killed_at(k, layer)
         if code == 0:
             break  # fewer renames than k: this run finished
-        assert code == 137
+        assert code == kills.KILLED
         now = read_back(layer)
         seen.append([name for name, values in sets.items() if np.array_equal(now, values)])
         material_io.write_material(old, layer, name="Wax")  # back to the old set, cleaning up
@@ -163,16 +154,8 @@ def test_a_frame_s_outputs_are_published_as_one_set(tmp_path, monkeypatch):
 
 
 FRAME_KILLER = """
-import os, sys
 import numpy as np
-from subedit.io import atomic, images
-kill_at, calls, real = int(sys.argv[2]), [0], atomic._rename
-def rename(src, dst):
-    calls[0] += 1
-    if calls[0] == kill_at:
-        os._exit(137)
-    real(src, dst)
-atomic._rename = rename
+from subedit.io import images
 images.write_frames([os.path.join(sys.argv[1], "a.exr"), os.path.join(sys.argv[1], "a.png")],
                     np.full((4, 4, 3), 0.75, np.float32), {"subedit:renderKey": "new"})
 """
@@ -186,8 +169,9 @@ def test_a_frame_killed_between_its_renames_keeps_every_file_whole(tmp_path):
 
     paths = [tmp_path / "a.exr", tmp_path / "a.png"]
     images.write_frames(paths, np.full((4, 4, 3), 0.25, np.float32), {"subedit:renderKey": "old"})
-    for k, expected, code in ((1, ["old", "old"], 137), (2, ["new", "old"], 137), (3, ["new", "new"], 0)):
-        assert subprocess.run([sys.executable, "-c", FRAME_KILLER, str(tmp_path), str(k)]).returncode == code
+    for k, expected, code in ((1, ["old", "old"], kills.KILLED), (2, ["new", "old"], kills.KILLED),
+                              (3, ["new", "new"], 0)):
+        assert kills.killed_at_rename(k, FRAME_KILLER, str(tmp_path)) == code
         assert [keys.output_key(p) for p in paths] == expected, k
         assert textures.read_exr(paths[0])[0].shape == (4, 4, 3) and images.image_size(paths[1]) == (4, 4)
         assert len(leftovers(tmp_path)) == (3 - k if code else 0), k
@@ -415,22 +399,6 @@ def strace_works() -> bool:
         ["strace", "-qq", "-o", os.devnull, "true"], capture_output=True).returncode == 0
 
 
-BAKE_KILLER = """
-import os, sys
-from subedit.io import atomic
-from subedit_tools.main import main
-kill_at, calls, real = int(sys.argv[1]), [0], atomic._rename
-def rename(src, dst):
-    if ".tmp" not in os.path.basename(dst) and ".tmp" not in os.path.basename(os.path.dirname(dst)):
-        calls[0] += 1  # a publishing rename
-        if calls[0] == kill_at:
-            os._exit(137)  # killed: no cleanup, no finally
-    real(src, dst)
-atomic._rename = rename
-sys.exit(main(sys.argv[2:]))
-"""
-
-
 def test_a_bake_killed_at_every_rename_leaves_the_old_or_the_new_bake(tmp_path, two_materials):
     """``subedit bake`` over an older bake of other base textures (so all six files differ), killed by
     strace (else by exiting, where strace cannot run) at each rename that publishes something (and
@@ -455,8 +423,7 @@ def test_a_bake_killed_at_every_rename_leaves_the_old_or_the_new_bake(tmp_path, 
         points = [1, 2, 3, 4]
 
         def killed(k: int) -> bool:
-            return subprocess.run([sys.executable, "-c", BAKE_KILLER, str(k), "bake", str(shot), "-o", str(out)]
-                                  ).returncode == 137
+            return kills.killed_at_rename(k, kills.SUBEDIT, "bake", str(shot), "-o", str(out)) == kills.KILLED
     sets = {"old": baked_files(pristine), "new": baked_files(probe)}
     assert not np.array_equal(sets["old"], sets["new"])
     assert len(points) == 4  # two cache entries, the version folder, the switch
