@@ -38,6 +38,10 @@ WEIGHTS = ("poisson", "uniform", "signal")
 #: pixel and the simulator's tally record), ``centre`` Rd at the pixel centre's radius (the paper's,
 #: and what :func:`subedit.capture.generate_capture` writes).
 FORWARD = ("pixel", "centre")
+#: How the stored shape is taken from the fitted log profile (docs/design.md section 2.8,
+#: :func:`stored_material`): ``projected`` (the default) the continuous least-squares fit on the shape
+#: knots, ``sampled`` the profile sampled there (before issue 15), ``lattice`` the fit at the stencil's radii.
+SHAPES = ("projected", "sampled", "lattice")
 #: The pixel-area model covers the pixels within this many pixels of the beam (its own and the eight
 #: around it, where the profile curves fastest); farther ones are modelled at their centres.
 NEAR_PIXELS = 1.5
@@ -70,6 +74,7 @@ class FitOptions:
     forward: str = "pixel"
     outer_iters: int = 12             # Fisher-scoring / pixel-model steps after the first solve
     ior: float | None = None          # refractive index to store; default: the capture's, else 1
+    shapes: str = "projected"         # how the stored shapes are taken from the fit (SHAPES)
 
     def check(self) -> None:
         """Reject settings that cannot work: :class:`OptionError` names the field and the problem."""
@@ -85,6 +90,8 @@ class FitOptions:
             raise OptionError("weights", self.weights, f"expected one of {', '.join(WEIGHTS)}")
         if self.forward not in FORWARD:
             raise OptionError("forward", self.forward, f"expected one of {', '.join(FORWARD)}")
+        if self.shapes not in SHAPES:
+            raise OptionError("shapes", self.shapes, f"expected one of {', '.join(SHAPES)}")
         if self.outer_iters < 0:
             raise OptionError("outer_iters", self.outer_iters, "must be >= 0")
         if self.ior is not None and not (np.isfinite(self.ior) and self.ior >= 1.0):
@@ -377,7 +384,7 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     filled = tensor.captured & ~supported
     x = fill_unsupported(x, measured | unmeasured, tensor.width, tensor.height)
     phat = x.reshape(tensor.height, tensor.width, n + 1, 3).transpose(0, 1, 3, 2)
-    stored = stored_material(phat, rs, tensor.pixel_pitch_mm, radii=tensor.radii_mm)
+    stored = stored_material(phat, rs, tensor.pixel_pitch_mm, radii=tensor.radii_mm, shapes=options.shapes)
     stored = replace(stored, ior=options.ior if options.ior is not None else 1.0)
     _, model_error = _errors(forward.errors(_device(x, system)), measured)
     error_map = stored_errors(forward, stored)
@@ -435,61 +442,112 @@ def stored_errors(forward: solver.ForwardModel, material: SubEditMaterial) -> np
 
 
 def stored_material(phat: np.ndarray, max_radius: float, pixel_pitch: float, *,
-                    radii: np.ndarray | None = None, project: bool = False) -> SubEditMaterial:
+                    radii: np.ndarray | None = None, shapes: str = "projected") -> SubEditMaterial:
     """The material as stored: re-parameterised, with shapes made non-increasing and normalised.
 
-    Albedo and range are the fitted profiles' own (sections 3.1-3.2); the shape samples the fitted
-    profile on its own knots ``k alpha / n`` (section 3.3). With ``project``, each shape is instead
-    the weighted least-squares fit of ``ln P`` on its knots (:func:`project_shapes`) over the
-    stencil's radii ``radii`` (mm; default the pixel lattice of ``pixel_pitch`` within
-    ``max_radius``). That lowers the error at the lattice radii, but renders of the projected
-    material disagree more with the capture's own transport (tests/test_shot.py: mean deviation
-    in the shadow 3.9 % against 2.3 % sampled): the projection fits the lattice radii and lets the
-    profile bend between them, where the renderer's quadrature reads it. So it is off by default
-    (docs/design.md section 2.8).
+    Albedo and range are the fitted profiles' own (sections 3.1-3.2). The shape on its knots
+    ``k alpha / n`` (section 3.3, docs/design.md section 2.8) is, by ``shapes``: ``projected`` (the
+    default) the continuous weighted least-squares fit of ``ln P`` over ``[0, alpha]``
+    (:func:`project_shapes`); ``sampled`` the fitted profile sampled at the knots (before issue 15);
+    ``lattice`` the fit over the stencil's distinct radii ``radii`` (mm; default the pixel lattice of
+    ``pixel_pitch`` within ``max_radius``, :func:`project_shapes_on_radii`), which fits the error
+    metric's radii best but bends between them and renders worse.
     """
+    if shapes not in SHAPES:
+        raise OptionError("shapes", shapes, f"expected one of {', '.join(SHAPES)}")
     mono = monotone_log_profiles(phat)
     material = SubEditMaterial.from_log_profiles(mono, max_radius=max_radius, pixel_pitch=pixel_pitch)
-    if not project:
+    if shapes == "sampled":
         return material.with_arrays(shape=profile.consistent_shape(material.shape))
-    if radii is None:
-        radii = stencil_radii(stencil_offsets(max_radius, pixel_pitch), max_radius, pixel_pitch)
-    shape = project_shapes(mono, material.range.astype(np.float64), max_radius, material.shape, radii)
+    alpha = material.range.astype(np.float64)
+    if shapes == "projected":
+        shape = project_shapes(mono, alpha, max_radius, pixel_pitch, material.shape)
+    else:
+        if radii is None:
+            radii = stencil_radii(stencil_offsets(max_radius, pixel_pitch), max_radius, pixel_pitch)
+        shape = project_shapes_on_radii(mono, alpha, max_radius, material.shape, radii)
     return material.with_arrays(shape=profile.consistent_shape(shape))
 
 
-def project_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, sampled: np.ndarray,
-                   radii: np.ndarray) -> np.ndarray:
+#: Gauss-Legendre nodes and weights on [0, 1] for :func:`project_shapes`' intervals: four nodes are
+#: exact for polynomials of degree 7; on each interval both log profiles are linear and the weight
+#: ``r P^2`` smooth, so the rule's error is far below float32 texels.
+_GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(4)
+_GAUSS_X, _GAUSS_W = (_GAUSS_X + 1.0) / 2.0, _GAUSS_W / 2.0  # from [-1, 1] to [0, 1]
+
+
+def project_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, pixel_pitch: float,
+                   sampled: np.ndarray) -> np.ndarray:
     """Shapes ``(..., n + 1)`` whose log-linear interpolation on ``u_k = k / n`` best fits the log profiles.
 
-    Minimises ``sum_rho c_rho P(rho)^2 (ln P(rho) - ln(C / alpha^2) - ln S(rho / alpha))^2`` over the
-    distinct stencil radii ``rho <= alpha`` with their multiplicities ``c_rho``: to first order the
-    relative Rd error of section 2.7 for a locally homogeneous sample. A tridiagonal system per
-    texel and channel, solved by the Thomas algorithm; the knot at ``u = 1`` keeps its sampled
-    value (the range's threshold) and a ridge of 1e-6 of the system's scale pins knots no radius
-    reaches to ``sampled``. The fit is constrained (to first order) to integrate to the fitted
-    albedo, so the renormalisation of section 3.4 leaves it where it is.
+    Minimises ``int_0^alpha 2 pi r / h^2 P(r)^2 (ln P(r) - ln(C / alpha^2) - ln S(r / alpha))^2 dr``:
+    to first order the squared Rd error of section 2.7 for a locally homogeneous sample, each
+    lattice pixel standing for its area, and continuous in ``r``, so that the stored profile
+    follows the fitted one between the lattice radii too, where the renderer's quadrature reads it
+    (section 5.4). On every interval between the merged breakpoints of the radial knots
+    ``k rs / n`` and the shape knots ``k alpha / n`` both log profiles are linear; four
+    Gauss-Legendre nodes per interval integrate it. The system, its pins and the kept albedo are
+    :func:`_solve_shapes`'.
     """
     phat = np.asarray(phat, np.float64)
     n = phat.shape[-1] - 1
+    a = alpha[..., None]
+    breaks = np.sort(np.concatenate([a * profile.shape_knots(n), np.minimum(profile.knots(max_radius, n), a)], -1),
+                     axis=-1)
+    lo, length = breaks[..., :-1, None], np.diff(breaks, axis=-1)[..., None]
+    r = (lo + length * _GAUSS_X).reshape(lo.shape[:-2] + (-1,))
+    mass = 2.0 * np.pi * r * (length * _GAUSS_W).reshape(r.shape) / pixel_pitch**2
+    return _solve_shapes(phat, alpha, max_radius, sampled, r, mass)
+
+
+def project_shapes_on_radii(phat: np.ndarray, alpha: np.ndarray, max_radius: float, sampled: np.ndarray,
+                            radii: np.ndarray) -> np.ndarray:
+    """As :func:`project_shapes`, over the distinct stencil radii ``rho <= alpha`` with their multiplicities.
+
+    The error metric's own radii: the least stored error there, but the shape is free between
+    them, and the kept albedo moves into the mid-range knots that few radii weigh, which renders
+    farther from the capture's transport (docs/design.md section 2.8).
+    """
+    phat = np.asarray(phat, np.float64)
     rho, counts = np.unique(np.asarray(radii, np.float64), return_counts=True)
-    peak = phat.max(axis=-1)
+    lead = phat.shape[:-1] + rho.shape
+    return _solve_shapes(phat, alpha, max_radius, sampled, np.broadcast_to(rho, lead),
+                         np.broadcast_to(counts.astype(np.float64), lead))
+
+
+def _solve_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, sampled: np.ndarray, r: np.ndarray,
+                  mass: np.ndarray) -> np.ndarray:
+    """The shapes minimising ``sum_j mass_j P(r_j)^2 (ln P(r_j) - ln(C / alpha^2) - ln S(r_j / alpha))^2``.
+
+    ``r`` and ``mass`` are ``(..., M)`` per profile; radii beyond ``alpha`` are ignored. A
+    tridiagonal system per texel and channel (each radius touches the two knots of its segment),
+    assembled by ``bincount`` and solved by the Thomas algorithm; the knot at ``u = 1`` keeps its
+    sampled value (the range's threshold) and a ridge of 1e-6 of the system's scale pins knots no
+    radius reaches to ``sampled``. The fit is constrained (to first order) to integrate to the
+    fitted albedo, by a Lagrange multiplier, so the renormalisation of section 3.4 leaves it
+    where it is.
+    """
+    n = phat.shape[-1] - 1
+    lead = phat.shape[:-1]
+    log_p = profile.eval_log_profile(phat[..., None, :], r, max_radius)
+    pos = r / alpha[..., None] * n
+    inside = pos <= n * (1 + 1e-9)
+    k = np.clip(np.floor(pos), 0, n - 1).astype(np.int64)
+    w = np.clip(pos - k, 0.0, 1.0)
+    log_p = np.where(inside, log_p, 0.0)
+    weight = np.where(inside, mass * np.exp(2.0 * (log_p - phat.max(axis=-1, keepdims=True))), 0.0)
     offset = np.log(profile.albedo(phat, max_radius)) - 2.0 * np.log(alpha)            # ln(C / alpha^2)
+    target = log_p - offset[..., None]
+    first = (np.arange(int(np.prod(lead))).reshape(lead + (1,)) * (n + 1) + k).ravel()
+    size = int(np.prod(lead)) * (n + 1)
+
+    def add(index: np.ndarray, values: np.ndarray) -> np.ndarray:
+        return np.bincount(index, values.ravel(), minlength=size).reshape(lead + (n + 1,))
+
+    diag = add(first, weight * (1.0 - w) ** 2) + add(first + 1, weight * w * w)
+    rhs = add(first, weight * (1.0 - w) * target) + add(first + 1, weight * w * target)
+    upper = add(first, weight * w * (1.0 - w))[..., :n]
     prior = np.log(np.maximum(np.asarray(sampled, np.float64), 1e-300))
-    diag, rhs = np.zeros(phat.shape), np.zeros(phat.shape)
-    upper = np.zeros(phat.shape[:-1] + (n,))
-    for r, count in zip(rho, counts, strict=True):
-        log_p = profile.eval_log_profile(phat, np.full(phat.shape[:-1], r), max_radius)
-        pos = r / alpha * n
-        inside = pos <= n * (1 + 1e-9)
-        k = np.clip(np.floor(pos), 0, n - 1).astype(np.int64)[..., None]
-        w = np.clip(pos - k[..., 0], 0.0, 1.0)
-        weight = np.where(inside, count * np.exp(2.0 * (log_p - peak)), 0.0)
-        target = log_p - offset
-        for knot, coef in ((k, 1.0 - w), (k + 1, w)):
-            np.put_along_axis(diag, knot, np.take_along_axis(diag, knot, -1) + (weight * coef**2)[..., None], -1)
-            np.put_along_axis(rhs, knot, np.take_along_axis(rhs, knot, -1) + (weight * coef * target)[..., None], -1)
-        np.put_along_axis(upper, k, np.take_along_axis(upper, k, -1) + (weight * w * (1.0 - w))[..., None], -1)
     ridge = 1e-6 * diag.max(axis=-1, keepdims=True) + 1e-300
     diag += ridge
     rhs += ridge * prior
