@@ -9,7 +9,8 @@ import json
 import numpy as np
 import pytest
 from subedit import capture, fit
-from subedit.model import analytic, stencil
+from subedit.errors import OptionError
+from subedit.model import analytic, profile, stencil
 from subedit.simulate import montecarlo, volumes
 from subedit.usd import material_io, stage_io
 
@@ -103,19 +104,70 @@ def test_a_bad_manifest_ior_is_refused(tmp_path):
         capture.read_manifest(tmp_path / "cap")
 
 
-@pytest.mark.xfail(strict=True, reason="open (issue 15): the sampled shapes store at about 3x the fitted error; "
-                   "the least-squares projection (stored_material(project=True)) reaches 1.12x but renders "
-                   "farther from the capture's transport (tests/test_shot.py), so it is not the default")
-def test_stored_material_is_as_accurate_as_the_fit(tmp_path):
-    """In-model capture with 1 % log-normal noise: the stored material's error within 15 % of the fitted
-    profiles'."""
+def in_model_capture(folder):
+    """An in-model capture (centre samples of a marble of two wax-like media) with 1 % log-normal noise."""
     medium_a = volumes.Medium(sigma_s=(3.0, 3.5, 4.0), sigma_a=(0.8, 1.2, 2.0))
     medium_b = volumes.Medium(sigma_s=(4.0, 3.0, 3.0), sigma_a=(2.0, 1.2, 0.8))
     truth = analytic.blended_material(analytic.marble_pattern(18, 22, seed=2), medium_a, medium_b,
                                       max_radius=2.5, pixel_pitch=0.2, segments=12)
-    capture.generate_capture(truth, tmp_path / "cap", noise=capture.NoiseModel(lognormal_sigma=0.01), seed=4)
-    result, _ = fit.fit_capture(tmp_path / "cap", fit.FitOptions(segments=12, forward="centre", weights="uniform"))
-    assert result.error[1] <= 1.15 * result.model_error[1]
+    capture.generate_capture(truth, folder, noise=capture.NoiseModel(lognormal_sigma=0.01), seed=4)
+    return capture.ingest(folder)
+
+
+IN_MODEL_FIT = fit.FitOptions(segments=12, forward="centre", weights="uniform")
+
+
+@pytest.fixture(scope="module")
+def in_model(tmp_path_factory):
+    return in_model_capture(tmp_path_factory.mktemp("in_model") / "cap")
+
+
+@pytest.mark.xfail(strict=True, reason="open (issue 15): the projected shapes store at about 2.5x the fitted error "
+                   "(sampled ones 3x); the fit's kinks at k rs / n fall between the shape knots k alpha / n, and "
+                   "the lattice projection that reaches 1.07-1.12x renders farther from the capture's transport "
+                   "(docs/design.md section 2.8)")
+def test_stored_material_is_as_accurate_as_the_fit(in_model):
+    """In-model capture with 1 % log-normal noise: the stored material's error within 10 % of the fitted
+    profiles' (the issue's goal)."""
+    result = fit.fit_tensor(in_model, IN_MODEL_FIT)
+    assert result.error[1] <= 1.1 * result.model_error[1]
+
+
+def test_projected_shapes_store_the_fit_better_than_sampled_ones(in_model):
+    """The continuous projection is the least-squares optimum of the stored Rd error of a locally
+    homogeneous sample (section 2.8), so it cannot lose to sampling in that norm; at the lattice it
+    stores this capture at 2.47x the fitted error against 3.03x: asserted below 0.9x sampled's. The
+    fitted profiles are the same (the shapes are taken after the fit), and the albedo is kept."""
+    projected = fit.fit_tensor(in_model, IN_MODEL_FIT)
+    sampled = fit.fit_tensor(in_model, dataclasses.replace(IN_MODEL_FIT, shapes="sampled"))
+    assert projected.model_error == sampled.model_error
+    assert projected.error[1] <= 0.9 * sampled.error[1]
+    assert np.array_equal(projected.material.albedo, sampled.material.albedo)
+    assert np.array_equal(projected.material.range, sampled.material.range)
+    with pytest.raises(OptionError, match="shapes"):
+        fit.fit_tensor(in_model, dataclasses.replace(IN_MODEL_FIT, shapes="nearest"))
+
+
+def test_projection_keeps_a_profile_whose_knots_coincide():
+    """When alpha = rs the shape knots are the radial knots: the fitted profile is representable
+    exactly, and the projection (Gauss-Legendre over the merged intervals, the ridge and the kept
+    albedo) must return the sampled shape to rounding; elsewhere it keeps the albedo (shape integral 1)
+    to first order."""
+    rng = np.random.default_rng(3)
+    n, rs = 8, 2.0
+    slopes = -rng.uniform(0.2, 1.0, size=(5, 3, n))  # total fall <= 8 < ln(1 / eps): alpha = rs
+    phat = np.concatenate([np.zeros((5, 3, 1)), np.cumsum(slopes * rs / n, axis=-1)], axis=-1)
+    c, alpha, sampled = profile.log_profile_to_params(phat, rs)
+    assert np.all(alpha == rs)
+    projected = fit.fitting.project_shapes(phat, alpha, rs, 0.25, sampled)
+    assert np.allclose(projected, sampled, rtol=1e-8)
+    steep = phat * 25.0  # a fall beyond ln(1 / eps): alpha < rs, the projection differs but integrates to one
+    c, alpha, sampled = profile.log_profile_to_params(steep, rs)
+    assert np.all(alpha < rs)
+    projected = fit.fitting.project_shapes(steep, alpha, rs, 0.25, sampled)
+    assert not np.allclose(projected, sampled, rtol=1e-3)
+    # The albedo is kept by a linearised constraint: its residual is second order in the shapes' change.
+    assert np.allclose(profile.shape_integral(projected), 1.0, atol=1e-3)
 
 
 def test_filled_points_stay_out_of_the_error(dense):
