@@ -246,3 +246,18 @@ def test_disc_energy_is_the_shapes_cumulative_energy():
         v = np.linspace(0.0, u, 200_001)
         ref = 2 * np.pi * np.trapezoid(np.exp(np.interp(v, profile.shape_knots(n), np.log(shape))) * v, v)
         assert profile.disc_energy(shape, u) == pytest.approx(ref, rel=1e-8)
+
+
+def test_shape_integral_gradient_matches_central_differences():
+    """The closed-form d I / d ln S_q (the stored shapes' kept albedo, docs/design.md section 2.8)
+    against central differences of step 1e-6: their error is ~1e-12 (step^2 and rounding), the
+    slopes span the series' switch at |s| = 1e-2 and a flat segment."""
+    rng = np.random.default_rng(5)
+    log_s = np.cumsum(-rng.uniform(0.0, 3.0, size=(6, 9)), axis=-1)
+    log_s[0] = 0.0
+    log_s[1, 3] = log_s[1, 2] - 5e-3
+    gradient = profile.shape_integral_gradient(np.exp(log_s))
+    eye = 1e-6 * np.eye(9)
+    integral = lambda z: profile.shape_integral(np.exp(z))  # noqa: E731
+    central = np.stack([(integral(log_s + eye[q]) - integral(log_s - eye[q])) / 2e-6 for q in range(9)], axis=-1)
+    assert np.allclose(gradient, central, rtol=1e-6, atol=1e-9)

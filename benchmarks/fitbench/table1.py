@@ -47,6 +47,18 @@ ACCURACY_HEADERS = ("material", "before model avg", "before stored avg", "before
                     "after stored avg", "after albedo/energy", "after stored/model", "MC floor")
 
 
+def storage_row(sampled: FitRun, projected: FitRun) -> list:
+    """Issue 15's storage before/after on one fit: the fitted profiles' error, then the stored material's
+    with sampled shapes (before) and projected ones (the default, after), min/avg/max, and their ratios."""
+    model = projected.result.model_error
+    return [projected.capture.name, model, sampled.result.error, projected.result.error,
+            sampled.result.error[1] / model[1], projected.result.error[1] / model[1], projected.noise_floor]
+
+
+STORAGE_HEADERS = ("material", "model min/avg/max", "stored sampled (before)", "stored projected (after)",
+                   "before stored/model", "after stored/model", "MC floor")
+
+
 def table1_record(run: FitRun) -> dict:
     """JSON record of one material."""
     r = run.result
@@ -63,6 +75,7 @@ def run_table1(ctx: Context, materials: Sequence[str], scale: float, photons: in
     captures = [simulate(ctx, name, scale, photons) for name in materials]
     runs = [fit_capture(ctx, cap, segments) for cap in captures]
     paper_runs = [fit_capture(ctx, cap, segments, **PAPER_FIT) for cap in captures]
+    sampled_runs = [fit_capture(ctx, cap, segments, shapes="sampled") for cap in captures]
     groups = [("paper samples (procedural stand-ins)", [r for r in runs if r.capture.name not in SYNTHETIC_MATERIALS]),
               ("synthetic experiments (paper section 4.3, Figure 5)",
                [r for r in runs if r.capture.name in SYNTHETIC_MATERIALS])]
@@ -86,6 +99,9 @@ def run_table1(ctx: Context, materials: Sequence[str], scale: float, photons: in
     print_table(f"Fit accuracy (issue 15), {photons} photons per beam: before = centre samples and log least "
                 f"squares (the paper's fit); after = the defaults", ACCURACY_HEADERS,
                 [accuracy_row(b, a) for b, a in zip(paper_runs, runs, strict=True)])
+    print_table(f"Storage (issue 15), {photons} photons per beam, the default fit: shapes sampled at the shape "
+                f"knots (before) and projected onto them (after, docs/design.md section 2.8)", STORAGE_HEADERS,
+                [storage_row(s, p) for s, p in zip(sampled_runs, runs, strict=True)])
     paper_rows = [[name, size, err, t] for name, (size, err, t) in PAPER_TABLE1.items()]
     print_table("Table 1 of the paper (Song et al. 2009), for reference", ("material", "resolution",
                 "error min/avg/max", "fit time"), paper_rows)
@@ -95,6 +111,7 @@ def run_table1(ctx: Context, materials: Sequence[str], scale: float, photons: in
                     ctx.device_name)
     return {"scale": scale, "photons": photons, "segments": segments, "materials": [table1_record(r) for r in runs],
             "before": [table1_record(r) for r in paper_runs],
+            "sampled_shapes": [table1_record(r) for r in sampled_runs],
             "paper": {k: {"resolution": v[0], "error": v[1], "fit_time": v[2]} for k, v in PAPER_TABLE1.items()},
             "bandwidth": {"material": largest.capture.name, **figures}}
 

@@ -469,10 +469,12 @@ def stored_material(phat: np.ndarray, max_radius: float, pixel_pitch: float, *,
     return material.with_arrays(shape=profile.consistent_shape(shape))
 
 
-#: Gauss-Legendre nodes and weights on [0, 1] for :func:`project_shapes`' intervals: four nodes are
-#: exact for polynomials of degree 7; on each interval both log profiles are linear and the weight
-#: ``r P^2`` smooth, so the rule's error is far below float32 texels.
-_GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(4)
+#: Gauss-Legendre nodes and weights on [0, 1] for :func:`project_shapes`' intervals. On each interval
+#: both log profiles are linear, so the residual is exact at any node; the weight ``r P^2`` is ``r``
+#: times the exponential of a line, which three nodes integrate to about 1e-6 where that line changes by
+#: less than 1 across the interval. A steeper interval (a first segment carrying the near-beam peak)
+#: gets its weight only approximately, which moves the least-squares weighting, not the residual.
+_GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(3)
 _GAUSS_X, _GAUSS_W = (_GAUSS_X + 1.0) / 2.0, _GAUSS_W / 2.0  # from [-1, 1] to [0, 1]
 
 
@@ -485,19 +487,26 @@ def project_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, pixel
     lattice pixel standing for its area, and continuous in ``r``, so that the stored profile
     follows the fitted one between the lattice radii too, where the renderer's quadrature reads it
     (section 5.4). On every interval between the merged breakpoints of the radial knots
-    ``k rs / n`` and the shape knots ``k alpha / n`` both log profiles are linear; four
+    ``k rs / n`` and the shape knots ``k alpha / n`` both log profiles are linear; three
     Gauss-Legendre nodes per interval integrate it. The system, its pins and the kept albedo are
     :func:`_solve_shapes`'.
     """
     phat = np.asarray(phat, np.float64)
     n = phat.shape[-1] - 1
-    a = alpha[..., None]
-    breaks = np.sort(np.concatenate([a * profile.shape_knots(n), np.minimum(profile.knots(max_radius, n), a)], -1),
-                     axis=-1)
-    lo, length = breaks[..., :-1, None], np.diff(breaks, axis=-1)[..., None]
-    r = (lo + length * _GAUSS_X).reshape(lo.shape[:-2] + (-1,))
-    mass = 2.0 * np.pi * r * (length * _GAUSS_W).reshape(r.shape) / pixel_pitch**2
-    return _solve_shapes(phat, alpha, max_radius, sampled, r, mass)
+    rows, alphas = phat.reshape(-1, n + 1), np.asarray(alpha, np.float64).reshape(-1)
+    priors = np.asarray(sampled, np.float64).reshape(-1, n + 1)
+    out = np.empty_like(rows)
+    # In blocks of SHAPE_BLOCK profiles: a block's 3 (2n + 1) nodes per profile then stay a few MB.
+    for start in range(0, len(rows), profile.SHAPE_BLOCK):
+        block = slice(start, start + profile.SHAPE_BLOCK)
+        a = alphas[block, None]
+        breaks = np.sort(np.concatenate([a * profile.shape_knots(n), np.minimum(profile.knots(max_radius, n), a)],
+                                        axis=-1), axis=-1)
+        lo, length = breaks[:, :-1, None], np.diff(breaks, axis=-1)[..., None]
+        r = (lo + length * _GAUSS_X).reshape(len(a), -1)
+        mass = 2.0 * np.pi * r * (length * _GAUSS_W).reshape(r.shape) / pixel_pitch**2
+        out[block] = _solve_shapes(rows[block], alphas[block], max_radius, priors[block], r, mass)
+    return out.reshape(phat.shape)
 
 
 def project_shapes_on_radii(phat: np.ndarray, alpha: np.ndarray, max_radius: float, sampled: np.ndarray,
@@ -558,9 +567,7 @@ def _solve_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, sample
     # Lagrange multiplier (two tridiagonal solves), so the stored profile integrates to the fitted albedo.
     z0 = _thomas(upper, diag, rhs)
     base = profile.shape_integral(np.exp(z0))
-    step = 1e-4
-    grad = np.stack([(profile.shape_integral(np.exp(z0 + step * np.eye(n + 1)[q])) - base) / step
-                     for q in range(n + 1)], axis=-1)
+    grad = profile.shape_integral_gradient(np.exp(z0))
     v = _thomas(upper, diag, grad)
     lam = (1.0 - base) / np.maximum((grad * v).sum(-1), 1e-300)
     return np.exp(z0 + lam[..., None] * v)

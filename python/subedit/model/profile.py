@@ -211,6 +211,34 @@ def _shape_moments_block(s: np.ndarray) -> np.ndarray:
     return moments
 
 
+def _moment2_factor(x: np.ndarray) -> np.ndarray:
+    """``int_0^1 e^(x t) t^2 dt = (e^x (x^2 - 2 x + 2) - 2) / x^3``, stable at ``x -> 0``."""
+    x = np.asarray(x, dtype=np.float64)
+    small = np.abs(x) < 1e-2
+    xs = np.where(small, 1.0, x)
+    out = np.asarray((np.exp(xs) * (xs * xs - 2.0 * xs + 2.0) - 2.0) / xs**3)
+    if np.any(small):
+        xs = x[small]
+        out[small] = 1.0 / 3.0 + xs / 4.0 + xs * xs / 10.0 + xs**3 / 36.0 + xs**4 / 168.0
+    return out
+
+
+def shape_integral_gradient(shape: np.ndarray) -> np.ndarray:
+    """``d/d ln S_q`` of :func:`shape_integral`, ``(..., n + 1)``: ``2 pi int phi_q(u) S(u) u du`` for the hat
+    ``phi_q`` of knot ``q``, in closed form per segment (section 2.2's moments with one more power of t)."""
+    log_s = np.log(np.asarray(shape, dtype=np.float64))
+    n = log_s.shape[-1] - 1
+    h = 1.0 / n
+    a, slope = log_s[..., :-1], np.diff(log_s, axis=-1)
+    u0 = np.arange(n) * h
+    whole = np.exp(a) * h * (u0 * _expm1_over_x(slope) + h * _moment1_factor(slope))       # int S u over the segment
+    upper = np.exp(a) * h * (u0 * _moment1_factor(slope) + h * _moment2_factor(slope))     # ... times t, the right hat
+    grad = np.zeros(log_s.shape)
+    grad[..., :-1] += whole - upper
+    grad[..., 1:] += upper
+    return 2.0 * np.pi * grad
+
+
 def disc_energy(shape: np.ndarray, u: np.ndarray) -> np.ndarray:
     """``G(u) = 2 pi int_0^u S(v) v dv``: the fraction of a normalised shape's energy within ``u``
     ranges of the entry point (``u`` clipped to [0, 1]): :func:`segment_moments` over the knots
