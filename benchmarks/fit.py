@@ -16,7 +16,10 @@ Sub-commands (each prints tables, writes ``NAME.json`` and charts into ``--out``
 * ``stages``: the whole fit of one capture, stage by stage (read, ingest, prep, solve, post, write,
   folder to layer) and the ``subedit fit`` command's wall time (``stages_NAME_W.json`` and ``.png``;
   ``benchmarks/fitbench/stages.py``, issue 16).
-* ``all``: everything at the given scale (not ``stages``).
+* ``storage``: in-model captures with log-normal noise, fitted once per way of storing the shapes
+  (sampled, projected, lattice): the fitted profiles' error against each stored material's, and
+  the host time of the storage (issue 15; docs/design.md section 2.8).
+* ``all``: everything at the given scale (not ``stages`` or ``storage``).
 
 Examples (the defaults, scale 1.0 and 4000 photons, are sized for a GPU)::
 
@@ -24,6 +27,7 @@ Examples (the defaults, scale 1.0 and 4000 photons, are sized for a GPU)::
     python benchmarks/fit.py speed --scale 0.3
     python benchmarks/fit.py all --device cuda
     python benchmarks/fit.py stages --material jade --device cuda --photons 1000
+    python benchmarks/fit.py storage --material yellow-wax --scale 0.2
 
 Timings use ``time.perf_counter``; Warp kernels are compiled and loaded by a tiny warm-up fit
 and simulation before anything is timed. Nothing here imports USD (GPU nodes have no usd-core);

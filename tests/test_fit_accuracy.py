@@ -136,7 +136,7 @@ def test_stored_material_is_as_accurate_as_the_fit(in_model):
 def test_projected_shapes_store_the_fit_better_than_sampled_ones(in_model):
     """The continuous projection is the least-squares optimum of the stored Rd error of a locally
     homogeneous sample (section 2.8), so it cannot lose to sampling in that norm; at the lattice it
-    stores this capture at 2.47x the fitted error against 3.03x: asserted below 0.9x sampled's. The
+    stores this capture at 2.40x the fitted error against 3.03x: asserted below 0.9x sampled's. The
     fitted profiles are the same (the shapes are taken after the fit), and the albedo is kept."""
     projected = fit.fit_tensor(in_model, IN_MODEL_FIT)
     sampled = fit.fit_tensor(in_model, dataclasses.replace(IN_MODEL_FIT, shapes="sampled"))

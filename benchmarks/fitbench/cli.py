@@ -1,5 +1,5 @@
-"""The fitting benchmark's command line: sub-commands ``table1``, ``speed``, ``stability`` and ``all``
-(documented in ``benchmarks/fit.py``, which calls :func:`main`)."""
+"""The fitting benchmark's command line: sub-commands ``table1``, ``speed``, ``stability``, ``stages``,
+``albedo``, ``storage`` and ``all`` (documented in ``benchmarks/fit.py``, which calls :func:`main`)."""
 
 from __future__ import annotations
 
@@ -18,6 +18,7 @@ from .report import save_json
 from .speed import ITERATION_CAPS, SEGMENT_SWEEP, run_speed, speed_capture
 from .stability import MISSING_FRACTIONS, MISSING_SIGMA, NOISE_SIGMAS, run_stability
 from .stages import given_capture, run_stages
+from .storage import STORAGE_SIGMAS, run_storage
 from .table1 import PAPER_MATERIALS, SYNTHETIC_MATERIALS, run_table1
 
 
@@ -100,12 +101,17 @@ def add_albedo(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--windows", type=int, default=4, help="whole beam windows per side (default 4)")
 
 
+def add_storage(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--sigmas", type=number_list, default=list(STORAGE_SIGMAS),
+                        help="log-normal noise of the in-model captures (0.01,0.05)")
+
+
 def parse_args(argv: Sequence[str] | None = None, description: str | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=description)
     sub = parser.add_subparsers(dest="command", required=True)
     commands = {"table1": (add_table1,), "speed": (add_material, add_speed), "stability": (add_material, add_stability),
                 "stages": (add_material, add_stages),
-                "albedo": (add_albedo,),
+                "albedo": (add_albedo,), "storage": (add_material, add_storage),
                 "all": (add_table1, add_material, add_speed, add_stability)}
     for name, adders in commands.items():
         p = sub.add_parser(name, help=f"the {name} benchmark" if name != "all" else "every benchmark")
@@ -138,6 +144,8 @@ def main(argv: Sequence[str] | None = None, description: str | None = None) -> i
         if args.command == "albedo":
             save_json(ctx, "albedo", run_albedo(ctx, args.pitches, args.photon_counts, args.photons, args.pitch,
                                                 args.max_radius, args.windows, args.segments))
+        if args.command == "storage":
+            save_json(ctx, "storage", run_storage(ctx, args.material, args.scale, args.sigmas, args.segments))
         if args.command in ("stability", "all"):
             save_json(ctx, "stability", run_stability(ctx, args.material, args.scale, args.photons, args.segments,
                                                       args.sigmas, args.fractions, args.missing_sigma))

@@ -470,11 +470,12 @@ def stored_material(phat: np.ndarray, max_radius: float, pixel_pitch: float, *,
 
 
 #: Gauss-Legendre nodes and weights on [0, 1] for :func:`project_shapes`' intervals. On each interval
-#: both log profiles are linear, so the residual is exact at any node; the weight ``r P^2`` is ``r``
-#: times the exponential of a line, which three nodes integrate to about 1e-6 where that line changes by
-#: less than 1 across the interval. A steeper interval (a first segment carrying the near-beam peak)
-#: gets its weight only approximately, which moves the least-squares weighting, not the residual.
-_GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(3)
+#: both log profiles are linear, so the squared residual times ``r`` is a cubic, which two nodes
+#: integrate exactly; the weight ``P^2`` is the exponential of a line, which they integrate to about
+#: 2e-4 c^4 where the line changes by ``c`` across the interval: approximate weights for steep
+#: intervals (a first segment carrying the near-beam peak) move the least-squares weighting, not the
+#: residual, and a profile the shape knots can carry is still reproduced exactly.
+_GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(2)
 _GAUSS_X, _GAUSS_W = (_GAUSS_X + 1.0) / 2.0, _GAUSS_W / 2.0  # from [-1, 1] to [0, 1]
 
 
@@ -487,7 +488,7 @@ def project_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, pixel
     lattice pixel standing for its area, and continuous in ``r``, so that the stored profile
     follows the fitted one between the lattice radii too, where the renderer's quadrature reads it
     (section 5.4). On every interval between the merged breakpoints of the radial knots
-    ``k rs / n`` and the shape knots ``k alpha / n`` both log profiles are linear; three
+    ``k rs / n`` and the shape knots ``k alpha / n`` both log profiles are linear; two
     Gauss-Legendre nodes per interval integrate it. The system, its pins and the kept albedo are
     :func:`_solve_shapes`'.
     """
@@ -496,7 +497,7 @@ def project_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, pixel
     rows, alphas = phat.reshape(-1, n + 1), np.asarray(alpha, np.float64).reshape(-1)
     priors = np.asarray(sampled, np.float64).reshape(-1, n + 1)
     out = np.empty_like(rows)
-    # In blocks of SHAPE_BLOCK profiles: a block's 3 (2n + 1) nodes per profile then stay a few MB.
+    # In blocks of SHAPE_BLOCK profiles: a block's 2 (2n + 1) nodes per profile then stay a few MB.
     for start in range(0, len(rows), profile.SHAPE_BLOCK):
         block = slice(start, start + profile.SHAPE_BLOCK)
         a = alphas[block, None]
@@ -540,11 +541,12 @@ def _solve_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, sample
     lead = phat.shape[:-1]
     log_p = profile.eval_log_profile(phat[..., None, :], r, max_radius)
     pos = r / alpha[..., None] * n
-    inside = pos <= n * (1 + 1e-9)
     k = np.clip(np.floor(pos), 0, n - 1).astype(np.int64)
     w = np.clip(pos - k, 0.0, 1.0)
-    log_p = np.where(inside, log_p, 0.0)
-    weight = np.where(inside, mass * np.exp(2.0 * (log_p - phat.max(axis=-1, keepdims=True))), 0.0)
+    inside = pos <= n * (1 + 1e-9)
+    if not inside.all():  # radii beyond alpha (only lattice radii can be): no weight, finite logs
+        log_p, mass = np.where(inside, log_p, 0.0), np.where(inside, mass, 0.0)
+    weight = mass * np.exp(2.0 * (log_p - phat.max(axis=-1, keepdims=True)))
     offset = np.log(profile.albedo(phat, max_radius)) - 2.0 * np.log(alpha)            # ln(C / alpha^2)
     target = log_p - offset[..., None]
     first = (np.arange(int(np.prod(lead))).reshape(lead + (1,)) * (n + 1) + k).ravel()

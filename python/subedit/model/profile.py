@@ -216,7 +216,7 @@ def _moment2_factor(x: np.ndarray) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
     small = np.abs(x) < 1e-2
     xs = np.where(small, 1.0, x)
-    out = np.asarray((np.exp(xs) * (xs * xs - 2.0 * xs + 2.0) - 2.0) / xs**3)
+    out = np.asarray((np.exp(xs) * (xs * (xs - 2.0) + 2.0) - 2.0) / (xs * xs * xs))
     if np.any(small):
         xs = x[small]
         out[small] = 1.0 / 3.0 + xs / 4.0 + xs * xs / 10.0 + xs**3 / 36.0 + xs**4 / 168.0
