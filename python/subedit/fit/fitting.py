@@ -487,26 +487,39 @@ def project_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, pixel
     to first order the squared Rd error of section 2.7 for a locally homogeneous sample, each
     lattice pixel standing for its area, and continuous in ``r``, so that the stored profile
     follows the fitted one between the lattice radii too, where the renderer's quadrature reads it
-    (section 5.4). On every interval between the merged breakpoints of the radial knots
-    ``k rs / n`` and the shape knots ``k alpha / n`` both log profiles are linear; two
-    Gauss-Legendre nodes per interval integrate it. The system, its pins and the kept albedo are
-    :func:`_solve_shapes`'.
+    (section 5.4). Since ``alpha <= rs``, a shape segment ``[q alpha / n, (q + 1) alpha / n]``
+    holds at most one radial knot ``k rs / n`` inside; split there, both log profiles are linear
+    on each part, which two Gauss-Legendre nodes integrate. The system, its pins and the kept
+    albedo are :func:`_solve_shapes`'.
     """
     phat = np.asarray(phat, np.float64)
     n = phat.shape[-1] - 1
     rows, alphas = phat.reshape(-1, n + 1), np.asarray(alpha, np.float64).reshape(-1)
     priors = np.asarray(sampled, np.float64).reshape(-1, n + 1)
     out = np.empty_like(rows)
-    # In blocks of SHAPE_BLOCK profiles: a block's 2 (2n + 1) nodes per profile then stay a few MB.
+    spacing = max_radius / n
+    # In blocks of SHAPE_BLOCK profiles: a block's 4 n nodes per profile then stay a few MB.
     for start in range(0, len(rows), profile.SHAPE_BLOCK):
         block = slice(start, start + profile.SHAPE_BLOCK)
         a = alphas[block, None]
-        breaks = np.sort(np.concatenate([a * profile.shape_knots(n), np.minimum(profile.knots(max_radius, n), a)],
-                                        axis=-1), axis=-1)
-        lo, length = breaks[:, :-1, None], np.diff(breaks, axis=-1)[..., None]
-        r = (lo + length * _GAUSS_X).reshape(len(a), -1)
+        r0, r1 = a * profile.shape_knots(n)[:-1], a * profile.shape_knots(n)[1:]     # (B, n) shape segments
+        split = np.minimum((np.floor(r0 / spacing) + 1.0) * spacing, r1)               # the radial knot inside
+        parts = np.stack([r0, split, split, r1], axis=-1).reshape(r0.shape + (2, 2))   # (B, n, part, end)
+        lo, length = parts[..., :1], parts[..., 1:] - parts[..., :1]
+        r = (lo + length * _GAUSS_X).reshape(r0.shape + (-1,))                          # (B, n, 2 x 2 nodes)
         mass = 2.0 * np.pi * r * (length * _GAUSS_W).reshape(r.shape) / pixel_pitch**2
-        out[block] = _solve_shapes(rows[block], alphas[block], max_radius, priors[block], r, mass)
+        w = (r - r0[..., None]) / (r1 - r0)[..., None]                                 # hat weight of knot q + 1
+        log_p = profile.eval_log_profile(rows[block, None, None, :], r, max_radius)
+        weight = mass * np.exp(2.0 * (log_p - rows[block].max(axis=-1)[:, None, None]))
+        target = log_p - _log_offset(rows[block], alphas[block], max_radius)[:, None, None]
+        lower, upper_w = weight * (1.0 - w), weight * w
+        diag = np.zeros((len(a), n + 1))
+        diag[:, :-1] += (lower * (1.0 - w)).sum(-1)
+        diag[:, 1:] += (upper_w * w).sum(-1)
+        rhs = np.zeros((len(a), n + 1))
+        rhs[:, :-1] += (lower * target).sum(-1)
+        rhs[:, 1:] += (upper_w * target).sum(-1)
+        out[block] = _solve_shapes(priors[block], diag, (lower * w).sum(-1), rhs)
     return out.reshape(phat.shape)
 
 
@@ -516,39 +529,21 @@ def project_shapes_on_radii(phat: np.ndarray, alpha: np.ndarray, max_radius: flo
 
     The error metric's own radii: the least stored error there, but the shape is free between
     them, and the kept albedo moves into the mid-range knots that few radii weigh, which renders
-    farther from the capture's transport (docs/design.md section 2.8).
+    farther from the capture's transport (docs/design.md section 2.8). The normal equations are
+    assembled by ``bincount`` (each radius touches the two knots of its segment).
     """
     phat = np.asarray(phat, np.float64)
-    rho, counts = np.unique(np.asarray(radii, np.float64), return_counts=True)
-    lead = phat.shape[:-1] + rho.shape
-    return _solve_shapes(phat, alpha, max_radius, sampled, np.broadcast_to(rho, lead),
-                         np.broadcast_to(counts.astype(np.float64), lead))
-
-
-def _solve_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, sampled: np.ndarray, r: np.ndarray,
-                  mass: np.ndarray) -> np.ndarray:
-    """The shapes minimising ``sum_j mass_j P(r_j)^2 (ln P(r_j) - ln(C / alpha^2) - ln S(r_j / alpha))^2``.
-
-    ``r`` and ``mass`` are ``(..., M)`` per profile; radii beyond ``alpha`` are ignored. A
-    tridiagonal system per texel and channel (each radius touches the two knots of its segment),
-    assembled by ``bincount`` and solved by the Thomas algorithm; the knot at ``u = 1`` keeps its
-    sampled value (the range's threshold) and a ridge of 1e-6 of the system's scale pins knots no
-    radius reaches to ``sampled``. The fit is constrained (to first order) to integrate to the
-    fitted albedo, by a Lagrange multiplier, so the renormalisation of section 3.4 leaves it
-    where it is.
-    """
     n = phat.shape[-1] - 1
     lead = phat.shape[:-1]
-    log_p = profile.eval_log_profile(phat[..., None, :], r, max_radius)
-    pos = r / alpha[..., None] * n
+    rho, counts = np.unique(np.asarray(radii, np.float64), return_counts=True)
+    log_p = profile.eval_log_profile(phat[..., None, :], rho, max_radius)
+    pos = rho / alpha[..., None] * n
     k = np.clip(np.floor(pos), 0, n - 1).astype(np.int64)
     w = np.clip(pos - k, 0.0, 1.0)
     inside = pos <= n * (1 + 1e-9)
-    if not inside.all():  # radii beyond alpha (only lattice radii can be): no weight, finite logs
-        log_p, mass = np.where(inside, log_p, 0.0), np.where(inside, mass, 0.0)
-    weight = mass * np.exp(2.0 * (log_p - phat.max(axis=-1, keepdims=True)))
-    offset = np.log(profile.albedo(phat, max_radius)) - 2.0 * np.log(alpha)            # ln(C / alpha^2)
-    target = log_p - offset[..., None]
+    log_p = np.where(inside, log_p, 0.0)
+    weight = np.where(inside, counts * np.exp(2.0 * (log_p - phat.max(axis=-1, keepdims=True))), 0.0)
+    target = log_p - _log_offset(phat, alpha, max_radius)[..., None]
     first = (np.arange(int(np.prod(lead))).reshape(lead + (1,)) * (n + 1) + k).ravel()
     size = int(np.prod(lead)) * (n + 1)
 
@@ -558,10 +553,26 @@ def _solve_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, sample
     diag = add(first, weight * (1.0 - w) ** 2) + add(first + 1, weight * w * w)
     rhs = add(first, weight * (1.0 - w) * target) + add(first + 1, weight * w * target)
     upper = add(first, weight * w * (1.0 - w))[..., :n]
-    prior = np.log(np.maximum(np.asarray(sampled, np.float64), 1e-300))
+    return _solve_shapes(np.asarray(sampled, np.float64), diag, upper, rhs)
+
+
+def _log_offset(phat: np.ndarray, alpha: np.ndarray, max_radius: float) -> np.ndarray:
+    """``ln(C / alpha^2)`` of log profiles: what separates ``ln P(r)`` from ``ln S(r / alpha)``."""
+    return np.log(profile.albedo(phat, max_radius)) - 2.0 * np.log(alpha)
+
+
+def _solve_shapes(sampled: np.ndarray, diag: np.ndarray, upper: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Shapes from the tridiagonal normal equations of their log knots ``(..., n + 1)`` (``upper``: ``(..., n)``).
+
+    Solved by the Thomas algorithm; the knot at ``u = 1`` keeps its sampled value (the range's
+    threshold) and a ridge of 1e-6 of the system's scale pins knots no radius reaches to
+    ``sampled``. The fit is constrained (to first order) to integrate to the fitted albedo, by a
+    Lagrange multiplier, so the renormalisation of section 3.4 leaves it where it is.
+    """
+    prior = np.log(np.maximum(sampled, 1e-300))
     ridge = 1e-6 * diag.max(axis=-1, keepdims=True) + 1e-300
-    diag += ridge
-    rhs += ridge * prior
+    diag = diag + ridge
+    rhs = rhs + ridge * prior
     pin = 1e6 * diag.max(axis=-1)
     diag[..., -1] += pin
     rhs[..., -1] += pin * prior[..., -1]
