@@ -11,6 +11,7 @@ Layer 4: may import :mod:`subedit.capture`, :mod:`subedit.kernels`, :mod:`subedi
 
 from .fitting import (
            FORWARD,
+           SHAPES,
            WEIGHTS,
            FitOptions,
            FitResult,
@@ -22,5 +23,5 @@ from .fitting import (
            stored_material,
 )
 
-__all__ = ["FORWARD", "WEIGHTS", "FitOptions", "FitResult", "fit_capture", "fit_errors", "fit_tensor", "pair_weights",
-           "restrict_radius", "stored_material"]
+__all__ = ["FORWARD", "SHAPES", "WEIGHTS", "FitOptions", "FitResult", "fit_capture", "fit_errors", "fit_tensor",
+           "pair_weights", "restrict_radius", "stored_material"]

@@ -530,30 +530,36 @@ def project_shapes_on_radii(phat: np.ndarray, alpha: np.ndarray, max_radius: flo
     The error metric's own radii: the least stored error there, but the shape is free between
     them, and the kept albedo moves into the mid-range knots that few radii weigh, which renders
     farther from the capture's transport (docs/design.md section 2.8). The normal equations are
-    assembled by ``bincount`` (each radius touches the two knots of its segment).
+    assembled by ``bincount`` (each radius touches the two knots of its segment), in blocks of
+    :data:`~subedit.model.profile.SHAPE_BLOCK` profiles.
     """
     phat = np.asarray(phat, np.float64)
     n = phat.shape[-1] - 1
-    lead = phat.shape[:-1]
+    rows, alphas = phat.reshape(-1, n + 1), np.asarray(alpha, np.float64).reshape(-1)
+    priors = np.asarray(sampled, np.float64).reshape(-1, n + 1)
     rho, counts = np.unique(np.asarray(radii, np.float64), return_counts=True)
-    log_p = profile.eval_log_profile(phat[..., None, :], rho, max_radius)
-    pos = rho / alpha[..., None] * n
-    k = np.clip(np.floor(pos), 0, n - 1).astype(np.int64)
-    w = np.clip(pos - k, 0.0, 1.0)
-    inside = pos <= n * (1 + 1e-9)
-    log_p = np.where(inside, log_p, 0.0)
-    weight = np.where(inside, counts * np.exp(2.0 * (log_p - phat.max(axis=-1, keepdims=True))), 0.0)
-    target = log_p - _log_offset(phat, alpha, max_radius)[..., None]
-    first = (np.arange(int(np.prod(lead))).reshape(lead + (1,)) * (n + 1) + k).ravel()
-    size = int(np.prod(lead)) * (n + 1)
+    out = np.empty_like(rows)
+    for start in range(0, len(rows), profile.SHAPE_BLOCK):
+        block = slice(start, start + profile.SHAPE_BLOCK)
+        x, a = rows[block], alphas[block, None]
+        log_p = profile.eval_log_profile(x[:, None, :], rho, max_radius)
+        pos = rho / a * n
+        k = np.clip(np.floor(pos), 0, n - 1).astype(np.int64)
+        w = np.clip(pos - k, 0.0, 1.0)
+        inside = pos <= n * (1 + 1e-9)
+        log_p = np.where(inside, log_p, 0.0)
+        weight = np.where(inside, counts * np.exp(2.0 * (log_p - x.max(axis=-1, keepdims=True))), 0.0)
+        target = log_p - _log_offset(x, alphas[block], max_radius)[:, None]
+        first = (np.arange(len(x))[:, None] * (n + 1) + k).ravel()
 
-    def add(index: np.ndarray, values: np.ndarray) -> np.ndarray:
-        return np.bincount(index, values.ravel(), minlength=size).reshape(lead + (n + 1,))
+        def add(index: np.ndarray, values: np.ndarray, size: int = len(x) * (n + 1)) -> np.ndarray:
+            return np.bincount(index, values.ravel(), minlength=size).reshape(-1, n + 1)
 
-    diag = add(first, weight * (1.0 - w) ** 2) + add(first + 1, weight * w * w)
-    rhs = add(first, weight * (1.0 - w) * target) + add(first + 1, weight * w * target)
-    upper = add(first, weight * w * (1.0 - w))[..., :n]
-    return _solve_shapes(np.asarray(sampled, np.float64), diag, upper, rhs)
+        diag = add(first, weight * (1.0 - w) ** 2) + add(first + 1, weight * w * w)
+        rhs = add(first, weight * (1.0 - w) * target) + add(first + 1, weight * w * target)
+        upper = add(first, weight * w * (1.0 - w))[:, :n]
+        out[block] = _solve_shapes(priors[block], diag, upper, rhs)
+    return out.reshape(phat.shape)
 
 
 def _log_offset(phat: np.ndarray, alpha: np.ndarray, max_radius: float) -> np.ndarray:
