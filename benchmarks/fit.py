@@ -17,7 +17,10 @@ Sub-commands (each prints tables, writes ``NAME.json`` and charts into ``--out``
   folder to layer) and the ``subedit fit`` command's wall time (``stages_NAME_W.json`` and ``.png``;
   ``benchmarks/fitbench/stages.py``, issue 16); ``--kernels`` also profiles one fit by Warp kernel
   (launches, the sum of their walls) with the PCG iterations of every solve.
-* ``all``: everything at the given scale (not ``stages``).
+* ``storage``: in-model captures with log-normal noise, fitted once per way of storing the shapes
+  (sampled, projected, lattice): the fitted profiles' error against each stored material's, and
+  the host time of the storage (issue 15; docs/design.md section 2.8).
+* ``all``: everything at the given scale (not ``stages`` or ``storage``).
 
 Examples (the defaults, scale 1.0 and 4000 photons, are sized for a GPU)::
 
@@ -26,6 +29,7 @@ Examples (the defaults, scale 1.0 and 4000 photons, are sized for a GPU)::
     python benchmarks/fit.py all --device cuda
     python benchmarks/fit.py stages --material jade --device cuda --photons 1000
     python benchmarks/fit.py stages --material yellow-wax --in-model --scale 0.364 --repeats 1 --no-command --kernels
+    python benchmarks/fit.py storage --material yellow-wax --scale 0.2
 
 Timings use ``time.perf_counter``; Warp kernels are compiled and loaded by a tiny warm-up fit
 and simulation before anything is timed. Nothing here imports USD (GPU nodes have no usd-core);
