@@ -52,19 +52,17 @@ def exit_pixels(beams: np.ndarray, offsets: np.ndarray, width: int, height: int
     return rows, exits, inside
 
 
-def window_pixels(beams: np.ndarray, offsets: np.ndarray, width: int, height: int, sentinel: int) -> np.ndarray:
-    """Flat exit pixels ``(B, K)`` of the beams' windows, ``sentinel`` where an exit leaves the sample.
+def window_index(beams: np.ndarray, offsets: np.ndarray, padded_width: int, pad: int, start: np.ndarray,
+                 dtype: type = np.int32) -> np.ndarray:
+    """Flat indices ``(B, K)`` of the beams' exit pixels in images padded by ``pad`` pixels a side.
 
-    :func:`exit_pixels` in fewer passes: whether ``x + dx`` and ``y + dy`` are inside depends on
-    the beam's column and row alone, so two small tables give the mask.
+    ``start`` ``(B,)`` is the flat index of each beam's padded image. With ``pad >= max |d|``
+    every exit lies in the padded image, so no inside test is needed: the index is the beam's
+    own plus a fixed one per offset, one addition per window entry.
     """
-    dtype = np.int32 if max(sentinel, width * height) < 2**31 else np.int64
-    dx, dy = offsets[:, 0].astype(np.int64), offsets[:, 1].astype(np.int64)
-    inside_x = (np.arange(width)[:, None] + dx >= 0) & (np.arange(width)[:, None] + dx < width)      # (W, K)
-    inside_y = (np.arange(height)[:, None] + dy >= 0) & (np.arange(height)[:, None] + dy < height)   # (H, K)
-    inside = inside_x[beams[:, 0]] & inside_y[beams[:, 1]]
-    rows = (beams[:, 1].astype(np.int64) * width + beams[:, 0]).astype(dtype)
-    return np.where(inside, rows[:, None] + (dy * width + dx).astype(dtype), dtype(sentinel))
+    base = start.astype(dtype) + (beams[:, 1].astype(dtype) + pad) * padded_width + (beams[:, 0].astype(dtype) + pad)
+    step = offsets[:, 1].astype(dtype) * padded_width + offsets[:, 0].astype(dtype)
+    return base[:, None] + step[None, :]
 
 
 def classify_samples(raw: np.ndarray, dark: np.ndarray | None, saturation: float | None
@@ -139,35 +137,59 @@ def repeat_rounds(rows: np.ndarray) -> list[np.ndarray]:
     return [np.flatnonzero(rank == r) for r in range(int(rank.max()) + 1)]
 
 
-def _accumulate(rd: np.ndarray, counts: np.ndarray, seen: np.ndarray, beams: np.ndarray, image_of: np.ndarray,
-                encoded: np.ndarray, offsets: np.ndarray, width: int, height: int) -> None:
-    """Add the beam windows of a batch of encoded images ``(B, H W + 1, 3)`` into the running sums, all at once.
+def _gather(beams: np.ndarray, image_of: np.ndarray, padded: np.ndarray, offsets: np.ndarray, pad: int,
+            out: np.ndarray) -> np.ndarray:
+    """The encoded beam windows ``(N, K, 3)`` of a batch of padded images ``(B, H', W', 3)``, into ``out``.
 
     ``beams`` ``(N, 2)`` are the batch's beams in image order and ``image_of`` ``(N,)`` the batch
-    image each lies in: one gather of every window's exit pixels and one update per round of
-    :func:`repeat_rounds` (one round unless a pixel is a beam in two images of the batch).
-    ``seen`` ``(m,)`` marks the rows written so far, and is updated.
+    image each lies in; one ``np.take`` of every window entry (rows of 3 channels) into a
+    preallocated buffer, so a batch costs no allocation of its windows.
     """
-    rows = beams[:, 1].astype(np.intp) * width + beams[:, 0]
-    pixels = encoded.shape[1]
-    flat = window_pixels(beams, offsets, width, height, sentinel=pixels - 1)
-    if len(encoded) * pixels >= 2**31:
-        flat = flat.astype(np.int64)
-    flat += (image_of * pixels).astype(flat.dtype)[:, None]
-    g = encoded.reshape(-1, encoded.shape[2])[flat]                                  # (N, K, 3)
-    del flat
+    images, rows, cols, channels = padded.shape
+    dtype = np.int32 if images * rows * cols < 2**31 else np.int64
+    index = window_index(beams, offsets, cols, pad, image_of.astype(dtype) * (rows * cols), dtype)
+    # mode="clip": the indices are in range by construction, and "raise" would buffer the output.
+    return np.take(padded.reshape(-1, channels), index, axis=0, out=out[:len(beams)], mode="clip")
+
+
+def _store(rd: np.ndarray, valid: np.ndarray, zero: np.ndarray, tallies: np.ndarray, rows: np.ndarray,
+           g: np.ndarray) -> None:
+    """Write encoded windows ``g`` ``(N, K, 3)`` of rows sampled once in the whole capture as final entries.
+
+    The usual case (each pixel a beam in one image): the entry is its one sample, so the value, the
+    validity, the ``zero`` mask and the reason tallies are made here from the batch's windows while
+    they are in cache, and the tensor needs no final pass; the same results as :func:`_finish`.
+    """
+    good = g > 0
+    valid.view(np.bool_)[rows] = good
+    no_signal = g == -NON_POSITIVE
+    zero[rows] = no_signal
+    coded = [int(np.count_nonzero(no_signal)), 0, 0]
+    if g.min(initial=0.0) < -NON_POSITIVE:  # saturated or non-finite samples: rare, counted only when present
+        coded[1:] = int(np.count_nonzero(g == -SATURATED)), int(np.count_nonzero(g == -NON_FINITE))
+    tallies[[NON_POSITIVE, SATURATED, NON_FINITE]] += coded
+    tallies[VALID] -= int(np.count_nonzero(good)) + sum(coded)
+    np.maximum(g, 0.0, out=g)
+    rd[rows] = g
+
+
+def _accumulate(rd: np.ndarray, counts: np.ndarray, seen: np.ndarray, rows: np.ndarray, g: np.ndarray) -> None:
+    """Add a batch's encoded windows ``g`` ``(N, K, 3)`` of point rows ``rows`` ``(N,)`` into the running sums.
+
+    One update per round of :func:`repeat_rounds` (one round unless a pixel is a beam in two
+    images of the batch); ``seen`` ``(m,)`` marks the rows written so far, and is updated.
+    """
     for chosen in repeat_rounds(rows):
         picked = rows[chosen]
         _add_windows(rd, counts, picked, g[chosen], fresh=not seen[picked].any())
         seen[picked] = True
 
 
-def _finish(rd: np.ndarray, counts: np.ndarray, zero: np.ndarray, repeats: bool = True) -> np.ndarray:
+def _finish(rd: np.ndarray, counts: np.ndarray, zero: np.ndarray) -> np.ndarray:
     """Turn sums into averages and reason codes into zeros, in place, in chunks; return reason tallies.
 
     ``zero`` is set where every sample of an entry was ``<= 0`` (a measurement of no signal). An
-    entry with a valid sample has a positive sum, so a code ``-c`` can only be an entry without one;
-    ``repeats=False`` (no pixel a beam twice) skips the division.
+    entry with a valid sample has a positive sum, so a code ``-c`` can only be an entry without one.
     """
     tallies = np.zeros(NON_FINITE + 1, dtype=np.int64)
     per_row = rd.shape[1] * rd.shape[2]
@@ -181,8 +203,7 @@ def _finish(rd: np.ndarray, counts: np.ndarray, zero: np.ndarray, repeats: bool 
         tallies[[NON_POSITIVE, SATURATED, NON_FINITE]] += coded
         tallies[VALID] += n.size - int(np.count_nonzero(n)) - sum(coded)   # never written: outside the sample
         np.maximum(r, 0.0, out=r)
-        if repeats:
-            np.divide(r, n, out=r, where=n > 1)
+        np.divide(r, n, out=r, where=n > 1)
     return tallies
 
 
@@ -229,31 +250,34 @@ def read_images(manifest: CaptureManifest, threads: int | None = None,
                 future.cancel()
 
 
-def _batches(manifest: CaptureManifest, max_beams: int, threads: int | None, progress: Progress | None,
-             dark: np.ndarray | None) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """``(beams, image_of, encoded (B, H W + 1, 3))``: whole images, about ``max_beams`` beams a batch.
+def _batches(manifest: CaptureManifest, max_beams: int, max_entries: int, pad: int, threads: int | None,
+             progress: Progress | None, dark: np.ndarray | None) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """``(beams, image_of, padded (B, H + 2 pad, W + 2 pad, 3))``: whole images, about ``max_beams`` beams a batch.
 
-    Each image is encoded (:func:`encode_samples`) in its decoding thread; one more pixel per image
-    holds 0, which exits outside the sample read, so no mask is applied. ``progress(done, total)``
-    is called as each image is decoded, before its batch is added.
+    Each image is encoded (:func:`encode_samples`) in its decoding thread and copied into one
+    reused buffer of padded images whose border, never written, holds 0: an exit outside the
+    sample reads 0, which changes nothing, so no mask is applied. A batch also closes at twice
+    ``max_entries`` padded samples (sparse beams on a large sample). The buffer is valid
+    until the next batch is asked for. ``progress(done, total)`` is called as each image is
+    decoded, before its batch is added.
     """
-    encode = lambda raw: encode_samples(raw, dark, manifest.saturation).reshape(-1, raw.shape[-1])  # noqa: E731
-    held: list[np.ndarray] = []
+    width, height, channels = manifest.width, manifest.height, len(CHANNELS)
+    padded_pixels = (width + 2 * pad) * (height + 2 * pad) * channels
+    max_images = min(len(manifest.images), max(1, 2 * max_entries // padded_pixels))
+    buffer = np.zeros((max_images, height + 2 * pad, width + 2 * pad, channels), dtype=np.float32)
+    encode = lambda raw: encode_samples(raw, dark, manifest.saturation)  # noqa: E731
     beams: list[np.ndarray] = []
     count = 0
     for j, encoded in enumerate(read_images(manifest, threads, encode)):
-        held.append(encoded)
+        buffer[len(beams), pad:pad + height, pad:pad + width] = encoded
         beams.append(manifest.images[j].beams)
         count += len(beams[-1])
         if progress is not None:
             progress(j + 1, len(manifest.images))
-        if count >= max_beams or j + 1 == len(manifest.images):
+        if count >= max_beams or len(beams) == max_images or j + 1 == len(manifest.images):
             image_of = np.repeat(np.arange(len(beams)), [len(b) for b in beams])
-            batch = np.zeros((len(held), held[0].shape[0] + 1, held[0].shape[1]), dtype=np.float32)
-            for b, encoded in enumerate(held):
-                batch[b, :-1] = encoded
-            yield np.concatenate(beams), image_of, batch
-            held, beams, count = [], [], 0
+            yield np.concatenate(beams), image_of, buffer[:len(beams)]
+            beams, count = [], 0
 
 
 def _counts_to_mask(counts: np.ndarray) -> np.ndarray:
@@ -307,13 +331,24 @@ def ingest(capture: str | os.PathLike | CaptureManifest, progress: Progress | No
     dark = read_dark_frame(manifest)
     rd = np.zeros((manifest.num_points, len(offsets), len(CHANNELS)), dtype=np.float32)
     counts = np.zeros(rd.shape, dtype=np.uint8)
-    seen = np.zeros(manifest.num_points, dtype=bool)
-    max_beams = max(1, chunk_entries(rd.size) // (len(offsets) * len(CHANNELS)))
-    for beams, image_of, encoded in _batches(manifest, max_beams, threads, progress, dark):
-        _accumulate(rd, counts, seen, beams, image_of, encoded, offsets, width, height)
-        del encoded
     zero = np.zeros(rd.shape, dtype=bool)
-    tallies = _finish(rd, counts, zero, repeats=bool(coverage.max(initial=0) > 1))
+    max_beams = max(1, chunk_entries(rd.size) // (len(offsets) * len(CHANNELS)))
+    most = max((len(image.beams) for image in manifest.images), default=0)
+    windows = np.empty((max_beams + most, len(offsets), len(CHANNELS)), dtype=np.float32)
+    pad = int(np.abs(offsets).max(initial=0))
+    repeats = bool(coverage.max(initial=0) > 1)
+    seen = np.zeros(manifest.num_points, dtype=bool)
+    tallies = np.zeros(NON_FINITE + 1, dtype=np.int64)
+    tallies[VALID] = rd.size  # every entry, less those written below: never written is outside or not captured
+    for beams, image_of, padded in _batches(manifest, max_beams, chunk_entries(rd.size), pad, threads, progress, dark):
+        g = _gather(beams, image_of, padded, offsets, pad, windows)
+        rows = beams[:, 1].astype(np.intp) * width + beams[:, 0]
+        if repeats:
+            _accumulate(rd, counts, seen, rows, g)
+        else:
+            _store(rd, counts, zero, tallies, rows, g)
+    if repeats:
+        tallies = _finish(rd, counts, zero)
     return StencilTensor(width=width, height=height, pixel_pitch_mm=pitch, max_radius_mm=rs, offsets=offsets,
                          radii_mm=stencil_radii(offsets, rs, pitch), rd=rd, valid=_counts_to_mask(counts),
                          captured=captured, invalid_counts=tally_invalid(tallies, captured, len(offsets)), zero=zero)
