@@ -52,17 +52,44 @@ def exit_pixels(beams: np.ndarray, offsets: np.ndarray, width: int, height: int
     return rows, exits, inside
 
 
-def window_index(beams: np.ndarray, offsets: np.ndarray, padded_width: int, pad: int, start: np.ndarray,
-                 dtype: type = np.int32) -> np.ndarray:
-    """Flat indices ``(B, K)`` of the beams' exit pixels in images padded by ``pad`` pixels a side.
+def window_steps(offsets: np.ndarray, padded_width: int, padded_height: int, channels: int) -> np.ndarray:
+    """Flat index steps ``(K, C)`` of offset ``d_k``, channel ``c`` in planar padded images ``(C, H', W')``.
 
-    ``start`` ``(B,)`` is the flat index of each beam's padded image. With ``pad >= max |d|``
-    every exit lies in the padded image, so no inside test is needed: the index is the beam's
-    own plus a fixed one per offset, one addition per window entry.
+    int32 unless the planes hold ``2^31`` samples or more.
     """
-    base = start.astype(dtype) + (beams[:, 1].astype(dtype) + pad) * padded_width + (beams[:, 0].astype(dtype) + pad)
-    step = offsets[:, 1].astype(dtype) * padded_width + offsets[:, 0].astype(dtype)
-    return base[:, None] + step[None, :]
+    plane = padded_width * padded_height
+    dtype = np.int32 if plane * channels < 2**31 else np.int64
+    step = offsets[:, 1].astype(dtype) * dtype(padded_width) + offsets[:, 0].astype(dtype)
+    return step[:, None] + (np.arange(channels, dtype=dtype) * dtype(plane))[None, :]
+
+
+def window_index(beams: np.ndarray, steps: np.ndarray, padded_width: int, pad: int) -> np.ndarray:
+    """Flat indices ``(B, K, C)`` of the beams' exit samples in planar images padded by ``pad`` a side.
+
+    With ``pad >= max |d|`` every exit lies in the padded image, so no inside test is needed: the
+    index is the beam's own plus a fixed step per offset and channel (:func:`window_steps`), one
+    addition per window entry, in the steps' integer type.
+    """
+    base = (beams[:, 1].astype(steps.dtype, copy=False) + pad) * padded_width + (beams[:, 0] + pad)
+    return base.astype(steps.dtype, copy=False)[:, None, None] + steps[None]
+
+
+def padded_encoder(width: int, height: int, pad: int, dark: np.ndarray | None, saturation: float | None
+                   ) -> Callable[[np.ndarray], np.ndarray]:
+    """``raw (H, W, C) -> planes (C, H + 2 pad, W + 2 pad)``: :func:`encode_samples` inside a border of 0.
+
+    An exit outside the sample reads 0 from the border, which changes no sum, so the windows are
+    gathered without a mask (:func:`window_index`). Planar, because the decoded images are planar
+    in memory (``read_capture_image`` selects the channels by index): every pass is contiguous.
+    """
+    dark_planes = None if dark is None else dark.transpose(2, 0, 1)
+
+    def encode(raw: np.ndarray) -> np.ndarray:
+        planes = np.zeros((raw.shape[-1], height + 2 * pad, width + 2 * pad), dtype=np.float32)
+        inside = planes[:, pad:pad + height, pad:pad + width]
+        encode_samples(raw.transpose(2, 0, 1), dark_planes, saturation, out=inside)
+        return planes
+    return encode
 
 
 def classify_samples(raw: np.ndarray, dark: np.ndarray | None, saturation: float | None
@@ -83,15 +110,21 @@ def classify_samples(raw: np.ndarray, dark: np.ndarray | None, saturation: float
     return values.reshape(-1, 3), codes.reshape(-1, 3)
 
 
-def encode_samples(raw: np.ndarray, dark: np.ndarray | None, saturation: float | None) -> np.ndarray:
+def encode_samples(raw: np.ndarray, dark: np.ndarray | None, saturation: float | None,
+                   out: np.ndarray | None = None) -> np.ndarray:
     """Samples ``(..., 3)`` as one float32 array: the dark-subtracted value where valid (> 0), else ``-code``.
 
     The codes and their precedence are :func:`classify_samples`'s; carrying them in the value
-    itself lets ingest gather and add one array instead of two.
+    itself lets ingest gather and add one array instead of two. ``out`` (float32, ``raw``'s
+    shape, e.g. the inside of a padded image) receives the result when given.
     """
     values = raw if dark is None else raw - dark
+    out = np.empty(values.shape, dtype=np.float32) if out is None else out
     with np.errstate(invalid="ignore"):
-        out = np.where(values > 0, values, np.float32(-NON_POSITIVE)).astype(np.float32, copy=False)
+        # max(v, 0) - [max(v, 0) == 0] is v where v > 0 and -1 where not, exactly; two arithmetic passes
+        # instead of np.where, whose per-sample branch is several times slower on noisy images.
+        np.maximum(values, np.float32(0), out=out)
+        np.subtract(out, out == 0, out=out)
         if saturation is not None:
             out[raw >= saturation] = -SATURATED
     out[~np.isfinite(values)] = -NON_FINITE
@@ -135,21 +168,6 @@ def repeat_rounds(rows: np.ndarray) -> list[np.ndarray]:
     if len(rows) == 0 or rank.max() == 0:
         return [np.arange(len(rows))]
     return [np.flatnonzero(rank == r) for r in range(int(rank.max()) + 1)]
-
-
-def _gather(beams: np.ndarray, image_of: np.ndarray, padded: np.ndarray, offsets: np.ndarray, pad: int,
-            out: np.ndarray) -> np.ndarray:
-    """The encoded beam windows ``(N, K, 3)`` of a batch of padded images ``(B, H', W', 3)``, into ``out``.
-
-    ``beams`` ``(N, 2)`` are the batch's beams in image order and ``image_of`` ``(N,)`` the batch
-    image each lies in; one ``np.take`` of every window entry (rows of 3 channels) into a
-    preallocated buffer, so a batch costs no allocation of its windows.
-    """
-    images, rows, cols, channels = padded.shape
-    dtype = np.int32 if images * rows * cols < 2**31 else np.int64
-    index = window_index(beams, offsets, cols, pad, image_of.astype(dtype) * (rows * cols), dtype)
-    # mode="clip": the indices are in range by construction, and "raise" would buffer the output.
-    return np.take(padded.reshape(-1, channels), index, axis=0, out=out[:len(beams)], mode="clip")
 
 
 def _store(rd: np.ndarray, valid: np.ndarray, zero: np.ndarray, tallies: np.ndarray, rows: np.ndarray,
@@ -250,33 +268,33 @@ def read_images(manifest: CaptureManifest, threads: int | None = None,
                 future.cancel()
 
 
-def _batches(manifest: CaptureManifest, max_beams: int, max_entries: int, pad: int, threads: int | None,
-             progress: Progress | None, dark: np.ndarray | None) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """``(beams, image_of, padded (B, H + 2 pad, W + 2 pad, 3))``: whole images, about ``max_beams`` beams a batch.
+def _batches(manifest: CaptureManifest, offsets: np.ndarray, max_beams: int, windows: np.ndarray,
+             threads: int | None, progress: Progress | None, dark: np.ndarray | None
+             ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """``(beams (N, 2), encoded windows (N, K, 3))`` of whole images, about ``max_beams`` beams a batch.
 
-    Each image is encoded (:func:`encode_samples`) in its decoding thread and copied into one
-    reused buffer of padded images whose border, never written, holds 0: an exit outside the
-    sample reads 0, which changes nothing, so no mask is applied. A batch also closes at twice
-    ``max_entries`` padded samples (sparse beams on a large sample). The buffer is valid
-    until the next batch is asked for. ``progress(done, total)`` is called as each image is
-    decoded, before its batch is added.
+    Each image is encoded and padded (:func:`padded_encoder`) in its decoding thread; here its
+    windows are gathered with one ``np.take`` of single samples straight into the reused buffer
+    ``windows`` (``mode="clip"``, as the indices are in range by construction and ``"raise"``
+    would buffer the output), and the image is dropped. The windows are valid until the next
+    batch is asked for. ``progress(done, total)`` is called as each image is decoded.
     """
-    width, height, channels = manifest.width, manifest.height, len(CHANNELS)
-    padded_pixels = (width + 2 * pad) * (height + 2 * pad) * channels
-    max_images = min(len(manifest.images), max(1, 2 * max_entries // padded_pixels))
-    buffer = np.zeros((max_images, height + 2 * pad, width + 2 * pad, channels), dtype=np.float32)
-    encode = lambda raw: encode_samples(raw, dark, manifest.saturation)  # noqa: E731
+    width, height = manifest.width, manifest.height
+    pad = int(np.abs(offsets).max(initial=0))
+    encode = padded_encoder(width, height, pad, dark, manifest.saturation)
+    steps = window_steps(offsets, width + 2 * pad, height + 2 * pad, windows.shape[-1])
     beams: list[np.ndarray] = []
     count = 0
-    for j, encoded in enumerate(read_images(manifest, threads, encode)):
-        buffer[len(beams), pad:pad + height, pad:pad + width] = encoded
-        beams.append(manifest.images[j].beams)
-        count += len(beams[-1])
+    for j, planes in enumerate(read_images(manifest, threads, encode)):
+        image_beams = manifest.images[j].beams
+        index = window_index(image_beams, steps, width + 2 * pad, pad)
+        np.take(planes.reshape(-1), index, out=windows[count:count + len(image_beams)], mode="clip")
+        beams.append(image_beams)
+        count += len(image_beams)
         if progress is not None:
             progress(j + 1, len(manifest.images))
-        if count >= max_beams or len(beams) == max_images or j + 1 == len(manifest.images):
-            image_of = np.repeat(np.arange(len(beams)), [len(b) for b in beams])
-            yield np.concatenate(beams), image_of, buffer[:len(beams)]
+        if count >= max_beams or j + 1 == len(manifest.images):
+            yield np.concatenate(beams), windows[:count]
             beams, count = [], 0
 
 
@@ -335,13 +353,11 @@ def ingest(capture: str | os.PathLike | CaptureManifest, progress: Progress | No
     max_beams = max(1, chunk_entries(rd.size) // (len(offsets) * len(CHANNELS)))
     most = max((len(image.beams) for image in manifest.images), default=0)
     windows = np.empty((max_beams + most, len(offsets), len(CHANNELS)), dtype=np.float32)
-    pad = int(np.abs(offsets).max(initial=0))
     repeats = bool(coverage.max(initial=0) > 1)
     seen = np.zeros(manifest.num_points, dtype=bool)
     tallies = np.zeros(NON_FINITE + 1, dtype=np.int64)
     tallies[VALID] = rd.size  # every entry, less those written below: never written is outside or not captured
-    for beams, image_of, padded in _batches(manifest, max_beams, chunk_entries(rd.size), pad, threads, progress, dark):
-        g = _gather(beams, image_of, padded, offsets, pad, windows)
+    for beams, g in _batches(manifest, offsets, max_beams, windows, threads, progress, dark):
         rows = beams[:, 1].astype(np.intp) * width + beams[:, 0]
         if repeats:
             _accumulate(rd, counts, seen, rows, g)
