@@ -2,10 +2,10 @@
 
 :func:`ingest` streams the images, ``rd[i, k, c] = Rd(x_i, x_i + d_k)`` over the fixed stencil of
 offsets ``d_k`` with ``|d_k| h <= rs``, plus a validity mask. A pool of threads decodes the images
-a few ahead of the accumulation (OpenImageIO releases the GIL while it decodes), and the beam
-windows of many images are gathered and added at once, so no Python work is done per image but
-submitting it (docs/design.md section 2.10); peak memory is the tensor plus a few images and one
-batch's windows.
+a few ahead of the accumulation (OpenImageIO releases the GIL while it decodes) and encodes
+each image into zero-bordered planes; the accumulation takes an image's windows with one
+``np.take`` and adds the windows of many images at once (docs/design.md section 2.10); peak
+memory is the tensor plus a few padded images and one batch's windows.
 """
 
 from __future__ import annotations
@@ -52,19 +52,44 @@ def exit_pixels(beams: np.ndarray, offsets: np.ndarray, width: int, height: int
     return rows, exits, inside
 
 
-def window_pixels(beams: np.ndarray, offsets: np.ndarray, width: int, height: int, sentinel: int) -> np.ndarray:
-    """Flat exit pixels ``(B, K)`` of the beams' windows, ``sentinel`` where an exit leaves the sample.
+def window_steps(offsets: np.ndarray, padded_width: int, padded_height: int, channels: int) -> np.ndarray:
+    """Flat index steps ``(K, C)`` of offset ``d_k``, channel ``c`` in planar padded images ``(C, H', W')``.
 
-    :func:`exit_pixels` in fewer passes: whether ``x + dx`` and ``y + dy`` are inside depends on
-    the beam's column and row alone, so two small tables give the mask.
+    int32 unless the planes hold ``2^31`` samples or more.
     """
-    dtype = np.int32 if max(sentinel, width * height) < 2**31 else np.int64
-    dx, dy = offsets[:, 0].astype(np.int64), offsets[:, 1].astype(np.int64)
-    inside_x = (np.arange(width)[:, None] + dx >= 0) & (np.arange(width)[:, None] + dx < width)      # (W, K)
-    inside_y = (np.arange(height)[:, None] + dy >= 0) & (np.arange(height)[:, None] + dy < height)   # (H, K)
-    inside = inside_x[beams[:, 0]] & inside_y[beams[:, 1]]
-    rows = (beams[:, 1].astype(np.int64) * width + beams[:, 0]).astype(dtype)
-    return np.where(inside, rows[:, None] + (dy * width + dx).astype(dtype), dtype(sentinel))
+    plane = padded_width * padded_height
+    dtype = np.int32 if plane * channels < 2**31 else np.int64
+    step = offsets[:, 1].astype(dtype) * dtype(padded_width) + offsets[:, 0].astype(dtype)
+    return step[:, None] + (np.arange(channels, dtype=dtype) * dtype(plane))[None, :]
+
+
+def window_index(beams: np.ndarray, steps: np.ndarray, padded_width: int, pad: int) -> np.ndarray:
+    """Flat indices ``(B, K, C)`` of the beams' exit samples in planar images padded by ``pad`` a side.
+
+    With ``pad >= max |d|`` every exit lies in the padded image, so no inside test is needed: the
+    index is the beam's own plus a fixed step per offset and channel (:func:`window_steps`), one
+    addition per window entry, in the steps' integer type.
+    """
+    base = (beams[:, 1].astype(steps.dtype, copy=False) + pad) * padded_width + (beams[:, 0] + pad)
+    return base.astype(steps.dtype, copy=False)[:, None, None] + steps[None]
+
+
+def padded_encoder(width: int, height: int, pad: int, dark: np.ndarray | None, saturation: float | None
+                   ) -> Callable[[np.ndarray], np.ndarray]:
+    """``raw (H, W, C) -> planes (C, H + 2 pad, W + 2 pad)``: :func:`encode_samples` inside a border of 0.
+
+    An exit outside the sample reads 0 from the border, which changes no sum, so the windows are
+    gathered without a mask (:func:`window_index`). Planar, because the decoded images are planar
+    in memory (``read_capture_image`` selects the channels by index): every pass is contiguous.
+    """
+    dark_planes = None if dark is None else dark.transpose(2, 0, 1)
+
+    def encode(raw: np.ndarray) -> np.ndarray:
+        planes = np.zeros((raw.shape[-1], height + 2 * pad, width + 2 * pad), dtype=np.float32)
+        inside = planes[:, pad:pad + height, pad:pad + width]
+        encode_samples(raw.transpose(2, 0, 1), dark_planes, saturation, out=inside)
+        return planes
+    return encode
 
 
 def classify_samples(raw: np.ndarray, dark: np.ndarray | None, saturation: float | None
@@ -85,15 +110,21 @@ def classify_samples(raw: np.ndarray, dark: np.ndarray | None, saturation: float
     return values.reshape(-1, 3), codes.reshape(-1, 3)
 
 
-def encode_samples(raw: np.ndarray, dark: np.ndarray | None, saturation: float | None) -> np.ndarray:
+def encode_samples(raw: np.ndarray, dark: np.ndarray | None, saturation: float | None,
+                   out: np.ndarray | None = None) -> np.ndarray:
     """Samples ``(..., 3)`` as one float32 array: the dark-subtracted value where valid (> 0), else ``-code``.
 
     The codes and their precedence are :func:`classify_samples`'s; carrying them in the value
-    itself lets ingest gather and add one array instead of two.
+    itself lets ingest gather and add one array instead of two. ``out`` (float32, ``raw``'s
+    shape, e.g. the inside of a padded image) receives the result when given.
     """
     values = raw if dark is None else raw - dark
+    out = np.empty(values.shape, dtype=np.float32) if out is None else out
     with np.errstate(invalid="ignore"):
-        out = np.where(values > 0, values, np.float32(-NON_POSITIVE)).astype(np.float32, copy=False)
+        # max(v, 0) - [max(v, 0) == 0] is v where v > 0 and -1 where not, exactly; two arithmetic passes
+        # instead of np.where, whose per-sample branch is several times slower on noisy images.
+        np.maximum(values, np.float32(0), out=out)
+        np.subtract(out, out == 0, out=out)
         if saturation is not None:
             out[raw >= saturation] = -SATURATED
     out[~np.isfinite(values)] = -NON_FINITE
@@ -139,35 +170,44 @@ def repeat_rounds(rows: np.ndarray) -> list[np.ndarray]:
     return [np.flatnonzero(rank == r) for r in range(int(rank.max()) + 1)]
 
 
-def _accumulate(rd: np.ndarray, counts: np.ndarray, seen: np.ndarray, beams: np.ndarray, image_of: np.ndarray,
-                encoded: np.ndarray, offsets: np.ndarray, width: int, height: int) -> None:
-    """Add the beam windows of a batch of encoded images ``(B, H W + 1, 3)`` into the running sums, all at once.
+def _store(rd: np.ndarray, valid: np.ndarray, zero: np.ndarray, tallies: np.ndarray, rows: np.ndarray,
+           g: np.ndarray) -> None:
+    """Write encoded windows ``g`` ``(N, K, 3)`` of rows sampled once in the whole capture as final entries.
 
-    ``beams`` ``(N, 2)`` are the batch's beams in image order and ``image_of`` ``(N,)`` the batch
-    image each lies in: one gather of every window's exit pixels and one update per round of
-    :func:`repeat_rounds` (one round unless a pixel is a beam in two images of the batch).
-    ``seen`` ``(m,)`` marks the rows written so far, and is updated.
+    The usual case (each pixel a beam in one image): the entry is its one sample, so the value, the
+    validity, the ``zero`` mask and the reason tallies are made here from the batch's windows while
+    they are in cache, and the tensor needs no final pass; the same results as :func:`_finish`.
     """
-    rows = beams[:, 1].astype(np.intp) * width + beams[:, 0]
-    pixels = encoded.shape[1]
-    flat = window_pixels(beams, offsets, width, height, sentinel=pixels - 1)
-    if len(encoded) * pixels >= 2**31:
-        flat = flat.astype(np.int64)
-    flat += (image_of * pixels).astype(flat.dtype)[:, None]
-    g = encoded.reshape(-1, encoded.shape[2])[flat]                                  # (N, K, 3)
-    del flat
+    good = g > 0
+    valid.view(np.bool_)[rows] = good
+    no_signal = g == -NON_POSITIVE
+    zero[rows] = no_signal
+    coded = [int(np.count_nonzero(no_signal)), 0, 0]
+    if g.min(initial=0.0) < -NON_POSITIVE:  # saturated or non-finite samples: rare, counted only when present
+        coded[1:] = int(np.count_nonzero(g == -SATURATED)), int(np.count_nonzero(g == -NON_FINITE))
+    tallies[[NON_POSITIVE, SATURATED, NON_FINITE]] += coded
+    tallies[VALID] -= int(np.count_nonzero(good)) + sum(coded)
+    np.maximum(g, 0.0, out=g)
+    rd[rows] = g
+
+
+def _accumulate(rd: np.ndarray, counts: np.ndarray, seen: np.ndarray, rows: np.ndarray, g: np.ndarray) -> None:
+    """Add a batch's encoded windows ``g`` ``(N, K, 3)`` of point rows ``rows`` ``(N,)`` into the running sums.
+
+    One update per round of :func:`repeat_rounds` (one round unless a pixel is a beam in two
+    images of the batch); ``seen`` ``(m,)`` marks the rows written so far, and is updated.
+    """
     for chosen in repeat_rounds(rows):
         picked = rows[chosen]
         _add_windows(rd, counts, picked, g[chosen], fresh=not seen[picked].any())
         seen[picked] = True
 
 
-def _finish(rd: np.ndarray, counts: np.ndarray, zero: np.ndarray, repeats: bool = True) -> np.ndarray:
+def _finish(rd: np.ndarray, counts: np.ndarray, zero: np.ndarray) -> np.ndarray:
     """Turn sums into averages and reason codes into zeros, in place, in chunks; return reason tallies.
 
     ``zero`` is set where every sample of an entry was ``<= 0`` (a measurement of no signal). An
-    entry with a valid sample has a positive sum, so a code ``-c`` can only be an entry without one;
-    ``repeats=False`` (no pixel a beam twice) skips the division.
+    entry with a valid sample has a positive sum, so a code ``-c`` can only be an entry without one.
     """
     tallies = np.zeros(NON_FINITE + 1, dtype=np.int64)
     per_row = rd.shape[1] * rd.shape[2]
@@ -181,8 +221,7 @@ def _finish(rd: np.ndarray, counts: np.ndarray, zero: np.ndarray, repeats: bool 
         tallies[[NON_POSITIVE, SATURATED, NON_FINITE]] += coded
         tallies[VALID] += n.size - int(np.count_nonzero(n)) - sum(coded)   # never written: outside the sample
         np.maximum(r, 0.0, out=r)
-        if repeats:
-            np.divide(r, n, out=r, where=n > 1)
+        np.divide(r, n, out=r, where=n > 1)
     return tallies
 
 
@@ -229,31 +268,34 @@ def read_images(manifest: CaptureManifest, threads: int | None = None,
                 future.cancel()
 
 
-def _batches(manifest: CaptureManifest, max_beams: int, threads: int | None, progress: Progress | None,
-             dark: np.ndarray | None) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """``(beams, image_of, encoded (B, H W + 1, 3))``: whole images, about ``max_beams`` beams a batch.
+def _batches(manifest: CaptureManifest, offsets: np.ndarray, max_beams: int, windows: np.ndarray,
+             threads: int | None, progress: Progress | None, dark: np.ndarray | None
+             ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """``(beams (N, 2), encoded windows (N, K, 3))`` of whole images, about ``max_beams`` beams a batch.
 
-    Each image is encoded (:func:`encode_samples`) in its decoding thread; one more pixel per image
-    holds 0, which exits outside the sample read, so no mask is applied. ``progress(done, total)``
-    is called as each image is decoded, before its batch is added.
+    Each image is encoded and padded (:func:`padded_encoder`) in its decoding thread; here its
+    windows are gathered with one ``np.take`` of single samples straight into the reused buffer
+    ``windows`` (``mode="clip"``, as the indices are in range by construction and ``"raise"``
+    would buffer the output), and the image is dropped. The windows are valid until the next
+    batch is asked for. ``progress(done, total)`` is called as each image is decoded.
     """
-    encode = lambda raw: encode_samples(raw, dark, manifest.saturation).reshape(-1, raw.shape[-1])  # noqa: E731
-    held: list[np.ndarray] = []
+    width, height = manifest.width, manifest.height
+    pad = int(np.abs(offsets).max(initial=0))
+    encode = padded_encoder(width, height, pad, dark, manifest.saturation)
+    steps = window_steps(offsets, width + 2 * pad, height + 2 * pad, windows.shape[-1])
     beams: list[np.ndarray] = []
     count = 0
-    for j, encoded in enumerate(read_images(manifest, threads, encode)):
-        held.append(encoded)
-        beams.append(manifest.images[j].beams)
-        count += len(beams[-1])
+    for j, planes in enumerate(read_images(manifest, threads, encode)):
+        image_beams = manifest.images[j].beams
+        index = window_index(image_beams, steps, width + 2 * pad, pad)
+        np.take(planes.reshape(-1), index, out=windows[count:count + len(image_beams)], mode="clip")
+        beams.append(image_beams)
+        count += len(image_beams)
         if progress is not None:
             progress(j + 1, len(manifest.images))
         if count >= max_beams or j + 1 == len(manifest.images):
-            image_of = np.repeat(np.arange(len(beams)), [len(b) for b in beams])
-            batch = np.zeros((len(held), held[0].shape[0] + 1, held[0].shape[1]), dtype=np.float32)
-            for b, encoded in enumerate(held):
-                batch[b, :-1] = encoded
-            yield np.concatenate(beams), image_of, batch
-            held, beams, count = [], [], 0
+            yield np.concatenate(beams), windows[:count]
+            beams, count = [], 0
 
 
 def _counts_to_mask(counts: np.ndarray) -> np.ndarray:
@@ -291,7 +333,7 @@ def ingest(capture: str | os.PathLike | CaptureManifest, progress: Progress | No
     decode the images (default: the machine's cores; the result does not depend on it). Peak
     memory is the tensor (float32 sums plus one byte of count per entry, which becomes the mask in
     place, and one byte per entry of the ``zero`` mask: entries measured as ``<= 0``) plus a few
-    images and one batch of windows (at most a sixteenth of the tensor's entries, see
+    padded images and one batch of windows (at most a sixteenth of the tensor's entries, see
     :func:`chunk_entries`).
     """
     manifest = capture if isinstance(capture, CaptureManifest) else read_manifest(capture)
@@ -307,13 +349,22 @@ def ingest(capture: str | os.PathLike | CaptureManifest, progress: Progress | No
     dark = read_dark_frame(manifest)
     rd = np.zeros((manifest.num_points, len(offsets), len(CHANNELS)), dtype=np.float32)
     counts = np.zeros(rd.shape, dtype=np.uint8)
-    seen = np.zeros(manifest.num_points, dtype=bool)
-    max_beams = max(1, chunk_entries(rd.size) // (len(offsets) * len(CHANNELS)))
-    for beams, image_of, encoded in _batches(manifest, max_beams, threads, progress, dark):
-        _accumulate(rd, counts, seen, beams, image_of, encoded, offsets, width, height)
-        del encoded
     zero = np.zeros(rd.shape, dtype=bool)
-    tallies = _finish(rd, counts, zero, repeats=bool(coverage.max(initial=0) > 1))
+    max_beams = max(1, chunk_entries(rd.size) // (len(offsets) * len(CHANNELS)))
+    most = max((len(image.beams) for image in manifest.images), default=0)
+    windows = np.empty((max_beams + most, len(offsets), len(CHANNELS)), dtype=np.float32)
+    repeats = bool(coverage.max(initial=0) > 1)
+    seen = np.zeros(manifest.num_points, dtype=bool)
+    tallies = np.zeros(NON_FINITE + 1, dtype=np.int64)
+    tallies[VALID] = rd.size  # every entry, less those written below: never written is outside or not captured
+    for beams, g in _batches(manifest, offsets, max_beams, windows, threads, progress, dark):
+        rows = beams[:, 1].astype(np.intp) * width + beams[:, 0]
+        if repeats:
+            _accumulate(rd, counts, seen, rows, g)
+        else:
+            _store(rd, counts, zero, tallies, rows, g)
+    if repeats:
+        tallies = _finish(rd, counts, zero)
     return StencilTensor(width=width, height=height, pixel_pitch_mm=pitch, max_radius_mm=rs, offsets=offsets,
                          radii_mm=stencil_radii(offsets, rs, pitch), rd=rd, valid=_counts_to_mask(counts),
                          captured=captured, invalid_counts=tally_invalid(tallies, captured, len(offsets)), zero=zero)
