@@ -207,6 +207,25 @@ def point_gather(z: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int3
         out[i, s + 1] = out[i, s + 1] + coef[k, s + 1] * t
 
 
+@wp.func
+def smoothness_counts(q: int, n: int) -> wp.vec2:
+    """Row q of L^T L on its diagonal and first off-diagonal (docs/design.md section 2.4; rows t of L are
+    (1, -2, 1) at t, t + 1, t + 2, for t = 0..n - 2): the counts lambda^2 multiplies."""
+    count0 = float(0)
+    if q >= 2:
+        count0 += 1.0
+    if q >= 1 and q - 1 <= n - 2:
+        count0 += 4.0
+    if q <= n - 2:
+        count0 += 1.0
+    count1 = float(0)
+    if q <= n - 2:
+        count1 -= 2.0
+    if q >= 1 and q <= n - 1:
+        count1 -= 2.0
+    return wp.vec2(count0, count1)
+
+
 @wp.kernel
 def point_blocks(omega: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int32),
                  mirror: wp.array(dtype=wp.int32), segment: wp.array(dtype=wp.int32), coef: wp.array2d(dtype=float),
@@ -244,22 +263,11 @@ def point_blocks(omega: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.
                 band0[i, s + 1] = band0[i, s + 1] + (a1 * a1) * c
                 band1[i, s] = band1[i, s] + (a0 * a1) * c
         coupling[i, k] = c
-    # lambda^2 L^T L (rows t of L are (1, -2, 1) at t, t + 1, t + 2) and the ridge, as in assemble_bands.
+    # lambda^2 L^T L and the ridge, as in assemble_bands.
     for q in range(n1):
-        count0 = float(0)
-        if q >= 2:
-            count0 += 1.0
-        if q >= 1 and q - 1 <= n - 2:
-            count0 += 4.0
-        if q <= n - 2:
-            count0 += 1.0
-        count1 = float(0)
-        if q <= n - 2:
-            count1 -= 2.0
-        if q >= 1 and q <= n - 1:
-            count1 -= 2.0
-        band0[i, q] = band0[i, q] + wp.vec3(reg * count0 + ridge)
-        band1[i, q] = band1[i, q] + wp.vec3(reg * count1)
+        counts = smoothness_counts(q, n)
+        band0[i, q] = band0[i, q] + wp.vec3(reg * counts[0] + ridge)
+        band1[i, q] = band1[i, q] + wp.vec3(reg * counts[1])
         band2[i, q] = band2[i, q] + wp.vec3(wp.where(q <= n - 2, reg, 0.0))
 
 
@@ -347,21 +355,9 @@ def assemble_bands(omega: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=w
                 d2 = d2 + cc * om
             elif t > q + 2 or t < q - 2:
                 d0 = d0 + cc * om
-    # lambda^2 L^T L: rows t of L are (1, -2, 1) at t, t+1, t+2.
-    count0 = float(0)
-    if q >= 2:
-        count0 += 1.0
-    if q >= 1 and q - 1 <= n - 2:
-        count0 += 4.0
-    if q <= n - 2:
-        count0 += 1.0
-    count1 = float(0)
-    if q <= n - 2:
-        count1 -= 2.0
-    if q >= 1 and q <= n - 1:
-        count1 -= 2.0
-    band0[i, q] = d0 + wp.vec3(reg * count0 + ridge)
-    band1[i, q] = d1 + wp.vec3(reg * count1)
+    counts = smoothness_counts(q, n)  # lambda^2 L^T L
+    band0[i, q] = d0 + wp.vec3(reg * counts[0] + ridge)
+    band1[i, q] = d1 + wp.vec3(reg * counts[1])
     band2[i, q] = d2 + wp.vec3(wp.where(q <= n - 2, reg, 0.0))
 
 
