@@ -168,7 +168,8 @@ def test_dome_texture_orientation_and_rotation(tmp_path):
 
 def test_a_light_texture_is_read_once_while_its_file_is_unchanged(tmp_path, monkeypatch):
     """A turning dome derives its emitters every frame from one read of its texture; rewriting the
-    file reads it again; a texture beyond the memory bound is refused before it is decoded."""
+    file reads it again; a texture beyond the memory bound, or not a regular file, is refused before
+    it is decoded."""
     path = _write_texture(tmp_path / "sky.exr", np.ones((8, 16, 3), np.float32))
     reads = []
     real = lights._read_texture
@@ -194,6 +195,9 @@ def test_a_light_texture_is_read_once_while_its_file_is_unchanged(tmp_path, monk
     monkeypatch.setattr(lights.limits, "available_memory", lambda: 1024)
     with pytest.raises(InputError, match="sky.exr: light texture: a 16x8 image needs"):
         lights.read_texture(path, 4, 2)
+    os.mkfifo(tmp_path / "pipe.exr")  # would block a reader: refused before it is opened
+    with pytest.raises(InputError, match="pipe.exr: cannot read light texture \\(not a regular file\\)"):
+        lights.read_texture(str(tmp_path / "pipe.exr"))
 
 
 def test_dome_texture_formats_other_than_latlong_are_refused(tmp_path):

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import os
+import stat
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -122,10 +123,7 @@ TEXTURE_CACHE = 8
 def read_texture(path: str, width: int | None = None, height: int | None = None) -> np.ndarray:
     """An RGB float image (H, W, 3, read-only) through OpenImageIO, resized (area-filtered) when asked;
     read once while the file keeps its size and modification time (:data:`_TEXTURES`)."""
-    try:
-        st = os.stat(path)
-    except OSError as exc:
-        raise InputError(f"{path}: cannot read light texture ({exc.strerror})") from None
+    st = _texture_stat(path)
     key = (os.path.realpath(path), st.st_mtime_ns, st.st_size, width, height)
     image = _TEXTURES.get(key)
     if image is None:
@@ -137,6 +135,18 @@ def read_texture(path: str, width: int | None = None, height: int | None = None)
     else:
         _TEXTURES.move_to_end(key)
     return image
+
+
+def _texture_stat(path: str) -> os.stat_result:
+    """The light texture's ``stat``; :class:`InputError` unless it is a regular file (a FIFO or a device
+    would block the reader or never end: design 6.5)."""
+    try:
+        st = os.stat(path)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read light texture ({exc.strerror})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise InputError(f"{path}: cannot read light texture (not a regular file)")
+    return st
 
 
 def _read_texture(path: str, width: int | None, height: int | None) -> np.ndarray:
@@ -160,6 +170,7 @@ def _read_texture(path: str, width: int | None, height: int | None) -> np.ndarra
 def _texture_shape(path: str) -> tuple[int, int]:
     import OpenImageIO as oiio
 
+    _texture_stat(path)
     inp = oiio.ImageInput.open(path)
     if inp is None:
         raise InputError(f"{path}: cannot read light texture ({oiio.geterror().strip()})")
