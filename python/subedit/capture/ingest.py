@@ -121,7 +121,7 @@ def encode_samples(raw: np.ndarray, dark: np.ndarray | None, saturation: float |
     values = raw if dark is None else raw - dark
     out = np.empty(values.shape, dtype=np.float32) if out is None else out
     with np.errstate(invalid="ignore"):
-        # max(v, 0) - [max(v, 0) == 0] is v where v > 0 and -1 where not, exactly; two arithmetic passes
+        # max(v, 0) - [max(v, 0) == 0] is v where v > 0 and -1 = -NON_POSITIVE where not, exactly; two passes
         # instead of np.where, whose per-sample branch is several times slower on noisy images.
         np.maximum(values, np.float32(0), out=out)
         np.subtract(out, out == 0, out=out)
