@@ -24,7 +24,11 @@ again) and ``deforming`` (the plane ripples: every frame has its own device scen
 its profiles). A worker's CPU launches run on ``SUBEDIT_CPU_THREADS`` threads (``kernels.tiling``);
 so that the ratio measures workers, not threads, every run gives each worker the same share,
 ``--threads`` (default: the cores over the largest worker count, one core each on this machine). A
-last row renders with one worker on every core, as a farm node would.
+row renders with one worker on every core, as a farm node would. The last rows are the ceiling: the
+same frames as 1 and as N plain ``subedit render`` processes at once, each on a contiguous share of
+the frames (:func:`independent`), which also keep their state and pay their first frames, but have no
+scheduler, client or worker threads: their ratio is what this machine gives N processes, and the
+farm's ratio over it is the farm's own efficiency.
 
 ``gpu``: one GPU worker started with Dask's CLI (``dask worker --resources GPU=1``, as on a farm)
 rendering 48 frames of the demo shot at 1920 x 1080 to EXR (``--device cuda``); goal >= 20 frames/s
@@ -82,6 +86,33 @@ def farm_render(shot: Path, out: Path, frames: str, resolution: str, device: str
     record = json.loads(run.stdout)
     record["wall"] = wall
     return record
+
+
+def independent(shot: Path, out: Path, frames: int, resolution: str, processes: int, threads: int) -> dict:
+    """The same frames as ``processes`` plain ``subedit render --json`` runs at once, each on a contiguous
+    share of the frames with ``threads`` CPU threads: what the machine itself gives to that many
+    processes that keep their state, with no scheduler, client or worker threads. ``job_s`` is the
+    longest run's own frames (stage open, passes, writes), as a farm job counts its workers' frames."""
+    bounds = [round(k * frames / processes) for k in range(processes + 1)]
+    env = {**os.environ, "SUBEDIT_CPU_THREADS": str(threads)}
+    start = time.perf_counter()
+    runs = [subprocess.Popen([sys.executable, "-m", "subedit_tools.main", "render", str(shot), "-o",
+                              str(out / f"p{k}.####.exr"), "--frames", f"{bounds[k] + 1}:{bounds[k + 1]}",
+                              "--resolution", resolution, "--device", "cpu", "--json"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+            for k in range(processes)]
+    results = [r.communicate() for r in runs]
+    wall = time.perf_counter() - start
+    busy, first = [], []
+    for run, (stdout, stderr) in zip(runs, results, strict=True):
+        if run.returncode != 0:
+            sys.exit(f"farm benchmark: subedit render failed ({run.returncode}):\n{stderr}")
+        totals = [f["seconds"]["total"] for f in json.loads(stdout)["frames"]]
+        busy.append(sum(totals))
+        first.append(totals[0])
+    return {"processes": processes, "threads_per_process": threads, "load_average": os.getloadavg()[0],
+            "job_s": max(busy), "fps_job": frames / max(busy), "wall_s": wall, "busy_s": busy,
+            "first_frame_s": first}
 
 
 def figures(record: dict) -> dict:
@@ -257,11 +288,21 @@ def main() -> int:
                 show(f"cpu, {kind} shot, 1 worker, {cores} threads (every core)", node)
                 os.environ.pop("SUBEDIT_CPU_THREADS")
                 ratio = rows[-1]["fps_job"] / rows[0]["fps_job"] if len(rows) > 1 else None
+                alone = [independent(shot, work / f"{kind}-alone{n}", frames, resolution, n, threads)
+                         for n in (args.workers[0], args.workers[-1])] if ratio is not None else []
                 if ratio is not None:
+                    ceiling = alone[-1]["fps_job"] / alone[0]["fps_job"]
                     print(f"{kind} shot: throughput ratio {rows[-1]['workers']}:{rows[0]['workers']} workers: "
-                          f"{ratio:.2f} (job), {rows[-1]['fps_wall'] / rows[0]['fps_wall']:.2f} (whole command)")
+                          f"{ratio:.2f} (job), {rows[-1]['fps_wall'] / rows[0]['fps_wall']:.2f} (whole command); "
+                          f"the same frames as {alone[-1]['processes']}:{alone[0]['processes']} independent "
+                          f"render processes: {ceiling:.2f} ({alone[0]['fps_job']:.2f} and "
+                          f"{alone[-1]['fps_job']:.2f} frames/s; first frames "
+                          f"{', '.join(f'{t:.2f}' for t in alone[-1]['first_frame_s'])} s), so the farm gives "
+                          f"{ratio / ceiling:.0%} of what the machine gives independent processes")
                 series[kind] = rows
-                report[kind] = {"workers": rows, "one_worker_every_core": node, "ratio_job": ratio}
+                report[kind] = {"workers": rows, "one_worker_every_core": node, "ratio_job": ratio,
+                                "independent_processes": alone,
+                                "ratio_independent": alone[-1]["fps_job"] / alone[0]["fps_job"] if alone else None}
             (args.out / "farm_cpu.json").write_text(json.dumps(report, indent=2))
             chart(series, args.out / "farm_cpu.png", f"farm, CPU workers, {frames} frames at {resolution}")
             return 0
