@@ -78,8 +78,13 @@ def _topology(counts: np.ndarray, indices: np.ndarray) -> _Topology:
     local = np.arange(len(indices)) - starts[face]
     nxt = starts[face] + (local + 1) % counts[face]
     prv = starts[face] + (local - 1) % counts[face]
-    pairs = np.sort(np.stack([indices, indices[nxt]], axis=1), axis=1)
-    ends, edge = np.unique(pairs, axis=0, return_inverse=True)
+    a, b = indices, indices[nxt]
+    lo, hi = np.minimum(a, b).astype(np.int64), np.maximum(a, b).astype(np.int64)
+    # One integer per edge, ordered as its (lo, hi) rows are: a 1-d unique is many times faster than
+    # np.unique(axis=0), which sorts rows as structured records (this ran every frame of a deforming mesh).
+    nv = int(indices.max()) + 1 if len(indices) else 1
+    codes, edge = np.unique(lo * nv + hi, return_inverse=True)
+    ends = np.stack([codes // nv, codes % nv], axis=1).astype(indices.dtype)
     edge = edge.reshape(-1)
     return _Topology(face=face, nxt=nxt, prv=prv, edge=edge, ends=ends, nfaces=np.bincount(edge, minlength=len(ends)))
 

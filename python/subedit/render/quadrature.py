@@ -57,25 +57,27 @@ def lattice_error(material: SubEditMaterial, spacing_mm: float, texels: int = 8)
     q = rho * DISC_RULE_RADIUS
     for t in pick:
         y, x = divmod(int(t), material.width)
-        for c in range(3):
-            a = float(alpha[t, c])
-            k = int(np.ceil(a / h)) + 1
-            if k > 400:  # spacing far below the range: the quadrature is accurate
-                continue
-            g = np.arange(-k, k + 1) * h
-            r = np.hypot(*np.meshgrid(g, g)).ravel()
-            r = r[r > 0]
-            albedo, shape, rng = float(material.albedo[y, x, c]), material.shape[y, x, c], material.range[y, x, c]
+        k = np.ceil(alpha[t] / h).astype(np.int64) + 1
+        use = k <= 400  # spacing far below the range: the quadrature is accurate
+        if not use.any():
+            continue
+        # The grid's distinct radii, each with its count of lattice points; one square serves the three
+        # channels, since points farther than a channel's range (plus a disc) add exactly nothing to it.
+        span = np.arange(-int(k[use].max()), int(k[use].max()) + 1)
+        squares, count = np.unique((span[:, None] ** 2 + span[None, :] ** 2).ravel(), return_counts=True)
+        r, count = np.sqrt(squares[1:]) * h, count[1:]
+        albedo, rng, shape = (material.albedo[y, x][use], material.range[y, x][use],
+                              material.shape[y, x][use])
 
-            def p(radius, albedo=albedo, rng=rng, shape=shape):
-                return profile.eval_params_profile(albedo, rng, shape, radius / material.scale)
+        def p(radius, albedo=albedo[:, None], rng=rng[:, None], shape=shape[:, None, :]):
+            return profile.eval_params_profile(albedo, rng, shape, radius / material.scale)
 
-            near = r < NEAR_DISCS * rho
-            disc = 0.25 * p(r) + 0.125 * (p(r + q) + p(np.abs(r - q))) + 0.25 * (
-                p(np.sqrt(r * r + q * q + r * q)) + p(np.sqrt(r * r + q * q - r * q)))
-            total = float(np.where(near, disc, p(r)).sum()) * h * h / material.scale**2
-            total += albedo * float(profile.disc_energy(shape, min(rho / a, 1.0)))
-            worst = max(worst, abs(total / albedo - 1.0))
+        near = r < NEAR_DISCS * rho
+        disc = 0.25 * p(r) + 0.125 * (p(r + q) + p(np.abs(r - q))) + 0.25 * (
+            p(np.sqrt(r * r + q * q + r * q)) + p(np.sqrt(r * r + q * q - r * q)))
+        total = (np.where(near, disc, p(r)) * count).sum(axis=1) * h * h / material.scale**2
+        total += albedo * profile.disc_energy(shape, np.minimum(rho / alpha[t][use], 1.0))
+        worst = max(worst, float(np.max(np.abs(total / albedo - 1.0))))
     return worst
 
 
