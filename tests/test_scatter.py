@@ -133,6 +133,31 @@ def test_a_sequence_stores_the_table_in_its_first_call(plane, small_material):
         np.testing.assert_array_equal(pairs, direct[1])
 
 
+def test_scenes_that_change_every_frame_do_not_store_tables(plane, small_material):
+    """A sequence's device-scene cache stores the table in a new scene's first frame only while scenes
+    live longer than one frame: after a scene that served one frame (a deforming mesh), the next new
+    scene sums directly in its first frame, still stores the table in its second (the pass's own rule)
+    and reads it from the third, all the direct sum's bits."""
+    from dataclasses import replace
+
+    from subedit.render.shot import DeviceSceneCache, RenderOptions
+
+    sc, pts = plane
+    e = _irradiance(len(pts))
+    options = RenderOptions(device="cpu")
+    moved = [replace(pts, position=pts.position + np.float32(k * 0.01)) for k in range(3)]  # every frame new
+    cache = DeviceSceneCache(sequence=True)
+    stored = []
+    for p in moved + [moved[-1]] * 2:
+        ds = cache.get(p, [small_material], MPU, options)
+        b = ds.scatter(e)[0].numpy()
+        stored.append(ds.scatter_pass.table is not None)
+        np.testing.assert_array_equal(b, DeviceScene(p, [small_material], MPU, "cpu").scatter(e)[0].numpy())
+    # frame 1: a first scene stores; 2: its predecessor served one frame, so no table; 3: the same;
+    # 4: the third scene again, whose second run stores; 5: reads it.
+    assert stored == [True, False, False, True, True]
+
+
 def test_pair_table_over_budget_is_not_built(plane, small_material, monkeypatch):
     """A table larger than its share of free memory is refused: every call then sums directly."""
     sc, pts = plane

@@ -279,13 +279,16 @@ class DeviceSceneCache:
     the same meshes, materials and options: static geometry uploads its BVH, hash grid, profiles and
     textures once per shot, and only the lights and the camera change from frame to frame
     (docs/design.md section 5.8). Also keeps each light's emitters (:class:`LightCache`). ``sequence``:
-    more frames follow (a multi-frame render, a farm job), so each new scene stores its pair table in
-    its first frame (render.scatter)."""
+    more frames follow (a multi-frame render, a farm job), so a new scene stores its pair table in its
+    first frame (render.scatter) — unless the scene before it served a single frame: geometry that
+    changes every frame (a deforming mesh) would never read its table, and a scene that turns out to
+    be reused still stores it in its second frame."""
 
     def __init__(self, sequence: bool = False) -> None:
         self.sequence = sequence
         self._key: tuple | None = None
         self._scene: DeviceScene | None = None
+        self._uses = 0  # frames the current scene has served
         self._warnings: list[str] | None = None
         self._meshes: list | None = None  # held, so their ids stay theirs while compared
         self._points: ShadingPoints | None = None
@@ -308,10 +311,12 @@ class DeviceSceneCache:
                tuple(points.material_paths))
         last = self._scene
         if last is None or key != self._key or (last.points is not points and not _same_geometry(last.points, points)):
+            store = self.sequence and (last is None or self._uses > 1)
             self._scene = None  # release the old device arrays before allocating the new ones
             self._scene = DeviceScene(points, materials, meters_per_unit, options.device, options.cutoff,
-                                      sequence=self.sequence)
-            self._key, self._warnings = key, None
+                                      sequence=store)
+            self._key, self._warnings, self._uses = key, None, 0
+        self._uses += 1
         return self._scene
 
     def tessellation_warnings(self, points: ShadingPoints, materials: list,
