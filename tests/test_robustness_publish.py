@@ -64,7 +64,7 @@ def count_calls(monkeypatch, name: str, action) -> list[int]:
     return calls
 
 
-@pytest.mark.parametrize("point", ["_rename", "check_written"])
+@pytest.mark.parametrize("point", ["rename", "check_written"])
 def test_a_failure_at_every_write_and_rename_keeps_the_old_fit(tmp_path, two_materials, monkeypatch, point):
     """Fail the k-th rename (or the k-th write's check) of a second write_material over a first, for
     every k: each failure is one InputError, the layer still reads as the old set, nothing is left."""

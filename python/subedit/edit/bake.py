@@ -284,7 +284,7 @@ def _symlink(target: str, link: Path) -> None:
     tmp = atomic.temporary_sibling(link)
     try:
         os.symlink(target, tmp)
-        atomic._rename(tmp, link)
+        atomic.rename(tmp, link)
     finally:
         if tmp.is_symlink():
             tmp.unlink()
@@ -335,7 +335,7 @@ def _publish_bake(out_dir: Path, versions: Path, sources: dict[str, Path]) -> di
                 _link_or_copy(kept, built / kept.name)
         atomic._fsync(built)
         version = versions / f"v.{uuid.uuid4().hex[:12]}"
-        atomic._rename(built, version)
+        atomic.rename(built, version)
         (version / atomic._OWNER_LOCK).unlink()  # only now: a folder killed before the rename is stale at once
         for name in sources:  # links of new names dangle until the switch: they appear with it
             _output_link(out_dir, name)

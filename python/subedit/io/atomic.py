@@ -12,7 +12,7 @@ an interrupted, killed or failed run (full disk, read-only folder) leaves the ol
 - :func:`replace_file`: one file;
 - :func:`publish_folder`: a folder built whole (a capture), exchanged with the old one.
 
-Every rename, write and fsync goes through the module functions :func:`_rename`, :func:`_fsync`
+Every rename, write and fsync goes through the module functions :func:`rename`, :func:`_fsync`
 (and the writers' own checked writes), so tests can inject failures at each of them.
 """
 
@@ -44,8 +44,9 @@ DIGEST_DIGITS = 12
 CHUNK = 1 << 20
 
 
-def _rename(src: Path, dst: Path) -> None:
-    """``os.replace``: the one rename of this module (tests wrap it to inject failures and kills)."""
+def rename(src: Path, dst: Path) -> None:
+    """``os.replace``: the one rename of every publication, here and in the bake (tests wrap it to inject
+    failures and kills)."""
     os.replace(src, dst)
 
 
@@ -114,7 +115,7 @@ def replace_file(path: str | os.PathLike, what: str = "file") -> Iterator[Path]:
         path.parent.mkdir(parents=True, exist_ok=True)
         yield tmp
         check_written(tmp, what, shown=path)
-        _rename(tmp, path)
+        rename(tmp, path)
     except OSError as exc:
         raise InputError(f"{path}: cannot write {what} ({_why(exc)})") from exc
     finally:
@@ -153,7 +154,7 @@ def replace_files(paths: list[str | os.PathLike], what: str = "file", sync: bool
             check_written(tmp, what, shown=path, sync=sync)
         for tmp, path in zip(tmps, paths, strict=True):
             current = path
-            _rename(tmp, path)
+            rename(tmp, path)
     except OSError as exc:
         raise InputError(f"{current}: cannot write {what} ({_why(exc)})") from exc
     finally:
@@ -384,7 +385,7 @@ class OutputSet:
             for entry in order:
                 if entry.content_addressed and not entry.path.exists():
                     created.append(entry.path)
-                _rename(entry.staged, entry.path)
+                rename(entry.staged, entry.path)
                 self.published.append(entry.path)
         except BaseException:
             for path in created:
@@ -487,7 +488,7 @@ def temporary_folder(target: Path) -> Path:
     remove_stale_staging(target.parent, f".{glob_escape(target.name)}.*.tmp")
     olds = sorted(target.parent.glob(f".{glob_escape(target.name)}.*.old"), key=lambda p: p.stat().st_mtime)
     if olds and not target.exists():
-        _rename(olds.pop(), target)  # a run killed between its two renames: the old folder goes back
+        rename(olds.pop(), target)  # a run killed between its two renames: the old folder goes back
     for old in olds:
         shutil.rmtree(old, ignore_errors=True)
     tmp = target.with_name(f".{target.name}.{uuid.uuid4().hex[:12]}.tmp")
@@ -554,12 +555,12 @@ def _publish_folder(built: Path, target: Path) -> None:
     aside = None
     if target.exists():
         aside = target.with_name(f".{target.name}.{uuid.uuid4().hex[:12]}.old")
-        _rename(target, aside)
+        rename(target, aside)
     try:
-        _rename(built, target)
+        rename(built, target)
     except BaseException:
         if aside is not None:
-            _rename(aside, target)
+            rename(aside, target)
         raise
     if aside is not None:
         shutil.rmtree(aside, ignore_errors=True)

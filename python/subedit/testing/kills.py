@@ -22,7 +22,7 @@ KILLED = 137
 _PRELUDE = """
 import os, sys
 from subedit.io import atomic
-_kill_at, _calls, _real = int(os.environ["SUBEDIT_KILL_AT"]), [0], atomic._rename
+_kill_at, _calls, _real = int(os.environ["SUBEDIT_KILL_AT"]), [0], atomic.rename
 def _published(dst):
     name, folder = os.path.basename(dst), os.path.basename(os.path.dirname(dst))
     return ".tmp" not in name and ".tmp" not in folder and atomic.STAGING_PREFIX not in str(dst)
@@ -32,7 +32,7 @@ def _rename(src, dst):
         if _calls[0] == _kill_at:
             os._exit(137)
     _real(src, dst)
-atomic._rename = _rename
+atomic.rename = _rename
 """
 
 #: Source that runs the ``subedit`` command line with the arguments given (``sys.argv[1:]``).
