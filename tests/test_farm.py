@@ -253,9 +253,21 @@ def test_dask_cli_scheduler_and_worker_serve_the_job(shot, serial, tmp_path):
 _renderer_loaded = lambda: "subedit.render.shot" in sys.modules and sys.modules["subedit.farm.tasks"]._Worker.warp_ready  # noqa: E731
 
 
+# Run on a worker or the scheduler: its watchdog tick and system monitor intervals (ms), and whether
+# a worker samples its task thread (farm.cluster.LOCAL_CONFIG).
+_periodic = lambda server: {k: server.periodic_callbacks[k].callback_time for k in ("tick", "monitor")}  # noqa: E731
+_worker_settings = lambda dask_worker: (_periodic(dask_worker), __import__("dask").config.get(  # noqa: E731
+    "distributed.worker.profile.enabled"))
+
+
 def test_local_workers_preload_the_renderer():
+    """Local workers have the renderer loaded before any task, and the local cluster's settings:
+    no worker profiler, slow watchdog ticks (in the workers and in the scheduler)."""
     with farm_cluster.connect(workers=1) as client:
         assert list(client.run(_renderer_loaded).values()) == [True]
+        assert list(client.run(_worker_settings).values()) == [({"tick": 1000, "monitor": 5000}, False)]
+        assert client.run_on_scheduler(lambda dask_scheduler: _periodic(dask_scheduler)) == {"tick": 1000,
+                                                                                            "monitor": 5000}
 
 
 def test_unreachable_scheduler_is_one_line_and_exit_2(shot, tmp_path, monkeypatch):

@@ -28,6 +28,14 @@ CONNECT_TIMEOUT = 10.0
 WORKER_TIMEOUT = 60.0
 #: What every local worker preloads (and what ``dask worker --preload`` should name on a farm).
 PRELOAD = "subedit.farm.preload"
+#: Dask settings of a local cluster, which has no dashboard to feed: no statistical profiler sampling
+#: each worker's task thread every 10 ms, and the event loops' watchdog tick and system monitor at
+#: 1 s and 5 s instead of 20 ms and 0.5 s. On two cores with both workers busy these periodic
+#: callbacks took their CPU from the renders: the client's loop (which also runs the scheduler) from
+#: 6.1 to 2.4 % of a core, each worker's main thread from 5.3 to 3.3 % (docs/design.md section 5.7).
+#: Memory limits are unchanged. A farm's own scheduler and workers keep the settings they are given.
+LOCAL_CONFIG = {"distributed.worker.profile.enabled": False, "distributed.admin.tick.interval": "1s",
+                "distributed.admin.system-monitor.interval": "5s"}
 
 
 def default_workers(gpu: bool) -> int:
@@ -37,12 +45,14 @@ def default_workers(gpu: bool) -> int:
 
 
 def local_cluster(workers: int, gpu: bool = False):
-    """A cluster on this machine (module notes); the caller closes it."""
+    """A cluster on this machine (module notes, :data:`LOCAL_CONFIG`); the caller closes it."""
+    import dask
     from distributed import LocalCluster
 
     if workers < 1:
         raise InputError(f"--workers must be at least 1, not {workers}")
-    with warnings.catch_warnings():
+    # The scheduler reads the settings as it starts; each worker process is given them as it spawns.
+    with warnings.catch_warnings(), dask.config.set(LOCAL_CONFIG):
         # The scheduler's HTTP server (health routes, even without a dashboard) tries port 8787 first
         # and warns on stderr when another process holds it; any free port serves a local job.
         warnings.filterwarnings("ignore", message="Port .* is already in use", category=UserWarning)
