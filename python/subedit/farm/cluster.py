@@ -22,6 +22,11 @@ from ..errors import InputError
 
 #: The interface a local cluster listens on: this machine only.
 LOCALHOST = "127.0.0.1"
+#: Log level of a local cluster's scheduler and workers, whose stderr is the command's. Their errors
+#: reach the client as task errors and lost workers, which the command reports in its own lines; what
+#: they would log besides is shutdown noise, e.g. a worker's heartbeat cut off by a Ctrl-C that closed
+#: the scheduler first (a traceback after "subedit farm: interrupted").
+LOCAL_LOG_LEVEL = logging.CRITICAL
 #: Seconds to wait for a scheduler to answer.
 CONNECT_TIMEOUT = 10.0
 #: Seconds to wait for a job's first worker (a local cluster's workers import the toolkit first).
@@ -63,7 +68,7 @@ def local_cluster(workers: int, gpu: bool = False):
             share = max(1, len(os.sched_getaffinity(0)) // workers)
             threads = os.environ.get("SUBEDIT_CPU_THREADS", "").strip() or str(share)
             return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                                host=LOCALHOST, silence_logs=logging.ERROR, env={"SUBEDIT_CPU_THREADS": threads},
+                                host=LOCALHOST, silence_logs=LOCAL_LOG_LEVEL, env={"SUBEDIT_CPU_THREADS": threads},
                                 preload=[PRELOAD])
         return _gpu_cluster(workers)
 
@@ -74,10 +79,10 @@ def _gpu_cluster(workers: int):
 
     spec = {f"gpu-{i}": {"cls": Nanny, "options": {"nthreads": 1, "resources": {"GPU": 1}, "host": LOCALHOST,
                                                     "env": {"CUDA_VISIBLE_DEVICES": str(i)},
-                                                    "preload": [PRELOAD], "silence_logs": logging.ERROR}}
+                                                    "preload": [PRELOAD], "silence_logs": LOCAL_LOG_LEVEL}}
             for i in range(workers)}
     scheduler = {"cls": Scheduler, "options": {"dashboard_address": None, "host": LOCALHOST}}
-    return SpecCluster(workers=spec, scheduler=scheduler, silence_logs=logging.ERROR)
+    return SpecCluster(workers=spec, scheduler=scheduler, silence_logs=LOCAL_LOG_LEVEL)
 
 
 @contextmanager
