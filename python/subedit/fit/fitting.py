@@ -45,6 +45,12 @@ SHAPES = ("projected", "sampled", "lattice")
 #: The pixel-area model covers the pixels within this many pixels of the beam (its own and the eight
 #: around it, where the profile curves fastest); farther ones are modelled at their centres.
 NEAR_PIXELS = 1.5
+#: The noise-aware objective's prior on the profiles' curvature (docs/design.md section 2.8): the standard
+#: deviation of the second difference of ln P over one pixel pitch, i.e. of ``h^2 d^2 ln P / dr^2``. One is
+#: the curvature of ln(1 / r) one pixel from the beam, the sharpest a diffusion profile has beyond its own
+#: pixel; the data overrule it wherever they measure the curvature, and it ties the knots (a fraction of a
+#: pixel apart at the default 24 segments) that the pixels cannot resolve.
+CURVATURE_PRIOR = 1.0
 #: Largest change of a log-profile knot in one outer step (a trust region for Fisher scoring,
 #: which from the first, zero-blind solve would otherwise overshoot where the tails are wrong).
 MAX_STEP = 1.0
@@ -72,6 +78,7 @@ class FitOptions:
 
     segments: int = 24
     lam: float = 0.01
+    curvature_prior: float | None = CURVATURE_PRIOR   # poisson: std of h^2 (ln P)'' (None: lambda alone)
     max_radius: float | None = None   # mm; default: the capture's
     weights: str = "poisson"
     tol: float = 1e-4
@@ -92,6 +99,8 @@ class FitOptions:
             raise OptionError("segments", self.segments, f"at most {MAX_SEGMENTS}")
         if not self.lam >= 0:  # NaN too
             raise OptionError("lam", self.lam, "must be >= 0")
+        if self.curvature_prior is not None and not 0 < self.curvature_prior < float("inf"):
+            raise OptionError("curvature_prior", self.curvature_prior, "must be a positive number (or None)")
         if self.max_radius is not None and not 0 < self.max_radius < float("inf"):
             raise OptionError("max_radius", self.max_radius, "must be positive")
         if self.weights not in WEIGHTS:
@@ -303,6 +312,31 @@ def at_floor_fraction(rd: np.ndarray, observed: np.ndarray, floor: np.ndarray) -
     return float(at / max(np.count_nonzero(observed), 1))
 
 
+def curvature_weight(rd: np.ndarray, observed: np.ndarray, floor: np.ndarray, knots_per_pixel: float,
+                     prior: float | None) -> float:
+    """The weight of the curvature prior on the normalised pairs' scale, added to ``lambda^2`` (section 2.8).
+
+    Under the shot-noise model of the noise-aware objective, ``y = 2 ln Rd`` has variance ``4 / W`` with
+    ``W = Rd^2 / (f (Rd + f))``, and the objective weights pairs by ``W`` over its mean. A Gaussian prior of
+    standard deviation ``prior`` on ``h^2 (ln P)''``, integrated over r (so that it does not depend on how
+    finely the knots cut a pixel: ``knots_per_pixel = h n / rs``), puts ``knots_per_pixel^3 / prior^2`` on
+    each squared second difference; in the normalised weights that is ``4 knots_per_pixel^3 / (prior^2
+    mean W)``, ``mean W`` over the ``observed`` pairs of the measured ``rd`` (0 at zeros) and channels. The
+    more photons, the less it weighs: a noise-free capture (``f`` at float32's resolution of the peak) is
+    left to ``lambda``.
+    """
+    count = np.count_nonzero(observed)
+    if prior is None or count == 0:
+        return 0.0
+    total = 0.0
+    for c in range(3):
+        f = np.float32(floor[c])
+        v = rd[..., c]
+        total += float(np.sum(v * (v / (f * (v + f))), dtype=np.float64))  # 0 where rd is 0
+    mean = total / count
+    return 4.0 * knots_per_pixel**3 / (prior * prior * mean) if mean > 0 else 0.0
+
+
 def log_targets(tensor: StencilTensor) -> np.ndarray:
     """``y = 2 ln Rd`` over the valid pairs, 0 elsewhere, float32 ``(m, K, 3)`` (section 2.4), in two passes."""
     y = np.zeros(tensor.rd.shape, dtype=np.float32)
@@ -331,10 +365,15 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     stencil = solver.build_stencil(tensor.offsets, tensor.radii_mm, rs, n)
     node_r, node_w = pixel_nodes(tensor, options.forward)
     floor = noise_floor(tensor)
+    # The noise-aware objective adds its curvature prior to the paper's regulariser (both on L^T L).
+    prior = 0.0
+    if options.weights == "poisson":
+        prior = curvature_weight(rd, observed, floor, tensor.pixel_pitch_mm * n / rs, options.curvature_prior)
+    lam = float(np.sqrt(options.lam**2 + prior))
     prep = time.perf_counter() - start
     start = time.perf_counter()
     # Both weighting schemes have mean 1 over the valid pairs (see pair_weights).
-    system = solver.NormalSystem(y, omega, stencil, tensor.width, tensor.height, options.lam, options.device,
+    system = solver.NormalSystem(y, omega, stencil, tensor.width, tensor.height, lam, options.device,
                                  mean_weight=1.0)
     forward = solver.ForwardModel(system, rd, measurements, node_r, node_w)
     # The pairs the support counts (poisson: every measurement, else the valid ones), on the device once.
