@@ -26,7 +26,7 @@ from .. import capture
 from ..errors import InputError, OptionError
 from ..model import profile
 from ..model.material import SubEditMaterial
-from ..model.stencil import StencilTensor, pixel_quadrature, stencil_offsets, stencil_radii
+from ..model.stencil import PIXEL_NODES, StencilTensor, pixel_quadrature, stencil_offsets, stencil_radii
 from . import solver
 
 #: Pair weighting schemes: ``poisson`` (the default) is the noise-aware objective of docs/design.md
@@ -90,6 +90,7 @@ class FitOptions:
     outer_iters: int = 12             # Fisher-scoring / pixel-model steps after the first solve
     ior: float | None = None          # refractive index to store; default: the capture's, else 1
     shapes: str = "projected"         # how the stored shapes are taken from the fit (SHAPES)
+    far_nodes: int | None = None      # pixel: area nodes beyond the near pixels (None: their centres)
 
     def check(self) -> None:
         """Reject settings that cannot work: :class:`OptionError` names the field and the problem."""
@@ -109,6 +110,8 @@ class FitOptions:
             raise OptionError("forward", self.forward, f"expected one of {', '.join(FORWARD)}")
         if self.shapes not in SHAPES:
             raise OptionError("shapes", self.shapes, f"expected one of {', '.join(SHAPES)}")
+        if self.far_nodes is not None and not 1 <= self.far_nodes <= PIXEL_NODES:
+            raise OptionError("far_nodes", self.far_nodes, f"expected 1 to {PIXEL_NODES} (or None: pixel centres)")
         if self.outer_iters < 0:
             raise OptionError("outer_iters", self.outer_iters, "must be >= 0")
         if self.ior is not None and not (np.isfinite(self.ior) and self.ior >= 1.0):
@@ -270,19 +273,27 @@ def interpolate_unmeasured(x: np.ndarray, measured: np.ndarray, targets: np.ndar
     return out
 
 
-def pixel_nodes(tensor: StencilTensor, forward: str) -> tuple[np.ndarray, np.ndarray]:
+def pixel_nodes(tensor: StencilTensor, forward: str, far_nodes: int | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
     """Quadrature radii and weights ``(K, Q)`` of each stencil entry's pixel under ``forward`` (:data:`FORWARD`).
 
-    ``pixel``: the pixel-area rule of :func:`subedit.model.stencil.pixel_quadrature` for the
-    entries within :data:`NEAR_PIXELS` pixels of the beam, the centre beyond (docs/design.md section 2.8).
+    ``pixel``: the pixel-area rule of :func:`subedit.model.stencil.pixel_quadrature` with
+    :data:`~subedit.model.stencil.PIXEL_NODES` nodes for the entries within :data:`NEAR_PIXELS` pixels of
+    the beam; beyond, the centre, or the same rule with ``far_nodes`` nodes (zero weights pad the rows;
+    docs/design.md section 2.8).
     """
     centre_r, centre_w = tensor.radii_mm[:, None], np.ones((tensor.num_offsets, 1))
     if forward == "centre":
         return centre_r, centre_w
     node_r, node_w = pixel_quadrature(tensor.offsets, tensor.pixel_pitch_mm)
     near = (tensor.radii_mm <= NEAR_PIXELS * tensor.pixel_pitch_mm * (1 + 1e-9))[:, None]
-    single = np.eye(1, node_w.shape[1])
-    return np.where(near, np.minimum(node_r, tensor.max_radius_mm), centre_r), np.where(near, node_w, single)
+    if far_nodes is None:
+        far_r, far_w = np.broadcast_to(centre_r, node_r.shape), np.broadcast_to(np.eye(1, PIXEL_NODES), node_w.shape)
+    else:
+        pad = ((0, 0), (0, node_r.shape[1] - far_nodes))
+        far_r, far_w = (np.pad(a, pad) for a in pixel_quadrature(tensor.offsets, tensor.pixel_pitch_mm, far_nodes))
+        far_r = np.where(far_w > 0, np.minimum(far_r, tensor.max_radius_mm), centre_r)
+    return np.where(near, np.minimum(node_r, tensor.max_radius_mm), far_r), np.where(near, node_w, far_w)
 
 
 def noise_floor(tensor: StencilTensor) -> np.ndarray:
@@ -363,7 +374,7 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     # The first solve is the log-domain least squares on the positive pairs; poisson refines it.
     omega = pair_weights(tensor, "uniform" if options.weights == "poisson" else options.weights)
     stencil = solver.build_stencil(tensor.offsets, tensor.radii_mm, rs, n)
-    node_r, node_w = pixel_nodes(tensor, options.forward)
+    node_r, node_w = pixel_nodes(tensor, options.forward, options.far_nodes)
     floor = noise_floor(tensor)
     # The noise-aware objective adds its curvature prior to the paper's regulariser (both on L^T L).
     prior = 0.0
