@@ -146,7 +146,8 @@ def test_inexact_outer_steps(tensor, monkeypatch):
     assert rule(step([1.0, 1.0, 1.0])) == fitting.FORCING_MAX            # the first step sets the scale
     assert rule(step([0.01, 0.1, 0.001])) == pytest.approx(0.9 * 0.1**2)  # the slowest channel decides
     assert rule(step([1e-9, 1e-9, 1e-9])) == 1e-4                        # never below tol
-    options = fit.FitOptions(segments=8, outer_iters=4)
+    # Without the curvature prior (section 2.8), which conditions the steps so well that exact ones need few.
+    options = fit.FitOptions(segments=8, outer_iters=4, curvature_prior=None)
     inexact = fit.fit_tensor(tensor, options)
     monkeypatch.setattr(fitting, "FORCING_MAX", options.tol)
     monkeypatch.setattr(fitting, "START_TOL", options.tol)
