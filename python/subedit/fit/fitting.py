@@ -26,7 +26,7 @@ from .. import capture
 from ..errors import InputError, OptionError
 from ..model import profile
 from ..model.material import SubEditMaterial
-from ..model.stencil import StencilTensor, pixel_quadrature, stencil_offsets, stencil_radii
+from ..model.stencil import PIXEL_NODES, StencilTensor, pixel_quadrature, stencil_offsets, stencil_radii
 from . import solver
 
 #: Pair weighting schemes: ``poisson`` (the default) is the noise-aware objective of docs/design.md
@@ -45,6 +45,12 @@ SHAPES = ("projected", "sampled", "lattice")
 #: The pixel-area model covers the pixels within this many pixels of the beam (its own and the eight
 #: around it, where the profile curves fastest); farther ones are modelled at their centres.
 NEAR_PIXELS = 1.5
+#: The noise-aware objective's prior on the profiles' curvature (docs/design.md section 2.8): the standard
+#: deviation of the second difference of ln P over one pixel pitch, i.e. of ``h^2 d^2 ln P / dr^2``. One is
+#: the curvature of ln(1 / r) one pixel from the beam, the sharpest a diffusion profile has beyond its own
+#: pixel; the data overrule it wherever they measure the curvature, and it ties the knots (a fraction of a
+#: pixel apart at the default 24 segments) that the pixels cannot resolve.
+CURVATURE_PRIOR = 1.0
 #: Largest change of a log-profile knot in one outer step (a trust region for Fisher scoring,
 #: which from the first, zero-blind solve would otherwise overshoot where the tails are wrong).
 MAX_STEP = 1.0
@@ -72,6 +78,7 @@ class FitOptions:
 
     segments: int = 24
     lam: float = 0.01
+    curvature_prior: float | None = CURVATURE_PRIOR   # poisson: std of h^2 (ln P)'' (None: lambda alone)
     max_radius: float | None = None   # mm; default: the capture's
     weights: str = "poisson"
     tol: float = 1e-4
@@ -83,6 +90,7 @@ class FitOptions:
     outer_iters: int = 12             # Fisher-scoring / pixel-model steps after the first solve
     ior: float | None = None          # refractive index to store; default: the capture's, else 1
     shapes: str = "projected"         # how the stored shapes are taken from the fit (SHAPES)
+    far_nodes: int | None = None      # pixel: area nodes beyond the near pixels (None: their centres)
 
     def check(self) -> None:
         """Reject settings that cannot work: :class:`OptionError` names the field and the problem."""
@@ -92,6 +100,8 @@ class FitOptions:
             raise OptionError("segments", self.segments, f"at most {MAX_SEGMENTS}")
         if not self.lam >= 0:  # NaN too
             raise OptionError("lam", self.lam, "must be >= 0")
+        if self.curvature_prior is not None and not 0 < self.curvature_prior < float("inf"):
+            raise OptionError("curvature_prior", self.curvature_prior, "must be a positive number (or None)")
         if self.max_radius is not None and not 0 < self.max_radius < float("inf"):
             raise OptionError("max_radius", self.max_radius, "must be positive")
         if self.weights not in WEIGHTS:
@@ -100,6 +110,8 @@ class FitOptions:
             raise OptionError("forward", self.forward, f"expected one of {', '.join(FORWARD)}")
         if self.shapes not in SHAPES:
             raise OptionError("shapes", self.shapes, f"expected one of {', '.join(SHAPES)}")
+        if self.far_nodes is not None and not 1 <= self.far_nodes <= PIXEL_NODES:
+            raise OptionError("far_nodes", self.far_nodes, f"expected 1 to {PIXEL_NODES} (or None: pixel centres)")
         if self.outer_iters < 0:
             raise OptionError("outer_iters", self.outer_iters, "must be >= 0")
         if self.ior is not None and not (np.isfinite(self.ior) and self.ior >= 1.0):
@@ -261,19 +273,27 @@ def interpolate_unmeasured(x: np.ndarray, measured: np.ndarray, targets: np.ndar
     return out
 
 
-def pixel_nodes(tensor: StencilTensor, forward: str) -> tuple[np.ndarray, np.ndarray]:
+def pixel_nodes(tensor: StencilTensor, forward: str, far_nodes: int | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
     """Quadrature radii and weights ``(K, Q)`` of each stencil entry's pixel under ``forward`` (:data:`FORWARD`).
 
-    ``pixel``: the pixel-area rule of :func:`subedit.model.stencil.pixel_quadrature` for the
-    entries within :data:`NEAR_PIXELS` pixels of the beam, the centre beyond (docs/design.md section 2.8).
+    ``pixel``: the pixel-area rule of :func:`subedit.model.stencil.pixel_quadrature` with
+    :data:`~subedit.model.stencil.PIXEL_NODES` nodes for the entries within :data:`NEAR_PIXELS` pixels of
+    the beam; beyond, the centre, or the same rule with ``far_nodes`` nodes (zero weights pad the rows;
+    docs/design.md section 2.8).
     """
     centre_r, centre_w = tensor.radii_mm[:, None], np.ones((tensor.num_offsets, 1))
     if forward == "centre":
         return centre_r, centre_w
     node_r, node_w = pixel_quadrature(tensor.offsets, tensor.pixel_pitch_mm)
     near = (tensor.radii_mm <= NEAR_PIXELS * tensor.pixel_pitch_mm * (1 + 1e-9))[:, None]
-    single = np.eye(1, node_w.shape[1])
-    return np.where(near, np.minimum(node_r, tensor.max_radius_mm), centre_r), np.where(near, node_w, single)
+    if far_nodes is None:
+        far_r, far_w = np.broadcast_to(centre_r, node_r.shape), np.broadcast_to(np.eye(1, PIXEL_NODES), node_w.shape)
+    else:
+        pad = ((0, 0), (0, node_r.shape[1] - far_nodes))
+        far_r, far_w = (np.pad(a, pad) for a in pixel_quadrature(tensor.offsets, tensor.pixel_pitch_mm, far_nodes))
+        far_r = np.where(far_w > 0, np.minimum(far_r, tensor.max_radius_mm), centre_r)
+    return np.where(near, np.minimum(node_r, tensor.max_radius_mm), far_r), np.where(near, node_w, far_w)
 
 
 def noise_floor(tensor: StencilTensor) -> np.ndarray:
@@ -303,6 +323,31 @@ def at_floor_fraction(rd: np.ndarray, observed: np.ndarray, floor: np.ndarray) -
     return float(at / max(np.count_nonzero(observed), 1))
 
 
+def curvature_weight(rd: np.ndarray, observed: np.ndarray, floor: np.ndarray, knots_per_pixel: float,
+                     prior: float | None) -> float:
+    """The weight of the curvature prior on the normalised pairs' scale, added to ``lambda^2`` (section 2.8).
+
+    Under the shot-noise model of the noise-aware objective, ``y = 2 ln Rd`` has variance ``4 / W`` with
+    ``W = Rd^2 / (f (Rd + f))``, and the objective weights pairs by ``W`` over its mean. A Gaussian prior of
+    standard deviation ``prior`` on ``h^2 (ln P)''``, integrated over r (so that it does not depend on how
+    finely the knots cut a pixel: ``knots_per_pixel = h n / rs``), puts ``knots_per_pixel^3 / prior^2`` on
+    each squared second difference; in the normalised weights that is ``4 knots_per_pixel^3 / (prior^2
+    mean W)``, ``mean W`` over the ``observed`` pairs of the measured ``rd`` (0 at zeros) and channels. The
+    more photons, the less it weighs: a noise-free capture (``f`` at float32's resolution of the peak) is
+    left to ``lambda``.
+    """
+    count = np.count_nonzero(observed)
+    if prior is None or count == 0:
+        return 0.0
+    total = 0.0
+    for c in range(3):
+        f = np.float32(floor[c])
+        v = rd[..., c]
+        total += float(np.sum(v * (v / (f * (v + f))), dtype=np.float64))  # 0 where rd is 0
+    mean = total / count
+    return 4.0 * knots_per_pixel**3 / (prior * prior * mean) if mean > 0 else 0.0
+
+
 def log_targets(tensor: StencilTensor) -> np.ndarray:
     """``y = 2 ln Rd`` over the valid pairs, 0 elsewhere, float32 ``(m, K, 3)`` (section 2.4), in two passes."""
     y = np.zeros(tensor.rd.shape, dtype=np.float32)
@@ -329,12 +374,17 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     # The first solve is the log-domain least squares on the positive pairs; poisson refines it.
     omega = pair_weights(tensor, "uniform" if options.weights == "poisson" else options.weights)
     stencil = solver.build_stencil(tensor.offsets, tensor.radii_mm, rs, n)
-    node_r, node_w = pixel_nodes(tensor, options.forward)
+    node_r, node_w = pixel_nodes(tensor, options.forward, options.far_nodes)
     floor = noise_floor(tensor)
+    # The noise-aware objective adds its curvature prior to the paper's regulariser (both on L^T L).
+    prior = 0.0
+    if options.weights == "poisson":
+        prior = curvature_weight(rd, observed, floor, tensor.pixel_pitch_mm * n / rs, options.curvature_prior)
+    lam = float(np.sqrt(options.lam**2 + prior))
     prep = time.perf_counter() - start
     start = time.perf_counter()
     # Both weighting schemes have mean 1 over the valid pairs (see pair_weights).
-    system = solver.NormalSystem(y, omega, stencil, tensor.width, tensor.height, options.lam, options.device,
+    system = solver.NormalSystem(y, omega, stencil, tensor.width, tensor.height, lam, options.device,
                                  mean_weight=1.0)
     forward = solver.ForwardModel(system, rd, measurements, node_r, node_w)
     # The pairs the support counts (poisson: every measurement, else the valid ones), on the device once.
