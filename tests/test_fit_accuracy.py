@@ -104,13 +104,13 @@ def test_a_bad_manifest_ior_is_refused(tmp_path):
         capture.read_manifest(tmp_path / "cap")
 
 
-def in_model_capture(folder):
+def in_model_capture(folder, sigma=0.01):
     """An in-model capture (centre samples of a marble of two wax-like media) with 1 % log-normal noise."""
     medium_a = volumes.Medium(sigma_s=(3.0, 3.5, 4.0), sigma_a=(0.8, 1.2, 2.0))
     medium_b = volumes.Medium(sigma_s=(4.0, 3.0, 3.0), sigma_a=(2.0, 1.2, 0.8))
     truth = analytic.blended_material(analytic.marble_pattern(18, 22, seed=2), medium_a, medium_b,
                                       max_radius=2.5, pixel_pitch=0.2, segments=12)
-    capture.generate_capture(truth, folder, noise=capture.NoiseModel(lognormal_sigma=0.01), seed=4)
+    capture.generate_capture(truth, folder, noise=capture.NoiseModel(lognormal_sigma=sigma), seed=4)
     return capture.ingest(folder)
 
 
@@ -122,24 +122,44 @@ def in_model(tmp_path_factory):
     return in_model_capture(tmp_path_factory.mktemp("in_model") / "cap")
 
 
-@pytest.mark.xfail(strict=True, reason="open (issue 15): the projected shapes store at about 2.5x the fitted error "
-                   "(sampled ones 3x); the fit's kinks at k rs / n fall between the shape knots k alpha / n, and "
-                   "the lattice projection that reaches 1.07-1.12x renders farther from the capture's transport "
-                   "(docs/design.md section 2.8)")
 def test_stored_material_is_as_accurate_as_the_fit(in_model):
     """In-model capture with 1 % log-normal noise: the stored material's error within 10 % of the fitted
-    profiles' (the issue's goal)."""
+    profiles' (the issue's goal). On the fit's own n + 1 shape knots the fit's kinks at k rs / n fall
+    between the knots k alpha / n (2.40x); the fit tries m = n, 2n, 4n and keeps the first within 1.1x
+    (measured 2.40x, 1.26x, 1.01x: m = 4n; deterministic, the margins far beyond float32 rounding)."""
     result = fit.fit_tensor(in_model, IN_MODEL_FIT)
     assert result.error[1] <= 1.1 * result.model_error[1]
+    assert result.material.shape_segments == 48 and result.material.segments == 12
+    assert list(result.shape_errors) == [12, 24, 48]
+    assert result.shape_errors[12] > 2.0 * result.model_error[1]  # the storage on n + 1 knots is what fails
+    assert result.summary()["shape_segments"] == 48
+    fixed = fit.fit_tensor(in_model, dataclasses.replace(IN_MODEL_FIT, shape_refinement=4))
+    assert fixed.error == result.error and list(fixed.shape_errors) == [48]
+    with pytest.raises(OptionError, match="shape_refinement"):
+        fit.fit_tensor(in_model, dataclasses.replace(IN_MODEL_FIT, shape_refinement=-1))
+
+
+def test_noisy_capture_keeps_the_fits_knots(tmp_path):
+    """At 5 % noise the fit's own kinks are below the noise: m = n stores within 1.1x (measured 1.09x) and
+    is kept, so noisy captures write the files they wrote before (no subedit:shapeSegments)."""
+    result = fit.fit_tensor(in_model_capture(tmp_path / "cap", sigma=0.05), IN_MODEL_FIT)
+    assert result.material.shape_segments == result.material.segments == 12
+    assert list(result.shape_errors) == [12]
+    assert result.error[1] <= 1.1 * result.model_error[1]
+    layer = material_io.write_material(result.material, tmp_path / "m.usda", "M")
+    stage = stage_io.open_stage(layer)
+    assert not stage.GetPrimAtPath("/M").GetAttribute("subedit:shapeSegments").HasAuthoredValue()
 
 
 def test_projected_shapes_store_the_fit_better_than_sampled_ones(in_model):
     """The continuous projection is the least-squares optimum of the stored Rd error of a locally
     homogeneous sample (section 2.8), so it cannot lose to sampling in that norm; at the lattice it
-    stores this capture at 2.40x the fitted error against 3.03x: asserted below 0.9x sampled's. The
-    fitted profiles are the same (the shapes are taken after the fit), and the albedo is kept."""
-    projected = fit.fit_tensor(in_model, IN_MODEL_FIT)
-    sampled = fit.fit_tensor(in_model, dataclasses.replace(IN_MODEL_FIT, shapes="sampled"))
+    stores this capture at 2.40x the fitted error against 3.03x on the fit's own knots (m = n): asserted
+    below 0.9x sampled's. The fitted profiles are the same (the shapes are taken after the fit), and the
+    albedo is kept."""
+    on_n = dataclasses.replace(IN_MODEL_FIT, shape_refinement=1)
+    projected = fit.fit_tensor(in_model, on_n)
+    sampled = fit.fit_tensor(in_model, dataclasses.replace(on_n, shapes="sampled"))
     assert projected.model_error == sampled.model_error
     assert projected.error[1] <= 0.9 * sampled.error[1]
     assert np.array_equal(projected.material.albedo, sampled.material.albedo)
@@ -161,6 +181,11 @@ def test_projection_keeps_a_profile_whose_knots_coincide():
     assert np.all(alpha == rs)
     projected = fit.fitting.project_shapes(phat, alpha, rs, 0.25, sampled)
     assert np.allclose(projected, sampled, rtol=1e-8)
+    # On 2n or 4n shape knots (every radial knot among them) the profile is representable too.
+    for factor in (2, 4):
+        _, _, finer = profile.log_profile_to_params(phat, rs, shape_segments=factor * n)
+        assert np.allclose(finer, profile.refine_shape(sampled, factor), rtol=1e-8)
+        assert np.allclose(fit.fitting.project_shapes(phat, alpha, rs, 0.25, finer), finer, rtol=1e-8)
     steep = phat * 25.0  # a fall beyond ln(1 / eps): alpha < rs, the projection differs but integrates to one
     c, alpha, sampled = profile.log_profile_to_params(steep, rs)
     assert np.all(alpha < rs)

@@ -22,6 +22,11 @@ def segments_value(text: str) -> int | str:
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number or {AUTO!r}, got {text!r}") from None
 
+def refinement_value(text: str) -> int:
+    """``--shape-refinement``: a whole number, or ``auto`` (0, the fit chooses)."""
+    return 0 if text == AUTO else segments_value(text)
+
+
 NAME = "fit"
 HELP = "fit a capture into a SubEdit material (USD layer plus EXR textures)"
 DESCRIPTION = """Fit the SubEdit representation to CAPTURE (a capture folder, docs/capture-format.md): one
@@ -34,7 +39,10 @@ An existing OUT that is not a SubEdit material layer (a shot, a capture's manife
 replaced without --force. --lambda weights the second difference of ln P along r against the pairs'
 2 ln Rd residuals (paper default 0.01). --segments auto fits n = 24 and fewer segments and keeps
 the smallest n whose average error is within --tolerance of n = 24's; --json and the material's
-customData (subedit:segmentChoice) record the choice (docs/design.md section 2.9).
+customData (subedit:segmentChoice) record the choice (docs/design.md section 2.9). The stored shape
+has --shape-refinement times n segments (subedit:shapeSegments); auto, the default, keeps the fewest
+of 1, 2 and 4 times n whose stored error is within 10 % of the fitted profiles' (docs/design.md
+section 2.8), so noisy captures store on the fit's own n + 1 knots.
 
 Colour: the textures are tagged with the colour-space names of the OpenColorIO config in use ($OCIO,
 else OCIO's built-in studio config): albedo by the role scene_linear, range, shape and the error map
@@ -78,6 +86,13 @@ def add_fit_options(parser: argparse.ArgumentParser, material_name_default: bool
     add_option(parser, FitOptions, "forward", "model of a capture pixel: pixel (the mean of Rd over its area, as "
                "cameras and the simulator record) or centre (Rd at its centre, as the in-model generator writes)",
                choices=FORWARD)
+    from subedit.fit import fitting
+
+    add_option(parser, FitOptions, "shape_refinement", "stored shape segments per profile segment (the shape "
+               f"texture holds refinement x n + 1 knots; at most {fitting.MAX_SHAPE_REFINEMENT}), or auto (the "
+               f"default): the fewest of {', '.join(map(str, fitting.SHAPE_REFINEMENTS))} whose stored error is "
+               f"at most {1 + fitting.STORAGE_TOLERANCE:g} times the fitted profiles'", type=refinement_value,
+               metavar="{auto,N}")
     add_option(parser, FitOptions, "ior", "refractive index to store as subedit:ior (default: the capture "
                "manifest's ior, else 1)", type=float)
     if material_name_default:
@@ -99,7 +114,8 @@ def fit_options(args: argparse.Namespace):
 
     options = fit.FitOptions(segments=segments.REFERENCE_SEGMENTS if args.segments == AUTO else args.segments,
                              lam=args.lam, max_radius=args.max_radius, weights=args.weights, tol=args.tol,
-                             max_iters=args.max_iters, device=args.device, forward=args.forward, ior=args.ior)
+                             max_iters=args.max_iters, device=args.device, forward=args.forward, ior=args.ior,
+                             shape_refinement=args.shape_refinement)
     options.check()
     return options
 

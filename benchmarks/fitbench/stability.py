@@ -37,7 +37,7 @@ def truth_errors(result: fit.FitResult, exact_system: solver.NormalSystem, exact
                  ) -> tuple[float, float]:
     """Average error of the fitted profiles and of the stored material against the noise-free, complete truth."""
     return (average_error(exact_system, result.phat, exact.valid),
-            average_error(exact_system, result.material.log_profiles(), exact.valid))
+            average_error(exact_system, result.material.log_profiles(result.material.segments), exact.valid))
 
 
 def noisy_tensor(ctx: Context, truth: SubEditMaterial, sigma: float) -> stencil.StencilTensor:

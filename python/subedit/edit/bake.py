@@ -155,9 +155,9 @@ def _material_digest(prim: Usd.Prim, time: Usd.TimeCode) -> str:
     if not prim or not material_io.has_material_api(prim):
         return "missing"
     parts = [_file_digest(material_io.resolved_asset(prim, name, time)) for name in material_io.TEXTURES]
-    scalars = [repr(prim.GetAttribute(n).Get(time)) for n in (material_io.SEGMENTS, material_io.MAX_RADIUS,
-                                                              material_io.PIXEL_PITCH, material_io.SCALE,
-                                                              material_io.IOR)]
+    scalars = [repr(prim.GetAttribute(n).Get(time)) for n in (material_io.SEGMENTS, material_io.SHAPE_SEGMENTS,
+                                                              material_io.MAX_RADIUS, material_io.PIXEL_PITCH,
+                                                              material_io.SCALE, material_io.IOR)]
     return hashlib.sha256("|".join(parts + scalars).encode()).hexdigest()
 
 

@@ -199,7 +199,7 @@ def hallucinate(photo: np.ndarray, source: SubEditMaterial, assignments, guide: 
     ``pixel_pitch`` the photo's mm per pixel (default: the source's). ``select_sigma`` (Lab units
     squared) defaults to :func:`subedit.edit.selection.default_select_sigma` of the Lab features,
     ``spatial_sigma`` (pixels^2) to :func:`subedit.edit.selection.default_spatial_sigma`. The result
-    has the source's ``maxRadius``, ``segments``, ``scale`` and ``ior``.
+    has the source's ``maxRadius``, ``segments``, shape knots, ``scale`` and ``ior``.
     """
     photo = _check_image("photo", photo)
     height, width = photo.shape[:2]
@@ -227,7 +227,7 @@ def hallucinate(photo: np.ndarray, source: SubEditMaterial, assignments, guide: 
     sx = np.array([a.source[0] for a in assignments])
     sy = np.array([a.source[1] for a in assignments])
     log_range = np.log(source.range[sy, sx].astype(np.float64))            # (k, 3)
-    shapes = source.shape[sy, sx].astype(np.float64).reshape(len(assignments), -1)  # (k, 3 (n + 1))
+    shapes = source.shape[sy, sx].astype(np.float64).reshape(len(assignments), -1)  # (k, 3 (m + 1))
     rng = np.exp(shares @ log_range).reshape(height, width, 3)
     floor = ops.MIN_RANGE_PITCH_FRACTION * pitch
     if np.any(rng < floor):
@@ -236,7 +236,7 @@ def hallucinate(photo: np.ndarray, source: SubEditMaterial, assignments, guide: 
         rng = np.maximum(rng, floor)
     # A convex combination of positive, non-increasing shapes is one too: only the normalisation
     # under log-linear interpolation has to be redone (docs/design.md section 3.3), not ops.finish.
-    shape = (shares @ shapes).reshape(height, width, 3, source.segments + 1)
+    shape = (shares @ shapes).reshape(height, width, 3, source.shape_segments + 1)
     shape /= normalisers(shape)[..., None]
 
     # Values off [0, 1] by colour conversion rounding alone (an 8-bit white is 1 +- a few ulps
@@ -247,7 +247,8 @@ def hallucinate(photo: np.ndarray, source: SubEditMaterial, assignments, guide: 
         notes.append(f"{clamped} photo values outside [0, 1] were clamped to be an albedo "
                      f"(the photo spans {photo.min():.4g} .. {photo.max():.4g})")
     material = SubEditMaterial(albedo=np.clip(photo, 0.0, 1.0), range=rng, shape=shape,
-                               max_radius=source.max_radius, pixel_pitch=pitch, scale=source.scale, ior=source.ior)
+                               max_radius=source.max_radius, pixel_pitch=pitch, scale=source.scale, ior=source.ior,
+                               segments=source.segments)
     return Hallucination(material, shares.reshape(height, width, -1), clamped, unlike, select_sigma, spatial_sigma,
                          notes)
 

@@ -247,7 +247,7 @@ def fit_burley(material: SubEditMaterial) -> BurleyFit:
     ``subedit:scale`` is carried into the exported distances.
     """
     height, width = material.height, material.width
-    n = material.segments
+    n = material.shape_segments  # the annuli between the shape's own knots
     shapes = material.shape.reshape(-1, n + 1)
     t, residual, norm2 = (np.empty(len(shapes)) for _ in range(3))
     w = annulus_weights(n)

@@ -42,6 +42,14 @@ FORWARD = ("pixel", "centre")
 #: :func:`stored_material`): ``projected`` (the default) the continuous least-squares fit on the shape
 #: knots, ``sampled`` the profile sampled there (before issue 15), ``lattice`` the fit at the stencil's radii.
 SHAPES = ("projected", "sampled", "lattice")
+#: Shape segments per fit segment tried, in this order, when the fit chooses them (``FitOptions.shape_refinement
+#: = 0``, docs/design.md section 2.8): the first whose stored error is within STORAGE_TOLERANCE of the fitted
+#: profiles' is kept, so noisy captures store on the fit's own ``n + 1`` knots.
+SHAPE_REFINEMENTS = (1, 2, 4)
+#: The stored material's average error may exceed the fitted profiles' by this fraction (issue 15's 1.1x).
+STORAGE_TOLERANCE = 0.1
+#: Most shape segments per fit segment a fit accepts (``--shape-refinement``).
+MAX_SHAPE_REFINEMENT = 8
 #: The pixel-area model covers the pixels within this many pixels of the beam (its own and the eight
 #: around it, where the profile curves fastest); farther ones are modelled at their centres.
 NEAR_PIXELS = 1.5
@@ -83,6 +91,8 @@ class FitOptions:
     outer_iters: int = 12             # Fisher-scoring / pixel-model steps after the first solve
     ior: float | None = None          # refractive index to store; default: the capture's, else 1
     shapes: str = "projected"         # how the stored shapes are taken from the fit (SHAPES)
+    shape_refinement: int = 0         # shape segments per segment; 0: the fewest of SHAPE_REFINEMENTS within
+                                      # STORAGE_TOLERANCE of the fitted error
 
     def check(self) -> None:
         """Reject settings that cannot work: :class:`OptionError` names the field and the problem."""
@@ -100,6 +110,9 @@ class FitOptions:
             raise OptionError("forward", self.forward, f"expected one of {', '.join(FORWARD)}")
         if self.shapes not in SHAPES:
             raise OptionError("shapes", self.shapes, f"expected one of {', '.join(SHAPES)}")
+        if not (isinstance(self.shape_refinement, int) and 0 <= self.shape_refinement <= MAX_SHAPE_REFINEMENT):
+            raise OptionError("shape_refinement", self.shape_refinement,
+                              f"expected a whole number from 1 to {MAX_SHAPE_REFINEMENT}, or 0 (auto)")
         if self.outer_iters < 0:
             raise OptionError("outer_iters", self.outer_iters, "must be >= 0")
         if self.ior is not None and not (np.isfinite(self.ior) and self.ior >= 1.0):
@@ -138,6 +151,7 @@ class FitResult:
     noise_floor: tuple[float, float, float] | None = None   # per channel, 1/mm^2 (section 2.8)
     floor_fraction: float = 0.0      # observed pairs at or below the noise floor
     retarget_seconds: float = 0.0    # outer steps' forward model, targets, weights and factors (device)
+    shape_errors: dict[int, float] = field(default_factory=dict)  # average stored error per shape segments tried
 
     def summary(self) -> dict:
         """The ``subedit fit --json`` record."""
@@ -152,7 +166,9 @@ class FitResult:
                 "filled_error": None if self.filled_error is None else dict(zip(("min", "avg", "max"),
                                                                                 self.filled_error, strict=True)),
                 "noise_floor": None if self.noise_floor is None else list(self.noise_floor),
-                "floor_fraction": self.floor_fraction, "retarget_seconds": self.retarget_seconds}
+                "floor_fraction": self.floor_fraction, "retarget_seconds": self.retarget_seconds,
+                "shape_segments": self.material.shape_segments,
+                "shape_errors": {str(m): e for m, e in self.shape_errors.items()}}
 
 
 def restrict_radius(tensor: StencilTensor, max_radius: float) -> StencilTensor:
@@ -394,10 +410,9 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     filled = tensor.captured & ~supported
     x = fill_unsupported(x, measured | unmeasured, tensor.width, tensor.height)
     phat = x.reshape(tensor.height, tensor.width, n + 1, 3).transpose(0, 1, 3, 2)
-    stored = stored_material(phat, rs, tensor.pixel_pitch_mm, radii=tensor.radii_mm, shapes=options.shapes)
-    stored = replace(stored, ior=options.ior if options.ior is not None else 1.0)
     _, model_error = _errors(forward.errors(_device(x, system)), measured)
-    error_map = stored_errors(forward, stored)
+    stored, error_map, shape_errors = store(phat, tensor, forward, measured, model_error[1], options)
+    stored = replace(stored, ior=options.ior if options.ior is not None else 1.0)
     _, error = _errors(error_map, measured)
     filled_error = _errors(error_map, filled)[1] if (filled & (error_map >= 0)).any() else None
     notes = []
@@ -419,7 +434,33 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
                      device=str(system.device), phat=phat, history=history, warnings=notes,
                      measured=int(measured.sum()), interpolated=int(unmeasured.sum()), filled_error=filled_error,
                      outer_iterations=outer, noise_floor=tuple(float(f) for f in floor),
-                     floor_fraction=floor_fraction, retarget_seconds=retarget)
+                     floor_fraction=floor_fraction, retarget_seconds=retarget, shape_errors=shape_errors)
+
+
+def store(phat: np.ndarray, tensor: StencilTensor, forward: solver.ForwardModel, measured: np.ndarray,
+          model_error: float, options: FitOptions) -> tuple[SubEditMaterial, np.ndarray, dict[int, float]]:
+    """The stored material, its error map and the average stored error of each shape knot count tried.
+
+    With ``options.shape_refinement`` the shape has that many segments per fit segment; otherwise
+    ``m = n, 2n, 4n`` (:data:`SHAPE_REFINEMENTS`) are tried in turn and the first whose average error
+    over the ``measured`` points is within :data:`STORAGE_TOLERANCE` of the fitted profiles'
+    ``model_error`` is kept, else the most accurate (docs/design.md section 2.8): nothing stored finer
+    than the capture's own noise lets the fit resolve.
+    """
+    n = options.segments
+    factors = (options.shape_refinement,) if options.shape_refinement else SHAPE_REFINEMENTS
+    tried: dict[int, float] = {}
+    best = None
+    for factor in factors:
+        stored = stored_material(phat, tensor.max_radius_mm, tensor.pixel_pitch_mm, radii=tensor.radii_mm,
+                                 shapes=options.shapes, shape_segments=factor * n)
+        error_map = stored_errors(forward, stored)
+        tried[factor * n] = _errors(error_map, measured)[1][1]
+        if best is None or tried[factor * n] < best[2]:
+            best = (stored, error_map, tried[factor * n])
+        if tried[factor * n] <= (1.0 + STORAGE_TOLERANCE) * model_error:
+            return stored, error_map, tried
+    return best[0], best[1], tried
 
 
 def inexact_steps(tol: float) -> tuple[float, Callable[[solver.SolveResult], float]]:
@@ -466,7 +507,7 @@ def _errors(error_map: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, tupl
 
 def stored_errors(forward: solver.ForwardModel, material: SubEditMaterial) -> np.ndarray:
     """Per-point relative error of a stored material's pixels, evaluated from (C, alpha, S) as the renderer does."""
-    m, n1 = material.width * material.height, material.segments + 1
+    m, n1 = material.width * material.height, material.shape_segments + 1
     dev = forward.device
     alpha = material.range.reshape(m, 3).astype(np.float64)
     log_shape = np.log(np.maximum(material.shape.astype(np.float64), 1e-30)).reshape(m, 3, n1).transpose(0, 2, 1)
@@ -476,11 +517,13 @@ def stored_errors(forward: solver.ForwardModel, material: SubEditMaterial) -> np
 
 
 def stored_material(phat: np.ndarray, max_radius: float, pixel_pitch: float, *,
-                    radii: np.ndarray | None = None, shapes: str = "projected") -> SubEditMaterial:
+                    radii: np.ndarray | None = None, shapes: str = "projected",
+                    shape_segments: int | None = None) -> SubEditMaterial:
     """The material as stored: re-parameterised, with shapes made non-increasing and normalised.
 
     Albedo and range are the fitted profiles' own (sections 3.1-3.2). The shape on its knots
-    ``k alpha / n`` (section 3.3, docs/design.md section 2.8) is, by ``shapes``: ``projected`` (the
+    ``k alpha / m`` (``m`` = ``shape_segments``, a multiple of the fit's ``n``, default ``n``;
+    section 3.3, docs/design.md section 2.8) is, by ``shapes``: ``projected`` (the
     default) the continuous weighted least-squares fit of ``ln P`` over ``[0, alpha]``
     (:func:`project_shapes`); ``sampled`` the fitted profile sampled at the knots (before issue 15);
     ``lattice`` the fit over the stencil's distinct radii ``radii`` (mm; default the pixel lattice of
@@ -489,8 +532,13 @@ def stored_material(phat: np.ndarray, max_radius: float, pixel_pitch: float, *,
     """
     if shapes not in SHAPES:
         raise OptionError("shapes", shapes, f"expected one of {', '.join(SHAPES)}")
+    n = np.shape(phat)[-1] - 1
+    m = n if shape_segments is None else int(shape_segments)
+    if m < n or m % n:
+        raise OptionError("shape_segments", m, f"must be a multiple of the fit's {n} segments")
     mono = monotone_log_profiles(phat)
-    material = SubEditMaterial.from_log_profiles(mono, max_radius=max_radius, pixel_pitch=pixel_pitch)
+    material = SubEditMaterial.from_log_profiles(mono, max_radius=max_radius, pixel_pitch=pixel_pitch,
+                                                 shape_segments=m)
     if shapes == "sampled":
         return material.with_arrays(shape=profile.consistent_shape(material.shape))
     alpha = material.range.astype(np.float64)
@@ -515,46 +563,47 @@ _GAUSS_X, _GAUSS_W = (_GAUSS_X + 1.0) / 2.0, _GAUSS_W / 2.0  # from [-1, 1] to [
 
 def project_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, pixel_pitch: float,
                    sampled: np.ndarray) -> np.ndarray:
-    """Shapes ``(..., n + 1)`` whose log-linear interpolation on ``u_k = k / n`` best fits the log profiles.
+    """Shapes ``(..., m + 1)`` whose log-linear interpolation on ``u_k = k / m`` best fits the log profiles
+    ``(..., n + 1)``; ``m`` is the knot count of ``sampled`` (the shapes sampled there), a multiple of ``n``.
 
     Minimises ``int_0^alpha 2 pi r / h^2 P(r)^2 (ln P(r) - ln(C / alpha^2) - ln S(r / alpha))^2 dr``:
     to first order the squared Rd error of section 2.7 for a locally homogeneous sample, each
     lattice pixel standing for its area, and continuous in ``r``, so that the stored profile
     follows the fitted one between the lattice radii too, where the renderer's quadrature reads it
-    (section 5.4). Since ``alpha <= rs``, a shape segment ``[q alpha / n, (q + 1) alpha / n]``
+    (section 5.4). Since ``alpha / m <= rs / n``, a shape segment ``[q alpha / m, (q + 1) alpha / m]``
     holds at most one radial knot ``k rs / n`` inside; split there, both log profiles are linear
     on each part, which two Gauss-Legendre nodes integrate. The system, its pins and the kept
     albedo are :func:`_solve_shapes`'.
     """
     phat = np.asarray(phat, np.float64)
-    n = phat.shape[-1] - 1
+    n, m = phat.shape[-1] - 1, np.shape(sampled)[-1] - 1
     rows, alphas = phat.reshape(-1, n + 1), np.asarray(alpha, np.float64).reshape(-1)
-    priors = np.asarray(sampled, np.float64).reshape(-1, n + 1)
-    out = np.empty_like(rows)
+    priors = np.asarray(sampled, np.float64).reshape(-1, m + 1)
+    out = np.empty_like(priors)
     spacing = max_radius / n
-    # In blocks of SHAPE_BLOCK profiles: a block's 4 n nodes per profile then stay a few MB.
+    # In blocks of SHAPE_BLOCK profiles: a block's 4 m nodes per profile then stay a few MB.
     for start in range(0, len(rows), profile.SHAPE_BLOCK):
         block = slice(start, start + profile.SHAPE_BLOCK)
         a = alphas[block, None]
-        r0, r1 = a * profile.shape_knots(n)[:-1], a * profile.shape_knots(n)[1:]     # (B, n) shape segments
+        r0, r1 = a * profile.shape_knots(m)[:-1], a * profile.shape_knots(m)[1:]     # (B, m) shape segments
         split = np.minimum((np.floor(r0 / spacing) + 1.0) * spacing, r1)               # the radial knot inside
-        parts = np.stack([r0, split, split, r1], axis=-1).reshape(r0.shape + (2, 2))   # (B, n, part, end)
+        parts = np.stack([r0, split, split, r1], axis=-1).reshape(r0.shape + (2, 2))   # (B, m, part, end)
         lo, length = parts[..., :1], parts[..., 1:] - parts[..., :1]
-        r = (lo + length * _GAUSS_X).reshape(r0.shape + (-1,))                          # (B, n, 2 x 2 nodes)
+        r = (lo + length * _GAUSS_X).reshape(r0.shape + (-1,))                          # (B, m, 2 x 2 nodes)
         mass = 2.0 * np.pi * r * (length * _GAUSS_W).reshape(r.shape) / pixel_pitch**2
         w = (r - r0[..., None]) / (r1 - r0)[..., None]                                 # hat weight of knot q + 1
         log_p = profile.eval_log_profile(rows[block, None, None, :], r, max_radius)
         weight = mass * np.exp(2.0 * (log_p - rows[block].max(axis=-1)[:, None, None]))
         target = log_p - _log_offset(rows[block], alphas[block], max_radius)[:, None, None]
         lower, upper_w = weight * (1.0 - w), weight * w
-        diag = np.zeros((len(a), n + 1))
+        diag = np.zeros((len(a), m + 1))
         diag[:, :-1] += (lower * (1.0 - w)).sum(-1)
         diag[:, 1:] += (upper_w * w).sum(-1)
-        rhs = np.zeros((len(a), n + 1))
+        rhs = np.zeros((len(a), m + 1))
         rhs[:, :-1] += (lower * target).sum(-1)
         rhs[:, 1:] += (upper_w * target).sum(-1)
         out[block] = _solve_shapes(priors[block], diag, (lower * w).sum(-1), rhs)
-    return out.reshape(phat.shape)
+    return out.reshape(phat.shape[:-1] + (m + 1,))
 
 
 def project_shapes_on_radii(phat: np.ndarray, alpha: np.ndarray, max_radius: float, sampled: np.ndarray,
@@ -568,32 +617,32 @@ def project_shapes_on_radii(phat: np.ndarray, alpha: np.ndarray, max_radius: flo
     :data:`~subedit.model.profile.SHAPE_BLOCK` profiles.
     """
     phat = np.asarray(phat, np.float64)
-    n = phat.shape[-1] - 1
+    n, m = phat.shape[-1] - 1, np.shape(sampled)[-1] - 1
     rows, alphas = phat.reshape(-1, n + 1), np.asarray(alpha, np.float64).reshape(-1)
-    priors = np.asarray(sampled, np.float64).reshape(-1, n + 1)
+    priors = np.asarray(sampled, np.float64).reshape(-1, m + 1)
     rho, counts = np.unique(np.asarray(radii, np.float64), return_counts=True)
-    out = np.empty_like(rows)
+    out = np.empty_like(priors)
     for start in range(0, len(rows), profile.SHAPE_BLOCK):
         block = slice(start, start + profile.SHAPE_BLOCK)
         x, a = rows[block], alphas[block, None]
         log_p = profile.eval_log_profile(x[:, None, :], rho, max_radius)
-        pos = rho / a * n
-        k = np.clip(np.floor(pos), 0, n - 1).astype(np.int64)
+        pos = rho / a * m
+        k = np.clip(np.floor(pos), 0, m - 1).astype(np.int64)
         w = np.clip(pos - k, 0.0, 1.0)
-        inside = pos <= n * (1 + 1e-9)
+        inside = pos <= m * (1 + 1e-9)
         log_p = np.where(inside, log_p, 0.0)
         weight = np.where(inside, counts * np.exp(2.0 * (log_p - x.max(axis=-1, keepdims=True))), 0.0)
         target = log_p - _log_offset(x, alphas[block], max_radius)[:, None]
-        first = (np.arange(len(x))[:, None] * (n + 1) + k).ravel()
+        first = (np.arange(len(x))[:, None] * (m + 1) + k).ravel()
 
-        def add(index: np.ndarray, values: np.ndarray, size: int = len(x) * (n + 1)) -> np.ndarray:
-            return np.bincount(index, values.ravel(), minlength=size).reshape(-1, n + 1)
+        def add(index: np.ndarray, values: np.ndarray, size: int = len(x) * (m + 1)) -> np.ndarray:
+            return np.bincount(index, values.ravel(), minlength=size).reshape(-1, m + 1)
 
         diag = add(first, weight * (1.0 - w) ** 2) + add(first + 1, weight * w * w)
         rhs = add(first, weight * (1.0 - w) * target) + add(first + 1, weight * w * target)
-        upper = add(first, weight * w * (1.0 - w))[:, :n]
+        upper = add(first, weight * w * (1.0 - w))[:, :m]
         out[block] = _solve_shapes(priors[block], diag, upper, rhs)
-    return out.reshape(phat.shape)
+    return out.reshape(phat.shape[:-1] + (m + 1,))
 
 
 def _log_offset(phat: np.ndarray, alpha: np.ndarray, max_radius: float) -> np.ndarray:

@@ -17,8 +17,11 @@ from ..errors import InputError
 from ..model.material import CHANNELS
 from . import atomic, limits
 
-#: EXR header attributes that repeat the material's scalars inside the shape texture.
+#: EXR header attributes that repeat the material's scalars inside the shape texture: the fit's segments
+#: ``n``, the shape's own segments ``m`` (written only where ``m != n``: the texture then holds ``m + 1``
+#: knots; docs/design.md section 6.3) and ``rs``.
 SEGMENTS_ATTR = "subedit:segments"
+SHAPE_SEGMENTS_ATTR = "subedit:shapeSegments"
 MAX_RADIUS_ATTR = "subedit:maxRadius"
 
 #: EXR compression of the textures: zip (lossless) for the few-channel ones, where it is cheap.
@@ -157,13 +160,20 @@ def read_rgb(path: str | os.PathLike) -> np.ndarray:
     return select_channels(Path(path), pixels, names, list(CHANNELS))
 
 
-def write_shape(path: str | os.PathLike, shape: np.ndarray, max_radius: float, half: bool = False) -> Path:
-    """Write an ``(H, W, 3, n + 1)`` shape texture as ``3 (n + 1)`` named channels, knot-major."""
+def write_shape(path: str | os.PathLike, shape: np.ndarray, max_radius: float, half: bool = False,
+                segments: int | None = None) -> Path:
+    """Write an ``(H, W, 3, m + 1)`` shape texture as ``3 (m + 1)`` named channels, knot-major.
+
+    ``segments`` is the fit's ``n`` (default ``m``); where it differs from ``m`` the header records both.
+    """
     shape = np.asarray(shape, dtype=np.float32)
     h, w, _, knots = shape.shape
+    segments = knots - 1 if segments is None else int(segments)
     pixels = shape.transpose(0, 1, 3, 2).reshape(h, w, 3 * knots)
-    return write_exr(path, pixels, shape_channel_names(knots - 1), half=half,
-                     attributes={SEGMENTS_ATTR: knots - 1, MAX_RADIUS_ATTR: float(max_radius)},
+    attributes = {SEGMENTS_ATTR: segments, MAX_RADIUS_ATTR: float(max_radius)}
+    if segments != knots - 1:
+        attributes[SHAPE_SEGMENTS_ATTR] = knots - 1
+    return write_exr(path, pixels, shape_channel_names(knots - 1), half=half, attributes=attributes,
                      compression=SHAPE_COMPRESSION)
 
 
@@ -173,20 +183,31 @@ def shape_segments(names: list[str]) -> int | None:
     return max(knots) if knots else None
 
 
+def header_shape_segments(spec: oiio.ImageSpec) -> int | None:
+    """The shape segments ``m`` a shape texture's header records (``subedit:shapeSegments``, else
+    ``subedit:segments``), or None."""
+    for name in (SHAPE_SEGMENTS_ATTR, SEGMENTS_ATTR):
+        value = spec.getattribute(name)
+        if value is not None:
+            return int(value)
+    return None
+
+
 def read_shape(path: str | os.PathLike, segments: int | None = None) -> np.ndarray:
-    """Read a shape texture as ``(H, W, 3, n + 1)``; ``segments`` defaults to the file's header."""
+    """Read a shape texture as ``(H, W, 3, m + 1)``; ``segments`` (the shape's ``m``) defaults to the file's
+    header, else its channel names."""
     path = Path(path)
     pixels, names, spec = read_exr(path)
-    header = spec.getattribute(SEGMENTS_ATTR)
     if segments is None:
-        segments = int(header) if header is not None else shape_segments(names)
+        segments = header_shape_segments(spec)
+        segments = segments if segments is not None else shape_segments(names)
         if segments is None:
             raise InputError(f"{path}: not a shape texture (no sNN.R/G/B channels)")
     wanted = shape_channel_names(segments)
     if len(names) != len(wanted):
-        raise InputError(f"{path}: {len(names)} channels, but {segments} segments need {len(wanted)}")
+        raise InputError(f"{path}: {len(names)} channels, but a shape of {segments} segments needs {len(wanted)}")
     indices = channel_indices(path, names, wanted)
-    # Straight into the (H, W, 3, n + 1) layout, a colour channel at a time: its knots are evenly
+    # Straight into the (H, W, 3, m + 1) layout, a colour channel at a time: its knots are evenly
     # spaced among the file's channels, so each is one strided copy (two copies and a gather before).
     shape = np.empty((spec.height, spec.width, 3, segments + 1), np.float32)
     for c in range(3):

@@ -30,9 +30,11 @@ def texel_st(x: np.ndarray, y: np.ndarray, width: int, height: int) -> np.ndarra
 class SubEditMaterial:
     """Per-texel albedo ``C``, range ``alpha`` (mm) and shape ``S`` of a SubEdit material.
 
-    ``albedo`` and ``range`` are ``(H, W, 3)``, ``shape`` is ``(H, W, 3, segments + 1)``, all
-    float32. ``max_radius`` and ``pixel_pitch`` are in mm; ``scale`` multiplies all scattering
-    distances at render time; ``fit_error`` is (min, avg, max) relative error when fitted.
+    ``albedo`` and ``range`` are ``(H, W, 3)``, ``shape`` is ``(H, W, 3, m + 1)`` on its own ``m + 1``
+    knots ``k / m`` (:attr:`shape_segments`), all float32. ``max_radius`` and ``pixel_pitch`` are in mm;
+    ``scale`` multiplies all scattering distances at render time; ``fit_error`` is (min, avg, max)
+    relative error when fitted. ``segments`` is the fit's radial segments ``n`` (``subedit:segments``);
+    ``m`` is a multiple of it (docs/design.md section 2.8, storage), and 0 means ``n = m``.
     """
 
     albedo: np.ndarray
@@ -43,6 +45,7 @@ class SubEditMaterial:
     scale: float = 1.0
     ior: float = 1.0
     fit_error: tuple[float, float, float] | None = None
+    segments: int = 0
 
     def __post_init__(self) -> None:
         self.albedo = np.ascontiguousarray(self.albedo, dtype=np.float32)
@@ -52,13 +55,18 @@ class SubEditMaterial:
         if self.albedo.shape != (h, w, 3) or self.range.shape != (h, w, 3):
             raise InputError(f"albedo {self.albedo.shape} and range {self.range.shape} must both be (H, W, 3)")
         if self.shape.ndim != 4 or self.shape.shape[:3] != (h, w, 3) or self.shape.shape[3] < 2:
-            raise InputError(f"shape {self.shape.shape} must be (H, W, 3, segments + 1) with H, W = {h}, {w}")
+            raise InputError(f"shape {self.shape.shape} must be (H, W, 3, knots) with H, W = {h}, {w} and "
+                             "at least 2 knots")
         if not (self.max_radius > 0 and self.pixel_pitch > 0):
             raise InputError(f"maxRadius ({self.max_radius}) and pixelPitch ({self.pixel_pitch}) must be positive")
+        self.segments = int(self.segments) or self.shape_segments
+        if self.segments < 1 or self.shape_segments % self.segments:
+            raise InputError(f"the shape's {self.shape_segments} segments are not a multiple of the fit's "
+                             f"{self.segments} (subedit:segments)")
 
     @property
-    def segments(self) -> int:
-        """Number ``n`` of profile segments (the shape has ``n + 1`` knots)."""
+    def shape_segments(self) -> int:
+        """Number ``m`` of shape segments: the shape has ``m + 1`` knots ``k / m`` (``subedit:shapeSegments``)."""
         return self.shape.shape[-1] - 1
 
     @property
@@ -72,15 +80,21 @@ class SubEditMaterial:
         return self.albedo.shape[0]
 
     @classmethod
-    def from_log_profiles(cls, phat: np.ndarray, max_radius: float, pixel_pitch: float, **kwargs
-                          ) -> SubEditMaterial:
-        """Re-parameterise per-texel log profiles ``(H, W, 3, n + 1)`` (e.g. a fit) into a material."""
-        c, alpha, s = profile.log_profile_to_params(phat, max_radius)
-        return cls(albedo=c, range=alpha, shape=s, max_radius=max_radius, pixel_pitch=pixel_pitch, **kwargs)
+    def from_log_profiles(cls, phat: np.ndarray, max_radius: float, pixel_pitch: float,
+                          shape_segments: int | None = None, **kwargs) -> SubEditMaterial:
+        """Re-parameterise per-texel log profiles ``(H, W, 3, n + 1)`` (e.g. a fit) into a material whose
+        shape is sampled on ``shape_segments + 1`` knots (default ``n + 1``)."""
+        c, alpha, s = profile.log_profile_to_params(phat, max_radius, shape_segments=shape_segments)
+        return cls(albedo=c, range=alpha, shape=s, max_radius=max_radius, pixel_pitch=pixel_pitch,
+                   segments=np.shape(phat)[-1] - 1, **kwargs)
 
-    def log_profiles(self) -> np.ndarray:
-        """Per-texel log profiles ``(H, W, 3, n + 1)`` on the radial knots ``k maxRadius / n``."""
-        return profile.params_to_log_profile(self.albedo, self.range, self.shape, self.max_radius)
+    def log_profiles(self, segments: int | None = None) -> np.ndarray:
+        """Per-texel log profiles ``(H, W, 3, k + 1)`` on the radial knots ``j maxRadius / k``, ``k`` =
+        ``segments`` (default the shape's own ``m``, as fine as what is stored)."""
+        phat = profile.params_to_log_profile(self.albedo, self.range, self.shape, self.max_radius)
+        if segments is None or segments == self.shape_segments:
+            return phat
+        return profile.eval_log_profile(phat[..., None, :], profile.knots(self.max_radius, segments), self.max_radius)
 
     def with_arrays(self, **arrays: np.ndarray) -> SubEditMaterial:
         """A copy with some arrays replaced (edits return new materials; the base is never touched)."""

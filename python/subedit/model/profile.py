@@ -153,6 +153,18 @@ def shape_knots(segments: int) -> np.ndarray:
     return np.linspace(0.0, 1.0, segments + 1)
 
 
+def refine_shape(shape: np.ndarray, factor: int) -> np.ndarray:
+    """The same shape ``(..., m + 1)`` on ``factor m + 1`` knots: the new knots are its log-linear
+    interpolation, so the function (and its integral) is unchanged (docs/design.md section 3.3)."""
+    shape = np.asarray(shape, dtype=np.float64)
+    m = shape.shape[-1] - 1
+    if factor == 1:
+        return shape.copy()
+    with np.errstate(divide="ignore"):
+        log_s = _interp_last_axis(np.log(shape)[..., None, :], np.arange(factor * m + 1) / factor)
+    return np.exp(log_s)
+
+
 #: Shapes per block of :func:`shape_integral`: its dozen temporaries then stay within the CPU's
 #: caches (4096 x 25 float64 is 0.8 MB each) instead of streaming through memory.
 SHAPE_BLOCK = 4096
@@ -288,18 +300,19 @@ def consistent_shape(shape: np.ndarray) -> np.ndarray:
     return normalize_shape(np.maximum(monotonize_shape(relative), SHAPE_FLOOR))
 
 
-def log_profile_to_params(phat: np.ndarray, max_radius: float, eps: float = RANGE_EPS
-                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def log_profile_to_params(phat: np.ndarray, max_radius: float, eps: float = RANGE_EPS,
+                          shape_segments: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Re-parameterise log profiles ``(..., n+1)`` as albedo ``C``, range ``alpha`` (mm) and shape ``S``.
 
-    ``S_k = alpha^2 P(alpha u_k) / C`` sampled on the shape knots, then renormalised under its
-    own log-linear interpolation so that ``2 pi int S u du = 1`` holds exactly.
+    ``S_k = alpha^2 P(alpha u_k) / C`` sampled on the shape knots ``u_k = k / m`` (``m`` =
+    ``shape_segments``, default ``n``), then renormalised under its own log-linear interpolation so
+    that ``2 pi int S u du = 1`` holds exactly.
     """
     phat = np.asarray(phat, dtype=np.float64)
     n = phat.shape[-1] - 1
     c = albedo(phat, max_radius)
     alpha = scattering_range(phat, max_radius, eps)
-    u = shape_knots(n)
+    u = shape_knots(n if shape_segments is None else shape_segments)
     log_p = eval_log_profile(phat[..., None, :], alpha[..., None] * u, max_radius)
     log_s = log_p + 2.0 * np.log(alpha)[..., None] - np.log(c)[..., None]
     return c, alpha, normalize_shape(np.exp(log_s))

@@ -108,9 +108,9 @@ class Looks:
 @wp.struct
 class Profiles:
     """One profile per point, from its material's nearest texel, with the material's ``scale`` folded in:
-    ``log_norm`` ln(C / a^2) and ``inv_alpha`` 1 / a per channel (a = scale alpha, mm), ``segments`` n,
-    ``base`` the index in ``log_shape`` (all materials' ln S knots, channel-major per texel) of the
-    point's first knot."""
+    ``log_norm`` ln(C / a^2) and ``inv_alpha`` 1 / a per channel (a = scale alpha, mm), ``segments`` the shape's
+    own segments m (knots ``k / m``; ``SubEditMaterial.shape_segments``), ``base`` the index in ``log_shape``
+    (all materials' ln S knots, channel-major per texel) of the point's first knot."""
 
     log_norm: wp.array(dtype=wp.vec3)
     inv_alpha: wp.array(dtype=wp.vec3)

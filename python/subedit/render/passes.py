@@ -375,7 +375,7 @@ class DeviceScene:
                                     for m in materials]).astype(np.float32)
         w = np.array([m.width for m in materials], np.int32)
         h = np.array([m.height for m in materials], np.int32)
-        n = np.array([m.segments for m in materials], np.int32)
+        n = np.array([m.shape_segments for m in materials], np.int32)  # each shape's own knots
         tex_off = np.concatenate([[0], np.cumsum(w * h)[:-1]]).astype(np.int32)
         shape_off = np.concatenate([[0], np.cumsum(w * h * 3 * (n + 1))[:-1]]).astype(np.int32)
         count = len(points)

@@ -32,6 +32,7 @@ from .tokens import (  # SubEditMaterialAPI's property names; other modules impo
     SCALE,
     SEGMENTS,
     SHAPE,
+    SHAPE_SEGMENTS,
 )
 
 TEXTURES = (ALBEDO, RANGE, SHAPE)
@@ -124,6 +125,8 @@ def author_material(stage: Usd.Stage, path: str | Sdf.Path, material: SubEditMat
             attr.Set(Sdf.AssetPath(assets[name]))
             attr.SetColorSpace(spaces[name])
     prim.GetAttribute(SEGMENTS).Set(material.segments)
+    if material.shape_segments != material.segments:  # the fallback 0 reads as segments: layers stay as before
+        prim.GetAttribute(SHAPE_SEGMENTS).Set(material.shape_segments)
     prim.GetAttribute(MAX_RADIUS).Set(float(material.max_radius))
     prim.GetAttribute(PIXEL_PITCH).Set(float(material.pixel_pitch))
     prim.GetAttribute(SCALE).Set(float(material.scale))
@@ -150,7 +153,8 @@ def texture_writers(material: SubEditMaterial, folder: str | os.PathLike, name: 
     writers = {
         ALBEDO: lambda: textures.write_rgb(paths[ALBEDO], material.albedo, half=half),
         RANGE: lambda: textures.write_rgb(paths[RANGE], material.range, half=half),
-        SHAPE: lambda: textures.write_shape(paths[SHAPE], material.shape, material.max_radius, half=half),
+        SHAPE: lambda: textures.write_shape(paths[SHAPE], material.shape, material.max_radius, half=half,
+                                            segments=material.segments),
     }
     if error_map is not None:
         writers[FIT_ERROR_MAP] = lambda: textures.write_exr(paths[FIT_ERROR_MAP],
@@ -266,6 +270,14 @@ def _scalar(prim: Usd.Prim, name: str, time: Usd.TimeCode = DEFAULT_TIME):
     return value
 
 
+def shape_segments(prim: Usd.Prim, time: Usd.TimeCode = DEFAULT_TIME) -> tuple[int, int]:
+    """The fit's segments ``n`` and the shape texture's ``m`` (``subedit:shapeSegments``, its fallback 0
+    meaning ``n``) of a material prim, as authored (not checked)."""
+    n = int(_scalar(prim, SEGMENTS, time))
+    value = prim.GetAttribute(SHAPE_SEGMENTS).Get(time)
+    return n, int(value) if value else n
+
+
 def texture_color_space(prim: Usd.Prim, name: str, config: colour.ColourConfig) -> str:
     """The config's name for the colour space authored on texture attribute ``name`` (aliases and
     roles accepted), or the name of its role when none is authored; :class:`InputError` if unknown."""
@@ -292,13 +304,13 @@ def read_material(prim: Usd.Prim, config: colour.ColourConfig | None = None,
         raise InputError(f"{prim.GetPath()}: no {MATERIAL_API} applied")
     config = config if config is not None else stage_colour_config(prim.GetStage())
     spaces = {key: texture_color_space(prim, key, config) for key in (ALBEDO, RANGE, SHAPE)}
-    segments = int(_scalar(prim, SEGMENTS, time))
+    segments, knots = shape_segments(prim, time)
     albedo = textures.read_rgb(resolved_asset(prim, ALBEDO, time))
     linear = config.role(colour.SCENE_LINEAR)
     if not config.same_space(spaces[ALBEDO], linear):
         albedo = config.convert(albedo, spaces[ALBEDO], linear)
     rng = textures.read_rgb(resolved_asset(prim, RANGE, time))
-    shape = textures.read_shape(resolved_asset(prim, SHAPE, time), segments)
+    shape = textures.read_shape(resolved_asset(prim, SHAPE, time), knots)
     if not albedo.shape == rng.shape == shape.shape[:3]:
         raise InputError(f"{prim.GetPath()}: texture sizes disagree (albedo {albedo.shape[1]}x{albedo.shape[0]}, "
                          f"range {rng.shape[1]}x{rng.shape[0]}, shape {shape.shape[1]}x{shape.shape[0]})")
@@ -308,7 +320,7 @@ def read_material(prim: Usd.Prim, config: colour.ColourConfig | None = None,
             albedo=albedo, range=rng, shape=shape,
             max_radius=float(_scalar(prim, MAX_RADIUS, time)), pixel_pitch=float(_scalar(prim, PIXEL_PITCH, time)),
             scale=float(_scalar(prim, SCALE, time)), ior=float(_scalar(prim, IOR, time)),
-            fit_error=tuple(float(e) for e in fit) if fit is not None else None)
+            fit_error=tuple(float(e) for e in fit) if fit is not None else None, segments=segments)
     except InputError as exc:
         if str(exc).startswith(str(prim.GetPath())):
             raise

@@ -47,11 +47,15 @@ ALBEDO = "subedit:albedo"
 #: RGB EXR of the scattering range alpha per texel in millimetres, the largest radius where the profile stays above
 #: 1e-4 of its peak (colour space data).
 RANGE = "subedit:range"
-#: EXR of the normalised profile shape S(u) on segments+1 uniform knots in u per texel and channel, named channels
-#: s00.R ... sNN.B (colour space data).
+#: EXR of the normalised profile shape S(u) on shapeSegments+1 uniform knots in u per texel and channel (segments+1
+#: unless shapeSegments is set), named channels s00.R ... sNN.B (colour space data).
 SHAPE = "subedit:shape"
-#: Number n of piecewise-linear segments of the log profile; the shape texture holds n+1 knots per channel.
+#: Number n of piecewise-linear segments of the fitted log profile; the shape texture holds n+1 knots per channel
+#: unless shapeSegments says otherwise.
 SEGMENTS = "subedit:segments"
+#: Number m of segments of the stored shape, a multiple of segments (m+1 knots k/m per channel); 0, the fallback,
+#: means m = segments.
+SHAPE_SEGMENTS = "subedit:shapeSegments"
 #: Maximum scattering radius rs of the fitted profiles in millimetres; the profile knots lie at k rs / n.
 MAX_RADIUS = "subedit:maxRadius"
 #: Distance between neighbouring texels of the measured sample in millimetres.
@@ -95,9 +99,11 @@ SPATIAL_SIGMA = "subedit:spatialSigma"
 TARGET = "subedit:target"
 #: Per-channel offset added to the albedo or range (range in mm), blended in by the selection.
 OFFSET = "subedit:offset"
-#: Per-knot multiplier on the shape (segments + 1 values), applied before monotonising and renormalising.
+#: Per-knot multiplier on the shape (one value per shape knot: shapeSegments + 1, or segments + 1 where that is 0),
+#: applied before monotonising and renormalising.
 KNOT_SCALE = "subedit:knotScale"
-#: Per-knot offset added to the shape (segments + 1 values), applied before monotonising and renormalising.
+#: Per-knot offset added to the shape (one value per shape knot: shapeSegments + 1, or segments + 1 where that is 0),
+#: applied before monotonising and renormalising.
 KNOT_OFFSET = "subedit:knotOffset"
 
 # Properties of SubEditPaintOp
@@ -138,7 +144,8 @@ TARGETS = "subedit:targets"
 #: Every property of each class, inherited ones first, in schema order.
 PROPERTIES = {
     MATERIAL_API: (
-        ALBEDO, RANGE, SHAPE, SEGMENTS, MAX_RADIUS, PIXEL_PITCH, SCALE, IOR, FIT_ERROR, FIT_ERROR_MAP, EDITS,
+        ALBEDO, RANGE, SHAPE, SEGMENTS, SHAPE_SEGMENTS, MAX_RADIUS, PIXEL_PITCH, SCALE, IOR, FIT_ERROR, FIT_ERROR_MAP,
+        EDITS,
     ),
     OP_BASE: (ENABLED, STRENGTH, MASK, SCRIBBLE_POINTS, SCRIBBLE_VALUES, SELECT_SIGMA, SPATIAL_SIGMA),
     ADJUST_OP: (
@@ -168,7 +175,7 @@ ALLOWED_TOKENS = {
 
 #: The fallback of each property of a class that has one (what an unauthored attribute reads).
 FALLBACKS = {
-    MATERIAL_API: {SEGMENTS: 24, SCALE: 1.0, IOR: 1.0},
+    MATERIAL_API: {SEGMENTS: 24, SHAPE_SEGMENTS: 0, SCALE: 1.0, IOR: 1.0},
     OP_BASE: {ENABLED: True, STRENGTH: 1.0},
     ADJUST_OP: {ENABLED: True, STRENGTH: 1.0, TARGET: "albedo", SCALE: (1.0, 1.0, 1.0), OFFSET: (0.0, 0.0, 0.0)},
     PAINT_OP: {ENABLED: True, STRENGTH: 1.0, SOURCE: "constant", WEIGHT: 1.0, CHANNELS: ("albedo", "range", "shape")},

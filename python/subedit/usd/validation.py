@@ -41,6 +41,7 @@ from .tokens import (
     SCRIBBLE_VALUES,
     SEGMENTS,
     SHAPE,
+    SHAPE_SEGMENTS,
 )
 
 KEYWORD = "SubEditValidators"
@@ -174,7 +175,8 @@ def _positive(prim: Usd.Prim, name: str, required: bool) -> list:
 
 
 def check_material_parameters(prim: Usd.Prim, time_range=None) -> list:
-    """Scalars of SubEditMaterialAPI: positive radius, pitch, scale, ior, segments; finite fit error."""
+    """Scalars of SubEditMaterialAPI: positive radius, pitch, scale, ior, segments; shape segments 0 or a
+    multiple of segments; finite fit error."""
     if not has_material_api(prim):
         return []
     errors = []
@@ -182,6 +184,10 @@ def check_material_parameters(prim: Usd.Prim, time_range=None) -> list:
         errors += _positive(prim, name, required=True)
     for name in (SCALE, IOR, SEGMENTS):
         errors += _positive(prim, name, required=False)
+    n, m = prim.GetAttribute(SEGMENTS).Get(), prim.GetAttribute(SHAPE_SEGMENTS).Get()
+    if m and n and n > 0 and (m < 0 or m % n):
+        errors.append(_error("ShapeSegmentsMismatch", prim, f"{prim.GetPath()}.{SHAPE_SEGMENTS} = {m} is not a "
+                             f"multiple of {SEGMENTS} = {n} (0 means the same)", SHAPE_SEGMENTS))
     fit = prim.GetAttribute(FIT_ERROR).Get()
     if fit is not None and not all(math.isfinite(e) and e >= 0 for e in fit):
         errors.append(_error("BadFitError", prim,
@@ -220,11 +226,14 @@ def _value_problems(prim: Usd.Prim, name: str, data: np.ndarray, what: str, stri
 
 
 def check_material_textures(prim: Usd.Prim, time_range=None) -> list:
-    """The three textures exist, read, have the right channels for ``segments``, agree in size, hold sane values."""
+    """The three textures exist, read, have the right channels for the shape's segments (``shapeSegments``,
+    else ``segments``), agree in size, hold sane values."""
     if not has_material_api(prim):
         return []
     errors: list = []
-    segments = prim.GetAttribute(SEGMENTS).Get()
+    fit_segments = prim.GetAttribute(SEGMENTS).Get()
+    authored = prim.GetAttribute(SHAPE_SEGMENTS).Get()
+    segments, knots_attr = (authored, SHAPE_SEGMENTS) if authored else (fit_segments, SEGMENTS)
     albedo = _load_texture(prim, ALBEDO, textures.read_rgb, errors)
     rng = _load_texture(prim, RANGE, textures.read_rgb, errors)
     shape_file = _load_texture(prim, SHAPE, textures.read_exr, errors)
@@ -232,15 +241,19 @@ def check_material_textures(prim: Usd.Prim, time_range=None) -> list:
     if shape_file is not None:
         pixels, names, spec = shape_file
         found = textures.shape_segments(names)
-        header = spec.getattribute(textures.SEGMENTS_ATTR)
+        header = textures.header_shape_segments(spec)
+        header_n = spec.getattribute(textures.SEGMENTS_ATTR)
         if found is None or len(names) != 3 * (segments + 1) or found != segments:
             errors.append(_error("ShapeChannelMismatch", prim,
                                  f"{prim.GetPath()}.{SHAPE}: {len(names)} channels"
                                  f"{f' (knots up to s{found:02d})' if found is not None else ''}, but "
-                                 f"{SEGMENTS} = {segments} needs {3 * (segments + 1)}", SHAPE))
-        elif header is not None and int(header) != segments:
+                                 f"{knots_attr} = {segments} needs {3 * (segments + 1)}", SHAPE))
+        elif header is not None and header != segments:
             errors.append(_error("ShapeChannelMismatch", prim, f"{prim.GetPath()}.{SHAPE}: header says "
-                                 f"{header} segments, {SEGMENTS} = {segments}", SHAPE))
+                                 f"{header} shape segments, {knots_attr} = {segments}", SHAPE))
+        elif header_n is not None and int(header_n) != fit_segments:
+            errors.append(_error("ShapeChannelMismatch", prim, f"{prim.GetPath()}.{SHAPE}: header says "
+                                 f"{header_n} segments, {SEGMENTS} = {fit_segments}", SHAPE))
         else:
             shape = pixels
         radius = spec.getattribute(textures.MAX_RADIUS_ATTR)

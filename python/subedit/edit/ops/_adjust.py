@@ -22,7 +22,7 @@ def _knot_array(value, name: str, segments: int) -> np.ndarray:
     n1 = segments + 1
     if array.shape not in ((n1,), (3, n1)):
         raise InputError(f"{name} has shape {array.shape}; expected ({n1},) or (3, {n1}): "
-                         f"one value per knot (segments + 1 = {n1})")
+                         f"one value per shape knot ({n1})")
     if not np.all(np.isfinite(array)):
         raise InputError(f"{name} has non-finite values")
     return array
@@ -48,7 +48,7 @@ def adjust(material: SubEditMaterial, mask: np.ndarray | None, target: str,
         if np.any(scale != 1.0) or np.any(offset != 0.0):
             raise InputError("adjust: scale and offset apply to albedo and range; "
                              "give knot_scale and knot_offset for the shape")
-        n = material.segments
+        n = material.shape_segments  # one value per knot of the shape itself
         ks = np.ones(n + 1) if knot_scale is None else _knot_array(knot_scale, "knot_scale", n)
         ko = np.zeros(n + 1) if knot_offset is None else _knot_array(knot_offset, "knot_offset", n)
         s = material.shape.astype(np.float64)

@@ -38,26 +38,30 @@ def _nearest_indices(size: int, source_size: int) -> np.ndarray:
 def conform_material(other: SubEditMaterial, like: SubEditMaterial) -> SubEditMaterial:
     """``other`` on ``like``'s texel grid, for use as a per-texel source.
 
-    The segments must match (a shape is sampled on ``n + 1`` knots; resampling it would change
-    its consistency). A different size is resampled by the nearest texel in texture space
-    (``st`` to ``st``: the pattern stretches to cover, the pixel pitch is not considered), so every
-    texel gets one of ``other``'s profiles unmixed. ``(C, alpha, S)`` do not depend on either
-    material's ``maxRadius`` (the radius each was fitted to), so they are kept as they are, ranges
-    beyond the target's ``maxRadius`` included. The result carries ``like``'s scalars (radius,
-    pitch, scale, ior).
+    A source shape on fewer knots is refined onto ``like``'s when its knots are among theirs
+    (:func:`~subedit.model.profile.refine_shape`: the same function on more knots); any other knot
+    count is refused (resampling would change the profile and its consistency). A different size is
+    resampled by the nearest texel in texture space (``st`` to ``st``: the pattern stretches to cover,
+    the pixel pitch is not considered), so every texel gets one of ``other``'s profiles unmixed.
+    ``(C, alpha, S)`` do not depend on either material's ``maxRadius`` (the radius each was fitted
+    to), so they are kept as they are, ranges beyond the target's ``maxRadius`` included. The result
+    carries ``like``'s scalars (radius, pitch, scale, ior, segments).
     """
     if not isinstance(other, SubEditMaterial):
         raise InputError(f"a material source must be a SubEditMaterial, got {type(other).__name__}")
-    if other.segments != like.segments:
-        raise InputError(f"source material has {other.segments} segments, the edited material {like.segments}")
+    if like.shape_segments % other.shape_segments:
+        raise InputError(f"source material's shape has {other.shape_segments + 1} knots, the edited material's "
+                         f"{like.shape_segments + 1}: the source's knots must be a subset of the edited material's")
     c, alpha, s = other.albedo, other.range, other.shape
+    if other.shape_segments != like.shape_segments:
+        s = profile.refine_shape(s, like.shape_segments // other.shape_segments)
     if (other.height, other.width) != (like.height, like.width):
         ys = _nearest_indices(like.height, other.height)[:, None]
         xs = _nearest_indices(like.width, other.width)[None, :]
         c, alpha, s = c[ys, xs], alpha[ys, xs], s[ys, xs]
     return SubEditMaterial(albedo=np.array(c), range=np.array(alpha), shape=np.array(s),
                            max_radius=float(like.max_radius), pixel_pitch=like.pixel_pitch, scale=like.scale,
-                           ior=like.ior)
+                           ior=like.ior, segments=like.segments)
 
 
 def point_source(material: SubEditMaterial, x: int, y: int) -> dict[str, np.ndarray]:
@@ -94,7 +98,7 @@ def _paint_source(material: SubEditMaterial, channel: str, value) -> np.ndarray:
     if isinstance(value, SubEditMaterial):
         return getattr(conform_material(value, material), channel).astype(np.float64)
     array = np.asarray(value, dtype=np.float64)
-    h, w, n1 = material.height, material.width, material.segments + 1
+    h, w, n1 = material.height, material.width, material.shape_segments + 1
     allowed = {"albedo": ((), (3,), (h, w, 3)), "range": ((), (3,), (h, w, 3)),
                "shape": ((3, n1), (h, w, 3, n1))}[channel]
     if array.shape not in allowed:
@@ -113,7 +117,7 @@ def paint(material: SubEditMaterial, mask: np.ndarray | None, source_albedo=None
           strength: float = 1.0, *, conserve_energy: bool = False) -> SubEditMaterial:
     """Material painting: ``kappa' = w kappa_src + (1 - w) kappa_dst``, ``w = weight m``, per channel.
 
-    A source is a constant profile (albedo and range ``(3,)`` or one number, shape ``(3, n + 1)``),
+    A source is a constant profile (albedo and range ``(3,)`` or one number, shape ``(3, m + 1)``, the shape's knots),
     per-texel arrays of this material's size, or a material (:func:`material_source`), conformed
     to this one. Only the channels in ``channels`` are painted; other sources are ignored (so
     ``**material_source(other)`` with ``channels=("range", "shape")`` keeps the albedo). Shapes
@@ -136,9 +140,9 @@ def paint(material: SubEditMaterial, mask: np.ndarray | None, source_albedo=None
 
 
 def _constant_source(params: OpParams, material: SubEditMaterial) -> dict:
-    """The op's own albedo, range and shape (``n + 1`` knots shared by the channels, or ``3 (n + 1)``)."""
+    """The op's own albedo, range and shape (``m + 1`` shape knots shared by the channels, or ``3 (m + 1)``)."""
     shape = params.array(SHAPE)
-    n1 = material.segments + 1
+    n1 = material.shape_segments + 1
     if shape is not None:
         if shape.size == n1:
             shape = np.broadcast_to(shape, (3, n1))
@@ -146,7 +150,7 @@ def _constant_source(params: OpParams, material: SubEditMaterial) -> dict:
             shape = shape.reshape(3, n1)
         else:
             raise InputError(f"{params.prim.GetPath()}: {SHAPE} has {shape.size} values; "
-                             f"need {n1} or {3 * n1} (segments + 1 per channel)")
+                             f"need {n1} or {3 * n1} (one per shape knot and channel)")
     return {"source_albedo": params.array(ALBEDO), "source_range": params.array(RANGE), "source_shape": shape}
 
 
