@@ -243,7 +243,9 @@ def check_material_textures(prim: Usd.Prim, time_range=None) -> list:
         found = textures.shape_segments(names)
         header = textures.header_shape_segments(spec)
         header_n = spec.getattribute(textures.SEGMENTS_ATTR)
-        if found is None or len(names) != 3 * (segments + 1) or found != segments:
+        if authored and fit_segments and (authored < 0 or authored % fit_segments):
+            pass  # an inconsistent shapeSegments is MaterialParameters' one finding, not a second one here
+        elif found is None or len(names) != 3 * (segments + 1) or found != segments:
             errors.append(_error("ShapeChannelMismatch", prim,
                                  f"{prim.GetPath()}.{SHAPE}: {len(names)} channels"
                                  f"{f' (knots up to s{found:02d})' if found is not None else ''}, but "
