@@ -18,8 +18,9 @@ Sub-commands (each prints tables, writes ``NAME.json`` and charts into ``--out``
   ``benchmarks/fitbench/stages.py``, issue 16); ``--kernels`` also profiles one fit by Warp kernel
   (launches, the sum of their walls) with the PCG iterations of every solve.
 * ``storage``: in-model captures with log-normal noise, fitted once per way of storing the shapes
-  (sampled, projected, lattice): the fitted profiles' error against each stored material's, and
-  the host time of the storage (issue 15; docs/design.md section 2.8).
+  (sampled, projected, lattice on the fit's n + 1 knots; projected on 2n + 1 and 4n + 1; the default,
+  which chooses m): the fitted profiles' error against each stored material's, and the host time of
+  the storage (issue 15; docs/design.md section 2.8).
 * ``all``: everything at the given scale (not ``stages`` or ``storage``).
 
 Examples (the defaults, scale 1.0 and 4000 photons, are sized for a GPU)::

@@ -3,14 +3,17 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 from pxr import Sdf, Usd, UsdGeom
+from subedit import capture
 from subedit.edit import hallucinate, ops, selection
 from subedit.errors import InputError
 from subedit.export import burley, layer
 from subedit.io import textures
-from subedit.model import profile
+from subedit.model import analytic, profile
 from subedit.model.material import SubEditMaterial, texel_st
 from subedit.render import passes
 from subedit.render.points import ShadingPoints, shading_points
@@ -176,3 +179,23 @@ def test_validation_accepts_m_and_rejects_an_inconsistent_knot_count(fine_layer)
     stage = stage_io.open_stage(fine_layer)
     with pytest.raises(InputError, match="147 channels, but a shape of 30 segments needs 93"):
         material_io.read_material(stage.GetPrimAtPath("/Wax"))
+
+
+def test_fit_command_records_the_shape_segments(tmp_path):
+    """`subedit fit --shape-refinement 2` stores m = 2n (JSON, layer, shape header) and the layer checks clean;
+    an out-of-range refinement is one line and exit 2."""
+    truth = analytic.demo_material(width=10, height=8, seed=5, segments=6)
+    capture.generate_capture(truth, tmp_path / "cap", noise=capture.NoiseModel(lognormal_sigma=0.01), seed=1)
+    out = tmp_path / "fit.usda"
+    result = run_subedit("fit", tmp_path / "cap", "-o", out, "--segments", "6", "--forward", "centre",
+                         "--weights", "uniform", "--shape-refinement", "2", "--json")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    assert summary["shape_segments"] == 12 and list(summary["shape_errors"]) == ["12"]
+    stage = stage_io.open_stage(out)
+    prim = stage.GetPrimAtPath(stage.GetDefaultPrim().GetPath())
+    assert (prim.GetAttribute("subedit:segments").Get(), prim.GetAttribute("subedit:shapeSegments").Get()) == (6, 12)
+    assert run_subedit("check", out).returncode == 0
+    bad = run_subedit("fit", tmp_path / "cap", "-o", tmp_path / "bad.usda", "--shape-refinement", "9")
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+    assert "--shape-refinement" in bad.stderr

@@ -201,7 +201,7 @@ def crop(ctx: Context, source: Capture, fraction: float) -> Capture:
 
 
 def subedit_bytes(width: int, height: int, segments: int) -> int:
-    """Albedo, range and shape textures in float32: ``W H 3 (2 + n + 1) 4`` bytes."""
+    """Albedo, range and shape textures in float32: ``W H 3 (2 + m + 1) 4`` bytes (``m`` the shape's segments)."""
     return width * height * 3 * (2 + segments + 1) * 4
 
 
@@ -210,7 +210,7 @@ def write_material(material: SubEditMaterial, error_map: np.ndarray, folder: Pat
     start = time.perf_counter()
     textures.write_rgb(folder / "albedo.exr", material.albedo)
     textures.write_rgb(folder / "range.exr", material.range)
-    textures.write_shape(folder / "shape.exr", material.shape, material.max_radius)
+    textures.write_shape(folder / "shape.exr", material.shape, material.max_radius, segments=material.segments)
     textures.write_exr(folder / "fitError.exr", error_map[..., None], ["Y"])
     return time.perf_counter() - start
 
@@ -264,7 +264,8 @@ def fit_capture(ctx: Context, cap: Capture, segments: int = 24, lam: float = 0.0
     written = write_material(result.material, result.error_map, ctx.folder(f"{cap.folder.stem}-n{segments}.fit"))
     floor = noise_floor(tensor, cap.photons) if cap.photons else None
     run = FitRun(cap, result, ingest_seconds, post, written, int(tensor.rd.nbytes),
-                 subedit_bytes(cap.width, cap.height, segments), floor, albedo_against_energy(tensor, result))
+                 subedit_bytes(cap.width, cap.height, result.material.shape_segments), floor,
+                 albedo_against_energy(tensor, result))
     ctx.fits[key] = run
     return run
 

@@ -49,14 +49,19 @@ ACCURACY_HEADERS = ("material", "before model avg", "before stored avg", "before
 
 def storage_row(sampled: FitRun, projected: FitRun) -> list:
     """Issue 15's storage before/after on one fit: the fitted profiles' error, then the stored material's
-    with sampled shapes (before) and projected ones (the default, after), min/avg/max, and their ratios."""
-    model = projected.result.model_error
-    return [projected.capture.name, model, sampled.result.error, projected.result.error,
-            sampled.result.error[1] / model[1], projected.result.error[1] / model[1], projected.noise_floor]
+    with shapes sampled on the fit's n + 1 knots (before issue 15), projected onto them (before the shape
+    knots were chosen: the default fit's first try, ``shape_errors[n]``) and the default (projected onto
+    the m chosen), with their ratios to the model error."""
+    r = projected.result
+    model, n = r.model_error, r.material.segments
+    on_n = r.shape_errors.get(n, float("nan"))
+    return [projected.capture.name, model, sampled.result.error, on_n, r.error, r.material.shape_segments,
+            sampled.result.error[1] / model[1], on_n / model[1], r.error[1] / model[1], projected.noise_floor]
 
 
-STORAGE_HEADERS = ("material", "model min/avg/max", "stored sampled (before)", "stored projected (after)",
-                   "before stored/model", "after stored/model", "MC floor")
+STORAGE_HEADERS = ("material", "model min/avg/max", "stored sampled on n (before)", "projected on n avg",
+                   "stored default (after)", "m chosen", "sampled/model", "projected on n/model", "after/model",
+                   "MC floor")
 
 
 def table1_record(run: FitRun) -> dict:
@@ -75,7 +80,7 @@ def run_table1(ctx: Context, materials: Sequence[str], scale: float, photons: in
     captures = [simulate(ctx, name, scale, photons) for name in materials]
     runs = [fit_capture(ctx, cap, segments) for cap in captures]
     paper_runs = [fit_capture(ctx, cap, segments, **PAPER_FIT) for cap in captures]
-    sampled_runs = [fit_capture(ctx, cap, segments, shapes="sampled") for cap in captures]
+    sampled_runs = [fit_capture(ctx, cap, segments, shapes="sampled", shape_refinement=1) for cap in captures]
     groups = [("paper samples (procedural stand-ins)", [r for r in runs if r.capture.name not in SYNTHETIC_MATERIALS]),
               ("synthetic experiments (paper section 4.3, Figure 5)",
                [r for r in runs if r.capture.name in SYNTHETIC_MATERIALS])]
@@ -88,8 +93,8 @@ def run_table1(ctx: Context, materials: Sequence[str], scale: float, photons: in
              f"solve = device set-up (upload, factor, initial estimate) + PCG on {ctx.device_name}; prep = host "
              "logs, weights and stencil tables;",
              "post = tails, filling, re-parameterisation and error evaluation; write = EXR textures + error map.",
-             f"raw MB: the stencil tensor's rd array (float32 m K 3); SubEdit MB: W H 3 (2 + n + 1) 4 bytes "
-             f"(n = {segments}); MB = 1e6 bytes."]
+             f"raw MB: the stencil tensor's rd array (float32 m K 3); SubEdit MB: W H 3 (2 + m + 1) 4 bytes "
+             f"(m the stored shape's segments, n = {segments} or a multiple); MB = 1e6 bytes."]
     for title, members in groups:
         if members:
             print_table(f"Table 1 (ours), {title}, scale {scale:g}", TABLE1_HEADERS,
@@ -99,8 +104,9 @@ def run_table1(ctx: Context, materials: Sequence[str], scale: float, photons: in
     print_table(f"Fit accuracy (issue 15), {photons} photons per beam: before = centre samples and log least "
                 f"squares (the paper's fit); after = the defaults", ACCURACY_HEADERS,
                 [accuracy_row(b, a) for b, a in zip(paper_runs, runs, strict=True)])
-    print_table(f"Storage (issue 15), {photons} photons per beam, the default fit: shapes sampled at the shape "
-                f"knots (before) and projected onto them (after, docs/design.md section 2.8)", STORAGE_HEADERS,
+    print_table(f"Storage (issue 15), {photons} photons per beam, the default fit: shapes sampled at the fit's "
+                f"n + 1 knots (before), projected onto them, and projected onto the m + 1 chosen (m = n, 2n or "
+                f"4n, the default; docs/design.md section 2.8)", STORAGE_HEADERS,
                 [storage_row(s, p) for s, p in zip(sampled_runs, runs, strict=True)])
     paper_rows = [[name, size, err, t] for name, (size, err, t) in PAPER_TABLE1.items()]
     print_table("Table 1 of the paper (Song et al. 2009), for reference", ("material", "resolution",
