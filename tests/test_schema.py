@@ -22,6 +22,7 @@ MATERIAL_PROPERTIES = {
     "subedit:range": ("asset", None, Sdf.VariabilityVarying),
     "subedit:shape": ("asset", None, Sdf.VariabilityVarying),
     "subedit:segments": ("int", 24, Sdf.VariabilityUniform),
+    "subedit:shapeSegments": ("int", 0, Sdf.VariabilityUniform),
     "subedit:maxRadius": ("float", None, Sdf.VariabilityUniform),
     "subedit:pixelPitch": ("float", None, Sdf.VariabilityUniform),
     "subedit:scale": ("float", 1.0, Sdf.VariabilityVarying),

@@ -105,7 +105,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     paint.add_argument("--source", choices=ALLOWED_TOKENS[PAINT_OP][SOURCE], default=FALLBACKS[PAINT_OP][SOURCE])
     paint.add_argument("--albedo", type=floats(3))
     paint.add_argument("--range", type=floats(3), help="R,G,B range in mm")
-    paint.add_argument("--shape", type=floats(), help="segments+1 knots (shared) or 3(segments+1)")
+    paint.add_argument("--shape", type=floats(), help="one value per shape knot (shared) or 3 per knot "
+                       "(shapeSegments+1 knots, segments+1 where unset)")
     paint.add_argument("--source-point", type=ints(2), help="X,Y texel of the source profile")
     paint.add_argument("--source-material", help="prim path of the source material")
     paint.add_argument("--weight", type=float)
