@@ -292,11 +292,17 @@ def test_material_source_with_a_smaller_max_radius_keeps_its_profiles():
 
 
 def test_material_source_needs_the_same_segments():
-    other = analytic.demo_material(width=W, height=H, seed=9, segments=12)
-    with pytest.raises(InputError, match="segments"):
+    """A source's shape knots must be among the edited material's: one on 12 segments joins a 24-segment
+    material refined (the same profiles on more knots, docs/design.md section 3.3); one on 16 is refused."""
+    other = analytic.demo_material(width=W, height=H, seed=9, segments=16)
+    with pytest.raises(InputError, match="knots"):
         ops.paint(MATERIAL, ONES, **ops.material_source(other))
-    with pytest.raises(InputError, match="segments"):
+    with pytest.raises(InputError, match="knots"):
         ops.material_source(other, MATERIAL)
+    coarse = analytic.demo_material(width=W, height=H, seed=9, segments=12)
+    painted = ops.paint(MATERIAL, ONES, **ops.material_source(coarse, MATERIAL))
+    assert painted.shape_segments == MATERIAL.shape_segments == 24
+    np.testing.assert_allclose(painted.shape, profile.refine_shape(coarse.shape, 2), rtol=1e-5)
 
 
 # --------------------------------------------------------------------------- paste

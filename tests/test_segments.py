@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -53,8 +54,12 @@ def test_stopping_early_makes_the_same_choice(truth, choice):
 
 
 def test_zero_tolerance_keeps_24_when_every_smaller_n_is_worse(truth):
-    """Exact data from a 24-segment material: fewer segments resample it, so only 24 is within T = 0."""
-    kept = segments.choose_segments(capture.exact_stencil(truth), IN_MODEL, tolerance=0.0)
+    """Exact data from a 24-segment material: fewer segments resample it, so only 24 is within T = 0, with
+    the shapes on the fit's own knots. (With the shape knots chosen too, docs/design.md section 2.8, this
+    noise-free capture, whose fitted error at n = 24 is 3e-5, stores best at n = 12 on 48 shape segments:
+    0.00121 against n = 24 on 96, 0.00131; both far below any capture's noise.)"""
+    on_n = dataclasses.replace(IN_MODEL, shape_refinement=1)
+    kept = segments.choose_segments(capture.exact_stencil(truth), on_n, tolerance=0.0)
     assert kept.segments == 24 and len(kept.trials) == 1 + len(segments.CANDIDATES)
 
 

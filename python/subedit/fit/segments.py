@@ -28,7 +28,8 @@ DEFAULT_TOLERANCE = 0.05
 
 
 def texture_bytes(width: int, height: int, segments: int) -> int:
-    """Bytes of a material's albedo, range and shape textures in float32: ``W H 3 (2 + n + 1) 4``."""
+    """Bytes of a material's albedo, range and shape textures in float32: ``W H 3 (2 + m + 1) 4`` for a shape
+    of ``m`` = ``segments`` segments (the fit's n or a multiple, docs/design.md section 2.8)."""
     return width * height * 3 * (2 + segments + 1) * 4
 
 
@@ -41,11 +42,13 @@ class SegmentTrial:
     model_error: float    # of the fitted log profiles
     seconds: float        # the whole fit_tensor call
     texture_bytes: int
+    shape_segments: int = 0  # of the stored shape (0: = segments)
 
     def as_dict(self) -> dict:
         """JSON-ready form."""
         return {"segments": self.segments, "error": self.error, "model_error": self.model_error,
-                "seconds": self.seconds, "texture_bytes": self.texture_bytes}
+                "seconds": self.seconds, "texture_bytes": self.texture_bytes,
+                "shape_segments": self.shape_segments or self.segments}
 
 
 @dataclass(frozen=True)
@@ -81,8 +84,9 @@ def _trial(tensor: StencilTensor, options: FitOptions, segments: int,
     start = time.perf_counter()
     result = fit_tensor(tensor, replace(options, segments=segments), progress)
     seconds = time.perf_counter() - start
+    m = result.material.shape_segments
     return result, SegmentTrial(segments, result.error[1], result.model_error[1], seconds,
-                                texture_bytes(tensor.width, tensor.height, segments))
+                                texture_bytes(tensor.width, tensor.height, m), m)
 
 
 def choose_segments(tensor: StencilTensor, options: FitOptions | None = None,
