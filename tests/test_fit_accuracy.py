@@ -151,6 +151,19 @@ def test_noisy_capture_keeps_the_fits_knots(tmp_path):
     assert not stage.GetPrimAtPath("/M").GetAttribute("subedit:shapeSegments").HasAuthoredValue()
 
 
+def test_finer_shapes_are_kept_only_where_they_buy_the_error_back(dense):
+    """The Monte Carlo slab fitted by log least squares stores at 1.11x on n = 12 knots, but its profiles
+    keep above 1e-4 of their peak out to rs (alpha = rs): the shape knots k alpha / m then hold the
+    radial knots, the fitted profile is stored exactly on any m, and 2n and 4n store the same error. No
+    m passes 1.1x; the fewest whose excess is within 10 % of the least is kept: m = n."""
+    result = fit.fit_tensor(dense, fit.FitOptions(segments=12, weights="uniform"))
+    assert np.all(result.material.range == RS)
+    assert list(result.shape_errors) == [12, 24, 48]
+    assert min(result.shape_errors.values()) > 1.1 * result.model_error[1]
+    assert result.shape_errors[48] == pytest.approx(result.shape_errors[12], rel=1e-4)
+    assert result.material.shape_segments == 12
+
+
 def test_projected_shapes_store_the_fit_better_than_sampled_ones(in_model):
     """The continuous projection is the least-squares optimum of the stored Rd error of a locally
     homogeneous sample (section 2.8), so it cannot lose to sampling in that norm; at the lattice it

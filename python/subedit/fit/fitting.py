@@ -444,23 +444,25 @@ def store(phat: np.ndarray, tensor: StencilTensor, forward: solver.ForwardModel,
     With ``options.shape_refinement`` the shape has that many segments per fit segment; otherwise
     ``m = n, 2n, 4n`` (:data:`SHAPE_REFINEMENTS`) are tried in turn and the first whose average error
     over the ``measured`` points is within :data:`STORAGE_TOLERANCE` of the fitted profiles'
-    ``model_error`` is kept, else the most accurate (docs/design.md section 2.8): nothing stored finer
-    than the capture's own noise lets the fit resolve.
+    ``model_error`` is kept (docs/design.md section 2.8). When none is, the fewest whose excess over
+    ``model_error`` is within the same tolerance of the smallest excess: more knots only where they buy
+    the error back, nothing stored finer than the capture's own noise lets the fit resolve.
     """
     n = options.segments
     factors = (options.shape_refinement,) if options.shape_refinement else SHAPE_REFINEMENTS
     tried: dict[int, float] = {}
-    best = None
+    kept = {}
     for factor in factors:
+        m = factor * n
         stored = stored_material(phat, tensor.max_radius_mm, tensor.pixel_pitch_mm, radii=tensor.radii_mm,
-                                 shapes=options.shapes, shape_segments=factor * n)
+                                 shapes=options.shapes, shape_segments=m)
         error_map = stored_errors(forward, stored)
-        tried[factor * n] = _errors(error_map, measured)[1][1]
-        if best is None or tried[factor * n] < best[2]:
-            best = (stored, error_map, tried[factor * n])
-        if tried[factor * n] <= (1.0 + STORAGE_TOLERANCE) * model_error:
+        tried[m], kept[m] = _errors(error_map, measured)[1][1], (stored, error_map)
+        if tried[m] <= (1.0 + STORAGE_TOLERANCE) * model_error:
             return stored, error_map, tried
-    return best[0], best[1], tried
+    least = min(e - model_error for e in tried.values())
+    m = min(m for m, e in tried.items() if e - model_error <= (1.0 + STORAGE_TOLERANCE) * least)
+    return (*kept[m], tried)
 
 
 def inexact_steps(tol: float) -> tuple[float, Callable[[solver.SolveResult], float]]:
