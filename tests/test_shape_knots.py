@@ -196,6 +196,9 @@ def test_fit_command_records_the_shape_segments(tmp_path):
     prim = stage.GetPrimAtPath(stage.GetDefaultPrim().GetPath())
     assert (prim.GetAttribute("subedit:segments").Get(), prim.GetAttribute("subedit:shapeSegments").Get()) == (6, 12)
     assert run_subedit("check", out).returncode == 0
+    text = run_subedit("fit", tmp_path / "cap", "-o", tmp_path / "text.usda", "--segments", "6", "--forward",
+                       "centre", "--weights", "uniform", "--shape-refinement", "4")
+    assert text.returncode == 0 and "shapes on 24 segments (4n, subedit:shapeSegments)" in text.stdout
     bad = run_subedit("fit", tmp_path / "cap", "-o", tmp_path / "bad.usda", "--shape-refinement", "9")
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
     assert "--shape-refinement" in bad.stderr

@@ -174,7 +174,9 @@ def run(args: argparse.Namespace) -> int:
                                      "embedded": bool(args.embed_config)}})
     else:
         lo, avg, hi = result.error
+        m, n = result.material.shape_segments, result.material.segments
+        knots = f"; shapes on {m} segments ({m // n}n, subedit:shapeSegments)" if m != n else ""
         print(f"wrote {args.output}: {result.points} points, stencil {result.stencil}, "
               f"{result.iterations} iterations (residual {result.residual:.1e}) in {result.seconds:.2f} s on "
-              f"{result.device}; relative error min {lo:.4f} avg {avg:.4f} max {hi:.4f}")
+              f"{result.device}; relative error min {lo:.4f} avg {avg:.4f} max {hi:.4f}{knots}")
     return EXIT_OK
