@@ -134,6 +134,33 @@ def plan_images(beams: np.ndarray, max_radius_mm: float, pixel_pitch_mm: float) 
             raise AssertionError("plan_images produced an image that breaks the 2 rs rule")
     return images
 
+def first_failing_image(images: list[np.ndarray], width: int, height: int, max_radius_mm: float,
+                        pixel_pitch_mm: float) -> int | None:
+    """Index of the first image whose beams :func:`check_beams` refuses, or None: every image in one pass.
+
+    The beams of all images go into one k-d tree, image ``j`` at height ``j g`` on a third axis with
+    ``g`` beyond the search radius, so the tree pairs only beams of one image: the same candidate
+    pairs and the same exact integer test as :func:`conflicting_pairs` image by image, instead of a
+    tree per image (a dense capture lists thousands of images of a few beams each).
+    """
+    if not images:
+        return None
+    sizes = np.array([len(b) for b in images], dtype=np.int64)
+    beams = np.concatenate(images).astype(np.int64)
+    image = np.repeat(np.arange(len(images), dtype=np.int64), sizes)
+    off = (beams[:, 0] < 0) | (beams[:, 0] >= width) | (beams[:, 1] < 0) | (beams[:, 1] >= height)
+    failing = image[off]
+    if len(beams) > len(images):  # some image has two beams or more
+        limit_px = 2.0 * max_radius_mm / pixel_pitch_mm * (1.0 + 1e-6)
+        points = np.column_stack([beams, image]).astype(np.float64)
+        points[:, 2] *= math.floor(limit_px) + 2.0
+        pairs = cKDTree(points).query_pairs(limit_px, output_type="ndarray").astype(np.int64)
+        delta = beams[pairs[:, 0]] - beams[pairs[:, 1]]
+        close = within_distance((delta * delta).sum(axis=1), 2.0 * max_radius_mm, pixel_pitch_mm)
+        failing = np.concatenate([failing, image[pairs[close, 0]]])
+    return int(failing.min()) if len(failing) else None
+
+
 def check_beams(beams: np.ndarray, width: int, height: int, max_radius_mm: float, pixel_pitch_mm: float,
                 where: str) -> None:
     """Beams must lie on the sample and be pairwise more than ``2 rs`` apart; errors start with ``where``."""

@@ -19,7 +19,7 @@ from ..errors import InputError
 from ..io import textures
 from ..model.material import CHANNELS
 from ..model.values import is_int, is_number
-from .beams import as_beams, check_beams
+from .beams import as_beams, check_beams, first_failing_image
 
 #: The ``format`` value of every capture manifest, and the one version this module reads and writes.
 FORMAT = "subedit-capture"
@@ -145,6 +145,8 @@ def _relative_file(value, key: str, path: Path) -> str:
     """A file name inside the capture folder: a non-empty relative POSIX path without ``..``."""
     if not isinstance(value, str) or not value:
         raise InputError(f"{path}: {key} must be a file name, not {value!r}")
+    if "/" not in value and "\\" not in value and value not in (".", ".."):
+        return value  # a plain name, already normal (the usual case: thousands of images)
     pure = PurePosixPath(value)
     if pure.is_absolute() or ".." in pure.parts or "\\" in value:
         raise InputError(f"{path}: {key} {value!r} must be a relative path inside the capture folder")
@@ -198,8 +200,10 @@ def manifest_from_json(data: dict, path: Path) -> CaptureManifest:
         raise InputError(f"{path}: channels must be {list(CHANNELS)}, not {data['channels']!r}")
     dark, saturation, ior = _optional_fields(data, path)
     images = _parse_images(data, path)
-    for j, image in enumerate(images):
-        check_beams(image.beams, width, height, radius, pitch, f"{path}: images[{j}] ({image.file})")
+    j = first_failing_image([image.beams for image in images], width, height, radius, pitch)
+    if j is not None:  # the first image that breaks a rule, with check_beams's message
+        check_beams(images[j].beams, width, height, radius, pitch, f"{path}: images[{j}] ({images[j].file})")
+        raise AssertionError(f"{path}: images[{j}] was found failing but check_beams accepts it")
     extra = {key: value for key, value in data.items() if key not in MANIFEST_KEYS}
     return CaptureManifest(width=width, height=height, pixel_pitch_mm=pitch, max_radius_mm=radius, images=images,
                            dark_frame=dark, saturation=saturation, ior=ior, extra=extra)
@@ -218,12 +222,24 @@ def read_manifest(folder: str | os.PathLike) -> CaptureManifest:
     manifest = replace(manifest_from_json(_load_json(path), path), folder=folder)
     files = [("dark frame", manifest.dark_frame)] if manifest.dark_frame else []
     inside = folder.resolve()
+    plain = _plain_files(folder)
     for kind, name in files + [("capture image", im.file) for im in manifest.images]:
+        if name in plain:  # a regular file in the folder itself, not a link: exists and is inside
+            continue
         if not (folder / name).is_file():
             raise InputError(f"{folder / name}: {kind} not found (listed in {path})")
         if not (folder / name).resolve().is_relative_to(inside):
             raise InputError(f"{folder / name}: {kind} is a link to a file outside the capture folder")
     return manifest
+
+
+def _plain_files(folder: Path) -> set[str]:
+    """Names of the regular files (not links) directly in ``folder``, from one directory listing."""
+    try:
+        with os.scandir(folder) as entries:
+            return {entry.name for entry in entries if not entry.is_symlink() and entry.is_file()}
+    except OSError:
+        return set()  # every file is then checked one by one, with that check's message
 
 
 def read_capture_image(path: Path, width: int, height: int) -> np.ndarray:
