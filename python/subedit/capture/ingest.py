@@ -12,10 +12,12 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from collections import deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
+from types import SimpleNamespace
+from typing import TypeVar
 
 import numpy as np
 
@@ -39,6 +41,7 @@ READ_AHEAD = 2
 VALID, NON_POSITIVE, SATURATED, NON_FINITE = 0, 1, 2, 3
 
 Progress = Callable[[int, int], None]
+T = TypeVar("T")
 
 
 def exit_pixels(beams: np.ndarray, offsets: np.ndarray, width: int, height: int
@@ -52,42 +55,43 @@ def exit_pixels(beams: np.ndarray, offsets: np.ndarray, width: int, height: int
     return rows, exits, inside
 
 
-def window_steps(offsets: np.ndarray, padded_width: int, padded_height: int, channels: int) -> np.ndarray:
-    """Flat index steps ``(K, C)`` of offset ``d_k``, channel ``c`` in planar padded images ``(C, H', W')``.
+def window_steps(offsets: np.ndarray, padded_width: int, channels: int) -> np.ndarray:
+    """Flat index steps ``(K, C)`` of offset ``d_k``, channel ``c`` in interleaved padded images ``(H', W', C)``.
 
-    int32 unless the planes hold ``2^31`` samples or more.
+    ``intp``, the index type ``np.take`` works in (narrower indices would be converted per call).
     """
-    plane = padded_width * padded_height
-    dtype = np.int32 if plane * channels < 2**31 else np.int64
-    step = offsets[:, 1].astype(dtype) * dtype(padded_width) + offsets[:, 0].astype(dtype)
-    return step[:, None] + (np.arange(channels, dtype=dtype) * dtype(plane))[None, :]
+    step = (offsets[:, 1].astype(np.intp) * padded_width + offsets[:, 0]) * channels
+    return step[:, None] + np.arange(channels, dtype=np.intp)[None, :]
 
 
 def window_index(beams: np.ndarray, steps: np.ndarray, padded_width: int, pad: int) -> np.ndarray:
-    """Flat indices ``(B, K, C)`` of the beams' exit samples in planar images padded by ``pad`` a side.
+    """Flat indices ``(B, K, C)`` of the beams' exit samples in interleaved images padded by ``pad`` a side.
 
     With ``pad >= max |d|`` every exit lies in the padded image, so no inside test is needed: the
     index is the beam's own plus a fixed step per offset and channel (:func:`window_steps`), one
-    addition per window entry, in the steps' integer type.
+    addition per window entry.
     """
-    base = (beams[:, 1].astype(steps.dtype, copy=False) + pad) * padded_width + (beams[:, 0] + pad)
-    return base.astype(steps.dtype, copy=False)[:, None, None] + steps[None]
+    base = ((beams[:, 1].astype(np.intp) + pad) * padded_width + (beams[:, 0] + pad)) * steps.shape[1]
+    # (B, 1) + (1, K C): a contiguous inner loop of K C additions rather than K loops of C.
+    return (base[:, None] + steps.reshape(1, -1)).reshape(len(beams), *steps.shape)
+
+
+def padded_planes(width: int, height: int, pad: int, fill: float) -> np.ndarray:
+    """An interleaved float32 image ``(H + 2 pad, W + 2 pad, 3)`` whose border of ``pad`` holds ``fill``."""
+    return np.full((height + 2 * pad, width + 2 * pad, len(CHANNELS)), fill, dtype=np.float32)
 
 
 def padded_encoder(width: int, height: int, pad: int, dark: np.ndarray | None, saturation: float | None
-                   ) -> Callable[[np.ndarray], np.ndarray]:
-    """``raw (H, W, C) -> planes (C, H + 2 pad, W + 2 pad)``: :func:`encode_samples` inside a border of 0.
+                   ) -> Callable[..., np.ndarray]:
+    """``raw (H, W, C) -> (H + 2 pad, W + 2 pad, C)``: :func:`encode_samples` inside a border of 0.
 
     An exit outside the sample reads 0 from the border, which changes no sum, so the windows are
-    gathered without a mask (:func:`window_index`). Planar, because the decoded images are planar
-    in memory (``read_capture_image`` selects the channels by index): every pass is contiguous.
+    gathered without a mask (:func:`window_index`). Interleaved, as the decoded images are, so
+    every pass is contiguous; ``out`` (a padded image with a border of 0) is reused when given.
     """
-    dark_planes = None if dark is None else dark.transpose(2, 0, 1)
-
-    def encode(raw: np.ndarray) -> np.ndarray:
-        planes = np.zeros((raw.shape[-1], height + 2 * pad, width + 2 * pad), dtype=np.float32)
-        inside = planes[:, pad:pad + height, pad:pad + width]
-        encode_samples(raw.transpose(2, 0, 1), dark_planes, saturation, out=inside)
+    def encode(raw: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        planes = padded_planes(width, height, pad, 0.0) if out is None else out
+        encode_samples(raw, dark, saturation, out=planes[pad:pad + height, pad:pad + width])
         return planes
     return encode
 
@@ -127,7 +131,8 @@ def encode_samples(raw: np.ndarray, dark: np.ndarray | None, saturation: float |
         np.subtract(out, out == 0, out=out)
         if saturation is not None:
             out[raw >= saturation] = -SATURATED
-    out[~np.isfinite(values)] = -NON_FINITE
+    if not np.isfinite(np.add.reduce(values, axis=None)):  # a finite sum: every sample is finite
+        out[~np.isfinite(values)] = -NON_FINITE
     return out
 
 
@@ -170,25 +175,106 @@ def repeat_rounds(rows: np.ndarray) -> list[np.ndarray]:
     return [np.flatnonzero(rank == r) for r in range(int(rank.max()) + 1)]
 
 
-def _store(rd: np.ndarray, valid: np.ndarray, zero: np.ndarray, tallies: np.ndarray, rows: np.ndarray,
-           g: np.ndarray) -> None:
+def _store(rd: np.ndarray, valid: np.ndarray, zero: np.ndarray, rows: np.ndarray, g: np.ndarray) -> np.ndarray:
     """Write encoded windows ``g`` ``(N, K, 3)`` of rows sampled once in the whole capture as final entries.
 
-    The usual case (each pixel a beam in one image): the entry is its one sample, so the value, the
-    validity, the ``zero`` mask and the reason tallies are made here from the batch's windows while
-    they are in cache, and the tensor needs no final pass; the same results as :func:`_finish`.
+    The entry is its one sample, so the value, the validity and the ``zero`` mask are made from the
+    windows while they are in cache and the tensor needs no final pass; the same results as
+    :func:`_finish`. Returns the entries written by reason, ``(4,)`` indexed by code (:data:`VALID`...).
     """
     good = g > 0
     valid.view(np.bool_)[rows] = good
     no_signal = g == -NON_POSITIVE
     zero[rows] = no_signal
-    coded = [int(np.count_nonzero(no_signal)), 0, 0]
+    written = np.zeros(NON_FINITE + 1, dtype=np.int64)
+    written[[VALID, NON_POSITIVE]] = np.count_nonzero(good), np.count_nonzero(no_signal)
     if g.min(initial=0.0) < -NON_POSITIVE:  # saturated or non-finite samples: rare, counted only when present
-        coded[1:] = int(np.count_nonzero(g == -SATURATED)), int(np.count_nonzero(g == -NON_FINITE))
-    tallies[[NON_POSITIVE, SATURATED, NON_FINITE]] += coded
-    tallies[VALID] -= int(np.count_nonzero(good)) + sum(coded)
+        written[[SATURATED, NON_FINITE]] = np.count_nonzero(g == -SATURATED), np.count_nonzero(g == -NON_FINITE)
     np.maximum(g, 0.0, out=g)
     rd[rows] = g
+    return written
+
+
+class _ImageStore:
+    """Stores one image's windows straight into the tensor, in the thread that decoded it (no repeats).
+
+    When no pixel is a beam twice, each image's windows are whole rows of the tensor that no other
+    image writes, so the decoding threads store them concurrently and the accumulating thread only
+    sums the tallies. Each thread keeps its own padded images and window buffers (allocated once).
+    The image goes, dark-subtracted, into a border of NaN: an exit outside the sample reads NaN,
+    which every comparison below rejects, so its entry stays 0, invalid and not ``zero`` without an
+    inside mask. The classification is :func:`classify_samples`'s, written out for finite values;
+    an image with a non-finite value (rare) is encoded (:func:`encode_samples`) and stored by
+    :func:`_store` instead. The entries are bit for bit those of the encoded path.
+    """
+
+    def __init__(self, tensor: tuple[np.ndarray, np.ndarray, np.ndarray], manifest: CaptureManifest,
+                 offsets: np.ndarray, dark: np.ndarray | None) -> None:
+        self.rd, self.valid, self.zero = tensor
+        self.manifest, self.dark, self.saturation = manifest, dark, manifest.saturation
+        self.width, self.height = manifest.width, manifest.height
+        self.pad = int(np.abs(offsets).max(initial=0))
+        self.padded_width = self.width + 2 * self.pad
+        self.steps = window_steps(offsets, self.padded_width, len(CHANNELS))
+        self.most = max(len(image.beams) for image in manifest.images)
+        self.encode = padded_encoder(self.width, self.height, self.pad, dark, self.saturation)
+        self.local = threading.local()
+
+    def _buffers(self) -> SimpleNamespace:
+        """This thread's padded images and window buffers."""
+        buffers = getattr(self.local, "buffers", None)
+        if buffers is None:
+            shape = (self.most, len(self.steps), len(CHANNELS))
+            raw_too = self.dark is not None and self.saturation is not None  # saturation is judged before the dark
+            buffers = self.local.buffers = SimpleNamespace(
+                values=padded_planes(self.width, self.height, self.pad, np.nan),
+                raw=padded_planes(self.width, self.height, self.pad, np.nan) if raw_too else None,
+                coded=None, windows=np.empty(shape, np.float32), raw_windows=np.empty(shape, np.float32) if raw_too
+                else None, good=np.empty(shape, bool), no_signal=np.empty(shape, bool), saturated=np.empty(shape, bool))
+        return buffers
+
+    def __call__(self, j: int, raw: np.ndarray) -> np.ndarray:
+        """Store image ``j``'s windows; the entries written by reason (:func:`_store`'s tallies)."""
+        b, pad, h, w = self._buffers(), self.pad, self.height, self.width
+        beams = self.manifest.images[j].beams
+        n = len(beams)
+        rows = beams[:, 1].astype(np.intp) * w + beams[:, 0]
+        index = window_index(beams, self.steps, self.padded_width, pad)
+        inside = b.values[pad:pad + h, pad:pad + w]
+        if self.dark is None:
+            np.copyto(inside, raw)
+            total = np.add.reduce(raw, axis=None)  # contiguous: faster than the padded copy's
+        else:
+            np.subtract(raw, self.dark, out=inside)
+            total = np.add.reduce(inside, axis=None)
+        g = b.windows[:n]
+        if not np.isfinite(total):  # a non-finite sample (or a sum past float32)
+            if b.coded is None:
+                b.coded = padded_planes(w, h, pad, 0.0)
+            np.take(self.encode(raw, out=b.coded).reshape(-1), index, out=g, mode="clip")
+            return _store(self.rd, self.valid, self.zero, rows, g)
+        np.take(b.values.reshape(-1), index, out=g, mode="clip")
+        good, no_signal = np.greater(g, 0.0, out=b.good[:n]), np.less_equal(g, 0.0, out=b.no_signal[:n])
+        saturated = 0
+        if self.saturation is not None:
+            if self.dark is None:
+                r = g
+            else:
+                np.copyto(b.raw[pad:pad + h, pad:pad + w], raw)
+                r = np.take(b.raw.reshape(-1), index, out=b.raw_windows[:n], mode="clip")
+            clipped = np.greater_equal(r, self.saturation, out=b.saturated[:n])
+            saturated = np.count_nonzero(clipped)
+            if saturated:  # saturation wins over <= 0
+                good &= ~clipped
+                no_signal &= ~clipped
+                g[clipped] = 0.0
+        # fmax takes NaN (outside) to 0 and keeps v > 0; + 0 turns -0 into the +0 the encoded path stores.
+        np.fmax(g, 0.0, out=g)
+        np.add(g, 0.0, out=g)
+        self.rd[rows] = g
+        self.valid.view(np.bool_)[rows] = good
+        self.zero[rows] = no_signal
+        return np.array([np.count_nonzero(good), np.count_nonzero(no_signal), saturated, 0], dtype=np.int64)
 
 
 def _accumulate(rd: np.ndarray, counts: np.ndarray, seen: np.ndarray, rows: np.ndarray, g: np.ndarray) -> None:
@@ -231,38 +317,49 @@ def chunk_entries(tensor_entries: int) -> int:
 
 
 def read_images(manifest: CaptureManifest, threads: int | None = None,
-                transform: Callable[[np.ndarray], np.ndarray] | None = None) -> Iterator[np.ndarray]:
+                transform: Callable[[np.ndarray], T] | None = None) -> Iterator[np.ndarray | T]:
     """The capture's images ``(H, W, 3)`` in manifest order, decoded by ``threads`` threads a few images ahead.
 
     ``threads`` defaults to the machine's cores; 1 decodes in this thread. ``transform``, when
     given, is applied to each image in its decoding thread (numpy, like OpenImageIO, releases the
-    GIL). A read error is raised here, for the image it names, in manifest order.
+    GIL) and its results are yielded instead. A read error is raised here, for the image it names,
+    in manifest order.
+    """
+    yield from map_images(manifest, (lambda j, raw: raw) if transform is None else (lambda j, raw: transform(raw)),
+                          threads)
+
+
+def map_images(manifest: CaptureManifest, work: Callable[[int, np.ndarray], T], threads: int | None = None
+               ) -> Iterator[T]:
+    """``work(j, image j)`` for every image of the capture, in decoding threads a few images ahead; results in order.
+
+    See :func:`read_images`; ``work`` runs in the thread that decoded the image, at most
+    ``READ_AHEAD x threads`` images ahead of the caller.
     """
     folder, width, height = capture_folder(manifest), manifest.width, manifest.height
     paths = [folder / image.file for image in manifest.images]
     threads = max(1, os.cpu_count() or 1) if threads is None else max(1, int(threads))
 
-    def load(path: Path) -> np.ndarray:
-        raw = read_capture_image(path, width, height)
-        return raw if transform is None else transform(raw)
+    def load(j: int) -> T:
+        return work(j, read_capture_image(paths[j], width, height))
 
     if threads == 1:
-        yield from (load(path) for path in paths)
+        yield from (load(j) for j in range(len(paths)))
         return
     with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="subedit-ingest") as pool:
         pending: deque = deque()
-        upcoming = iter(paths)
+        upcoming = iter(range(len(paths)))
         try:
-            for path in upcoming:
-                pending.append(pool.submit(load, path))
+            for j in upcoming:
+                pending.append(pool.submit(load, j))
                 if len(pending) >= threads * READ_AHEAD:
                     break
             while pending:
-                raw = pending.popleft().result()
-                path = next(upcoming, None)
-                if path is not None:
-                    pending.append(pool.submit(load, path))
-                yield raw
+                result = pending.popleft().result()
+                j = next(upcoming, None)
+                if j is not None:
+                    pending.append(pool.submit(load, j))
+                yield result
         finally:
             for future in pending:
                 future.cancel()
@@ -282,7 +379,7 @@ def _batches(manifest: CaptureManifest, offsets: np.ndarray, max_beams: int, win
     width, height = manifest.width, manifest.height
     pad = int(np.abs(offsets).max(initial=0))
     encode = padded_encoder(width, height, pad, dark, manifest.saturation)
-    steps = window_steps(offsets, width + 2 * pad, height + 2 * pad, windows.shape[-1])
+    steps = window_steps(offsets, width + 2 * pad, windows.shape[-1])
     beams: list[np.ndarray] = []
     count = 0
     for j, planes in enumerate(read_images(manifest, threads, encode)):
@@ -324,6 +421,23 @@ def tally_invalid(tallies: np.ndarray, captured: np.ndarray, num_offsets: int) -
             "not_captured": not_captured}
 
 
+def _ingest_repeats(manifest: CaptureManifest, offsets: np.ndarray, tensor: tuple[np.ndarray, np.ndarray, np.ndarray],
+                    threads: int | None, progress: Progress | None, dark: np.ndarray | None) -> np.ndarray:
+    """Accumulate a capture where some pixel is a beam in several images into zeroed ``(rd, counts, zero)``.
+
+    The batches of :func:`_batches`, split into rounds of :func:`repeat_rounds`, then the final
+    pass (:func:`_finish`); returns the reason tallies.
+    """
+    rd, counts, zero = tensor
+    max_beams = max(1, chunk_entries(rd.size) // (len(offsets) * len(CHANNELS)))
+    most = max((len(image.beams) for image in manifest.images), default=0)
+    windows = np.empty((max_beams + most, len(offsets), len(CHANNELS)), dtype=np.float32)
+    seen = np.zeros(manifest.num_points, dtype=bool)
+    for beams, g in _batches(manifest, offsets, max_beams, windows, threads, progress, dark):
+        _accumulate(rd, counts, seen, beams[:, 1].astype(np.intp) * manifest.width + beams[:, 0], g)
+    return _finish(rd, counts, zero)
+
+
 def ingest(capture: str | os.PathLike | CaptureManifest, progress: Progress | None = None,
            threads: int | None = None) -> StencilTensor:
     """Stream a capture's images into a :class:`StencilTensor`; ``progress(done, total)`` as images are read.
@@ -350,22 +464,21 @@ def ingest(capture: str | os.PathLike | CaptureManifest, progress: Progress | No
     rd = np.zeros((manifest.num_points, len(offsets), len(CHANNELS)), dtype=np.float32)
     counts = np.zeros(rd.shape, dtype=np.uint8)
     zero = np.zeros(rd.shape, dtype=bool)
-    max_beams = max(1, chunk_entries(rd.size) // (len(offsets) * len(CHANNELS)))
-    most = max((len(image.beams) for image in manifest.images), default=0)
-    windows = np.empty((max_beams + most, len(offsets), len(CHANNELS)), dtype=np.float32)
-    repeats = bool(coverage.max(initial=0) > 1)
-    seen = np.zeros(manifest.num_points, dtype=bool)
-    tallies = np.zeros(NON_FINITE + 1, dtype=np.int64)
-    tallies[VALID] = rd.size  # every entry, less those written below: never written is outside or not captured
-    for beams, g in _batches(manifest, offsets, max_beams, windows, threads, progress, dark):
-        rows = beams[:, 1].astype(np.intp) * width + beams[:, 0]
-        if repeats:
-            _accumulate(rd, counts, seen, rows, g)
-        else:
-            _store(rd, counts, zero, tallies, rows, g)
-    if repeats:
-        tallies = _finish(rd, counts, zero)
+    if coverage.max(initial=0) > 1:
+        tallies = _ingest_repeats(manifest, offsets, (rd, counts, zero), threads, progress, dark)
+        valid = _counts_to_mask(counts)
+    else:
+        # Each pixel a beam in one image (the usual capture): the decoding threads store the rows.
+        written = np.zeros(NON_FINITE + 1, dtype=np.int64)
+        store = _ImageStore((rd, counts, zero), manifest, offsets, dark)
+        for j, counted in enumerate(map_images(manifest, store, threads)):
+            written += counted
+            if progress is not None:
+                progress(j + 1, len(manifest.images))
+        tallies = written.copy()
+        tallies[VALID] = rd.size - written.sum()  # never written: outside the sample or not captured
+        valid = counts.view(np.bool_)  # the counts are 0 or 1 here: already the mask
     return StencilTensor(width=width, height=height, pixel_pitch_mm=pitch, max_radius_mm=rs, offsets=offsets,
-                         radii_mm=stencil_radii(offsets, rs, pitch), rd=rd, valid=_counts_to_mask(counts),
+                         radii_mm=stencil_radii(offsets, rs, pitch), rd=rd, valid=valid,
                          captured=captured, invalid_counts=tally_invalid(tallies, captured, len(offsets)), zero=zero)
 
