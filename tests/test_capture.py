@@ -695,3 +695,128 @@ def test_parallel_batched_ingest_equals_serial_reading(tmp_path, monkeypatch):
     np.testing.assert_allclose(reference.rd, np.where(counts > 0, sums / np.maximum(counts, 1), 0.0), rtol=2e-6,
                                atol=1e-9)
     assert np.array_equal(reference.valid, counts > 0)
+
+
+# --------------------------------------------------------------------------- the direct store (no repeats)
+
+
+def accumulated_ingest(folder: Path) -> stencil.StencilTensor:
+    """The capture through the accumulating path that repeated beams take (``_ingest_repeats``), one thread.
+
+    Its entries are the encoded samples' (``encode_samples``), added into zeroed sums and finished
+    in a final pass: the reference the direct store must equal bit for bit.
+    """
+    ingest_module = sys.modules["subedit.capture.ingest"]  # the package's name ``ingest`` is the function
+    manifest = capture.read_manifest(folder)
+    offsets = stencil.stencil_offsets(manifest.max_radius_mm, manifest.pixel_pitch_mm)
+    rd = np.zeros((manifest.num_points, len(offsets), 3), np.float32)
+    counts, zero = np.zeros(rd.shape, np.uint8), np.zeros(rd.shape, bool)
+    tallies = ingest_module._ingest_repeats(manifest, offsets, (rd, counts, zero), 1, None,
+                                            capture.read_dark_frame(manifest))
+    captured = np.bincount(manifest.all_beams() @ [1, manifest.width], minlength=manifest.num_points) > 0
+    return stencil.StencilTensor(width=manifest.width, height=manifest.height, pixel_pitch_mm=manifest.pixel_pitch_mm,
+                                 max_radius_mm=manifest.max_radius_mm, offsets=offsets,
+                                 radii_mm=stencil.stencil_radii(offsets, manifest.max_radius_mm,
+                                                                manifest.pixel_pitch_mm),
+                                 rd=rd, valid=ingest_module._counts_to_mask(counts), captured=captured,
+                                 invalid_counts=ingest_module.tally_invalid(tallies, captured, len(offsets)),
+                                 zero=zero)
+
+
+def planted_capture(folder: Path, dark: bool, saturation: bool) -> tuple[list[np.ndarray], np.ndarray, dict]:
+    """A 24 x 20 capture, every second pixel a beam once (the rest not captured), shot noise (zeros), planted
+    values (NaN, inf, -0, a value equal to the dark frame, a negative one) and an optional dark frame and
+    saturation level; its images, dark frame and manifest."""
+    capture.generate_capture(wax(24, 20), folder, beams=capture.beam_pattern(24, 20, "stride:2"),
+                             noise=capture.NoiseModel(photons=40), seed=5)
+    data = json.loads((folder / capture.MANIFEST_FILE).read_text())
+    images = [capture.read_capture_image(folder / im["file"], 24, 20) for im in data["images"]]
+    dark_pixels = np.full((20, 24, 3), 0.002 if dark else 0.0, np.float32)
+
+    def near(j: int, dx: int, dy: int) -> tuple[int, int]:
+        """Pixel (row, column) at offset (dx, dy) of image j's middle beam: inside that beam's window."""
+        bx, by = data["images"][j]["beams"][len(data["images"][j]["beams"]) // 2]
+        return by + dy, bx + dx
+    images[0][near(0, 1, 0) + (1,)], images[0][near(0, 0, -2) + (2,)] = np.nan, np.inf  # encoded instead
+    images[1][near(1, 0, 1) + (0,)], images[1][near(1, -1, -1) + (2,)] = -0.0, -1.0  # -0 (stored as +0), negative
+    images[2][near(2, 2, 0) + (1,)] = dark_pixels[near(2, 2, 0) + (1,)]  # 0 after the dark frame
+    if saturation:
+        data["saturation"] = float(np.quantile(images[3][images[3] > 0], 0.95))
+        if dark:  # saturated and below the dark frame: saturation wins over <= 0
+            images[3][near(3, 1, 1) + (0,)] = dark_pixels[near(3, 1, 1) + (0,)] = 2 * data["saturation"]
+            images[3][near(3, 1, 1) + (1,)], dark_pixels[near(3, 1, 1) + (1,)] = 2 * data["saturation"], 1e3
+    for im, pixels in zip(data["images"], images, strict=True):
+        textures.write_rgb(folder / im["file"], pixels)
+    if dark:
+        textures.write_rgb(folder / "dark.exr", dark_pixels)
+        data["dark_frame"] = "dark.exr"
+    assert np.signbit(capture.read_capture_image(folder / data["images"][1]["file"], 24, 20)[near(1, 0, 1) + (0,)])
+    (folder / capture.MANIFEST_FILE).write_text(json.dumps(data))
+    return images, dark_pixels, data
+
+
+@pytest.mark.parametrize("dark, saturation", [(False, False), (True, False), (False, True), (True, True)])
+def test_direct_store_equals_the_accumulating_path_and_the_per_sample_loop(tmp_path, dark, saturation):
+    images, dark_pixels, data = planted_capture(tmp_path / "cap", dark, saturation)
+    reference = accumulated_ingest(tmp_path / "cap")
+    counted = reference.invalid_counts
+    assert counted["non_finite"] == 2 and counted["non_positive"] > 0 and counted["not_captured"] > 0
+    assert (counted["saturated"] > 0) == saturation
+    for threads in (1, 3):
+        tensor = capture.ingest(tmp_path / "cap", threads=threads)
+        # Bit for bit (uint32 views: +0 and -0 differ), masks and tallies alike.
+        assert np.array_equal(tensor.rd.view(np.uint32), reference.rd.view(np.uint32))
+        assert np.array_equal(tensor.valid, reference.valid) and np.array_equal(tensor.zero, reference.zero)
+        assert tensor.invalid_counts == counted and np.array_equal(tensor.captured, reference.captured)
+    assert not np.signbit(tensor.rd).any()
+    # ... and the documented per-sample loop: one sample per entry, so its float32 value exactly.
+    sums, counts, reasons = reference_ingest_images(images, [np.array(im["beams"]) for im in data["images"]],
+                                                    dark_pixels, tensor.offsets, data["saturation"] or np.inf,
+                                                    24, 20)
+    assert counts.max() == 1 and np.array_equal(tensor.valid, counts > 0)
+    assert np.array_equal(tensor.rd, sums.astype(np.float32))
+    no_signal = np.zeros(tensor.rd.shape, bool)
+    for key, code in reasons.items():
+        no_signal[key] = code == 1
+    assert np.array_equal(tensor.zero, no_signal)
+
+
+def test_one_tree_beam_check_finds_the_image_the_per_image_check_refuses():
+    # 40 x 40 pixels at 0.5 mm, rs = 1.5 mm: beams must be more than 6 px apart; the lattice is 7 px.
+    rng = np.random.default_rng(4)
+    lattice = capture.beam_pattern(40, 40, "stride:7")
+    found = []
+    for _ in range(60):
+        images = [lattice[rng.permutation(len(lattice))[:rng.integers(1, 6)]] for _ in range(30)]
+        for j in rng.choice(30, size=rng.integers(0, 3), replace=False):
+            beams = images[j].copy()
+            beams[rng.integers(len(beams))] += rng.integers(-7, 8, 2).astype(np.int32)  # off, too close, or fine
+            images[j] = beams
+        expected = None
+        for j, beams in enumerate(images):
+            try:
+                capture.check_beams(beams, 40, 40, 1.5, 0.5, f"images[{j}]")
+            except InputError:
+                expected = j
+                break
+        assert capture.beams.first_failing_image(images, 40, 40, 1.5, 0.5) == expected
+        found.append(expected)
+    assert None in found and len({j for j in found if j is not None}) > 5
+
+
+def test_manifest_files_in_subfolders_and_links(tmp_path):
+    folder = write_hand_capture(tmp_path / "hand")
+    (folder / "sub").mkdir()
+    (folder / "img0.exr").rename(folder / "sub" / "img0.exr")
+    (folder / "img2.exr").rename(folder / "real2.exr")
+    (folder / "img2.exr").symlink_to("real2.exr")                 # a link inside the folder is fine
+    edit_manifest(folder, lambda data: data["images"][0].update(file="./sub//img0.exr"))
+    manifest = capture.read_manifest(folder)
+    assert manifest.images[0].file == "sub/img0.exr"
+    assert np.array_equal(capture.ingest(folder).rd, capture.ingest(write_hand_capture(tmp_path / "plain")).rd)
+    (tmp_path / "elsewhere.exr").write_bytes((folder / "img1.exr").read_bytes())
+    (folder / "img1.exr").unlink()
+    (folder / "img1.exr").symlink_to(tmp_path / "elsewhere.exr")
+    with pytest.raises(InputError, match="is a link to a file outside the capture folder") as info:
+        capture.read_manifest(folder)
+    assert str(info.value).startswith(str(folder / "img1.exr"))

@@ -268,9 +268,7 @@ class _ImageStore:
                 good &= ~clipped
                 no_signal &= ~clipped
                 g[clipped] = 0.0
-        # fmax takes NaN (outside) to 0 and keeps v > 0; + 0 turns -0 into the +0 the encoded path stores.
-        np.fmax(g, 0.0, out=g)
-        np.add(g, 0.0, out=g)
+        np.fmax(g, 0.0, out=g)  # NaN (outside) and v <= 0 (numpy's fmax gives +0 for -0, as the encoded path) to 0
         self.rd[rows] = g
         self.valid.view(np.bool_)[rows] = good
         self.zero[rows] = no_signal
