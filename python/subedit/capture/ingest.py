@@ -211,12 +211,22 @@ class _ImageStore:
     def __init__(self, tensor: tuple[np.ndarray, np.ndarray, np.ndarray], manifest: CaptureManifest,
                  offsets: np.ndarray, dark: np.ndarray | None) -> None:
         self.rd, self.valid, self.zero = tensor
-        self.manifest, self.dark, self.saturation = manifest, dark, manifest.saturation
+        self.dark, self.saturation = dark, manifest.saturation
         self.width, self.height = manifest.width, manifest.height
         self.pad = int(np.abs(offsets).max(initial=0))
         self.padded_width = self.width + 2 * self.pad
-        self.steps = window_steps(offsets, self.padded_width, len(CHANNELS))
+        # Each beam's window is one np.take of fixed indices from the flat padded image, starting at the
+        # beam's lowest exit: a constant index array that stays in cache, no per-image index.
+        steps = window_steps(offsets, self.padded_width, len(CHANNELS)).reshape(-1)
+        self.lowest, self.num_offsets = int(steps.min(initial=0)), len(offsets)
+        self.steps = steps - self.lowest
         self.most = max(len(image.beams) for image in manifest.images)
+        # Every beam's tensor row and window start, once for the capture; image j's are a slice.
+        beams = manifest.all_beams().astype(np.intp)
+        self.rows = beams[:, 1] * self.width + beams[:, 0]
+        flat = (beams[:, 1] + self.pad) * self.padded_width + beams[:, 0] + self.pad
+        self.starts = flat * len(CHANNELS) + self.lowest
+        self.first = np.cumsum([0] + [len(image.beams) for image in manifest.images]).tolist()
         self.encode = padded_encoder(self.width, self.height, self.pad, dark, self.saturation)
         self.local = threading.local()
 
@@ -224,7 +234,7 @@ class _ImageStore:
         """This thread's padded images and window buffers."""
         buffers = getattr(self.local, "buffers", None)
         if buffers is None:
-            shape = (self.most, len(self.steps), len(CHANNELS))
+            shape = (self.most, self.num_offsets, len(CHANNELS))
             raw_too = self.dark is not None and self.saturation is not None  # saturation is judged before the dark
             buffers = self.local.buffers = SimpleNamespace(
                 values=padded_planes(self.width, self.height, self.pad, np.nan),
@@ -233,27 +243,31 @@ class _ImageStore:
                 else None, good=np.empty(shape, bool), no_signal=np.empty(shape, bool), saturated=np.empty(shape, bool))
         return buffers
 
+    def _take(self, planes: np.ndarray, starts: list[int], out: np.ndarray) -> np.ndarray:
+        """The windows ``(B, K, 3)`` of beams whose lowest exits lie at ``starts`` in ``planes``, into ``out``."""
+        flat, windows = planes.reshape(-1), out.reshape(len(starts), -1)
+        for b, start in enumerate(starts):
+            np.take(flat[start:], self.steps, out=windows[b], mode="clip")  # in range by construction
+        return out
+
     def __call__(self, j: int, raw: np.ndarray) -> np.ndarray:
         """Store image ``j``'s windows; the entries written by reason (:func:`_store`'s tallies)."""
         b, pad, h, w = self._buffers(), self.pad, self.height, self.width
-        beams = self.manifest.images[j].beams
-        n = len(beams)
-        rows = beams[:, 1].astype(np.intp) * w + beams[:, 0]
-        index = window_index(beams, self.steps, self.padded_width, pad)
+        rows, starts = self.rows[self.first[j]:self.first[j + 1]], self.starts[self.first[j]:self.first[j + 1]].tolist()
+        n = len(rows)
         inside = b.values[pad:pad + h, pad:pad + w]
         if self.dark is None:
             np.copyto(inside, raw)
-            total = np.add.reduce(raw, axis=None)  # contiguous: faster than the padded copy's
+            finite = np.isfinite(raw).all()  # contiguous: faster than the padded copy's
         else:
             np.subtract(raw, self.dark, out=inside)
-            total = np.add.reduce(inside, axis=None)
+            finite = np.isfinite(inside).all()
         g = b.windows[:n]
-        if not np.isfinite(total):  # a non-finite sample (or a sum past float32)
+        if not finite:
             if b.coded is None:
                 b.coded = padded_planes(w, h, pad, 0.0)
-            np.take(self.encode(raw, out=b.coded).reshape(-1), index, out=g, mode="clip")
-            return _store(self.rd, self.valid, self.zero, rows, g)
-        np.take(b.values.reshape(-1), index, out=g, mode="clip")
+            return _store(self.rd, self.valid, self.zero, rows, self._take(self.encode(raw, out=b.coded), starts, g))
+        self._take(b.values, starts, g)
         good, no_signal = np.greater(g, 0.0, out=b.good[:n]), np.less_equal(g, 0.0, out=b.no_signal[:n])
         saturated = 0
         if self.saturation is not None:
@@ -261,7 +275,7 @@ class _ImageStore:
                 r = g
             else:
                 np.copyto(b.raw[pad:pad + h, pad:pad + w], raw)
-                r = np.take(b.raw.reshape(-1), index, out=b.raw_windows[:n], mode="clip")
+                r = self._take(b.raw, starts, b.raw_windows[:n])
             clipped = np.greater_equal(r, self.saturation, out=b.saturated[:n])
             saturated = np.count_nonzero(clipped)
             if saturated:  # saturation wins over <= 0
