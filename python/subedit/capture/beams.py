@@ -134,6 +134,7 @@ def plan_images(beams: np.ndarray, max_radius_mm: float, pixel_pitch_mm: float) 
             raise AssertionError("plan_images produced an image that breaks the 2 rs rule")
     return images
 
+
 def first_failing_image(images: list[np.ndarray], width: int, height: int, max_radius_mm: float,
                         pixel_pitch_mm: float) -> int | None:
     """Index of the first image whose beams :func:`check_beams` refuses, or None: every image in one pass.

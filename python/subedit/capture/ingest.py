@@ -2,11 +2,11 @@
 
 :func:`ingest` streams the images, ``rd[i, k, c] = Rd(x_i, x_i + d_k)`` over the fixed stencil of
 offsets ``d_k`` with ``|d_k| h <= rs``, plus a validity mask. A pool of threads decodes the images
-a few ahead of the accumulation (OpenImageIO releases the GIL while it decodes) and encodes
-each image into zero-bordered planes; the accumulation takes an image's windows with one
-``np.take`` and adds the windows of many images at once (docs/design.md section 2.10); peak
-memory is the tensor plus a few padded images and one batch's windows.
-"""
+a few ahead (OpenImageIO and numpy release the GIL). When no pixel is a beam twice, the thread
+that decoded an image also stores its windows, whole rows of the tensor that no other image
+writes (:class:`_ImageStore`); otherwise the calling thread adds the encoded windows of many
+images at once, repeats in rounds (docs/design.md section 2.10). Peak memory is the tensor plus
+a few padded images and windows per thread (and one batch's windows with repeats)."""
 
 from __future__ import annotations
 
@@ -459,8 +459,8 @@ def ingest(capture: str | os.PathLike | CaptureManifest, progress: Progress | No
     decode the images (default: the machine's cores; the result does not depend on it). Peak
     memory is the tensor (float32 sums plus one byte of count per entry, which becomes the mask in
     place, and one byte per entry of the ``zero`` mask: entries measured as ``<= 0``) plus a few
-    padded images and one batch of windows (at most a sixteenth of the tensor's entries, see
-    :func:`chunk_entries`).
+    padded images and windows per decoding thread, and with repeated beams one batch of windows
+    (at most a sixteenth of the tensor's entries, see :func:`chunk_entries`).
     """
     manifest = capture if isinstance(capture, CaptureManifest) else read_manifest(capture)
     folder = capture_folder(manifest)
