@@ -5,8 +5,9 @@ Builds a capture with the in-model generator (veined wax, every pixel a beam; th
 paper's jade sample), or takes an existing one (``--capture``), then ingests it in a fresh child
 process, so that the process's peak resident set (ru_maxrss) reflects ingest alone. Prints the
 generation time, the time only to decode the images (one thread, and a pool of the machine's
-cores: the floor of issue 16's goal, ingest at most 1.5 x that), ingest wall time, tracemalloc
-peak, ru_maxrss growth and their ratios to the tensor's bytes; ``--json`` writes them.
+cores: the floor of issue 16's goal, ingest at most 1.5 x that), ingest wall time, the process
+CPU of a pooled read and of ingest (fairer than walls where other work shares the cores),
+tracemalloc peak, ru_maxrss growth and their ratios to the tensor's bytes; ``--json`` writes them.
 
 Usage: python benchmarks/ingest.py [--size N] [--keep DIR] [--photons P] [--capture DIR] [--json FILE]
 """
@@ -22,6 +23,7 @@ import sys
 import tempfile
 import time
 import tracemalloc
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 # Benchmark the working tree, not whatever copy of the package the virtualenv last installed.
@@ -62,14 +64,30 @@ def build(folder: Path, size: int, pitch: float, radius: float, photons: float |
     return {"generate_s": time.perf_counter() - start, "images": len(manifest.images), "disk_bytes": files}
 
 
+def pooled_read(folder: Path) -> float:
+    """Seconds to decode every image with a pool of the machine's cores, as ``read_only`` does."""
+    manifest = capture.read_manifest(folder)
+    paths = [folder / image.file for image in manifest.images]
+    start = time.perf_counter()
+    with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
+        for _ in pool.map(lambda path: capture.read_capture_image(path, manifest.width, manifest.height), paths):
+            pass
+    return time.perf_counter() - start
+
+
 def measure(folder: Path) -> dict:
     """Ingest twice in this process: once plain (wall time, ru_maxrss growth), once under tracemalloc."""
     capture.read_manifest(folder)  # warm imports and the file cache for both runs alike
     reads = {key.replace("seconds", "s"): value for key, value in read_only(folder).items()}
+    # The process CPU of the pooled read (a second one) and of ingest: fairer than walls on a shared machine.
+    cpu = time.process_time()
+    reads["read_pool_again_s"] = pooled_read(folder)
+    reads["read_pool_cpu_s"] = time.process_time() - cpu
     rss_before = current_rss()
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     tensor = capture.ingest(folder)
     wall = time.perf_counter() - start
+    reads["ingest_cpu_s"] = time.process_time() - cpu
     rss_growth = peak_rss() - rss_before
     figures = {"ingest_s": wall, "rss_growth_bytes": rss_growth, "tensor_bytes": tensor.nbytes,
                "m": tensor.num_points, "K": tensor.num_offsets, "valid_fraction": float(tensor.valid.mean()),
@@ -97,6 +115,9 @@ def report(size: int, pitch: float, radius: float, built: dict, figures: dict) -
     print(f"ingest    {figures['ingest_s']:.2f} s wall ({figures['ingest_traced_s']:.2f} s under tracemalloc) = "
           f"{figures['ingest_s'] / figures['read_pool_s']:.2f} x the pooled read; "
           f"load average {figures['load_average']}")
+    print(f"cpu       pooled read {figures['read_pool_cpu_s']:.2f} s of CPU ({figures['read_pool_again_s']:.2f} s "
+          f"wall), ingest {figures['ingest_cpu_s']:.2f} s of CPU = "
+          f"{figures['ingest_cpu_s'] / figures['read_pool_cpu_s']:.2f} x")
     print(f"memory    tracemalloc peak {figures['traced_peak_bytes'] / MIB:.1f} MiB "
           f"= {figures['traced_peak_bytes'] / tensor:.3f} x tensor; "
           f"ru_maxrss - RSS before {figures['rss_growth_bytes'] / MIB:.1f} MiB "
