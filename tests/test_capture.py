@@ -820,3 +820,19 @@ def test_manifest_files_in_subfolders_and_links(tmp_path):
     with pytest.raises(InputError, match="is a link to a file outside the capture folder") as info:
         capture.read_manifest(folder)
     assert str(info.value).startswith(str(folder / "img1.exr"))
+
+
+@pytest.mark.parametrize("threads", [1, 3])
+@pytest.mark.parametrize("damage, message", [(corrupt, "cannot read image"), (Path.unlink, "not found")])
+def test_direct_store_names_a_damaged_or_missing_image_in_order(tmp_path, threads, damage, message):
+    # Every pixel a beam once (the decoding threads store the rows); image 5 fails after the
+    # manifest was read, so the error comes from the decoding thread, for that image, in order.
+    capture.generate_capture(wax(12, 10), tmp_path / "cap")
+    manifest = capture.read_manifest(tmp_path / "cap")
+    assert len(manifest.images) > 6 and len(manifest.all_beams()) == 12 * 10
+    bad = tmp_path / "cap" / manifest.images[5].file
+    damage(bad)
+    calls = []
+    with pytest.raises(InputError, match=message) as info:
+        capture.ingest(manifest, progress=lambda done, total: calls.append(done), threads=threads)
+    assert str(info.value).startswith(str(bad)) and calls == [1, 2, 3, 4, 5]
