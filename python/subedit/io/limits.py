@@ -7,7 +7,9 @@ one clear error instead of a MemoryError, an out-of-memory kill or a swap storm 
 
 from __future__ import annotations
 
+import math
 import os
+import time
 
 from ..errors import InputError
 
@@ -17,8 +19,23 @@ MEMORY_FRACTION = 0.8
 MAX_IMAGE_SIDE = 32768
 
 
+#: Seconds a reading of the available memory serves: a capture's ingest checks each of its thousands
+#: of images, and reading /proc/meminfo was a tenth of decoding one.
+MEMORY_READING_AGE = 1.0
+_reading: list = [-math.inf, 0]  # (monotonic time, bytes) of the last reading
+
+
 def available_memory() -> int:
-    """Bytes of memory the system can give without swapping (``MemAvailable``), else free pages."""
+    """Bytes of memory the system can give without swapping (``MemAvailable``, read at most once per
+    :data:`MEMORY_READING_AGE`), else free pages."""
+    now = time.monotonic()
+    if now - _reading[0] < MEMORY_READING_AGE:
+        return _reading[1]
+    _reading[:] = [now, _read_available()]
+    return _reading[1]
+
+
+def _read_available() -> int:
     try:
         with open("/proc/meminfo", encoding="ascii") as f:
             for line in f:
