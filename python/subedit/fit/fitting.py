@@ -45,11 +45,17 @@ SHAPES = ("projected", "sampled", "lattice")
 #: The pixel-area model covers the pixels within this many pixels of the beam (its own and the eight
 #: around it, where the profile curves fastest); farther ones are modelled at their centres.
 NEAR_PIXELS = 1.5
-#: Largest change of a log-profile knot in one outer step (a trust region for Fisher scoring,
-#: which from the first, zero-blind solve would otherwise overshoot where the tails are wrong).
+#: Largest change of a log-profile knot in one outer step (a trust region for Fisher scoring, which from a
+#: zero-blind start would overshoot where the tails are wrong; from the window start it rarely binds).
 MAX_STEP = 1.0
-#: Outer iterations stop once no measured point's albedo changes by more than this (relative).
+#: The noise-aware steps start from each point's window means (:func:`window_start`); off, from the log-domain
+#: least squares on the positive pairs, as before (the tests compare the two; docs/design.md section 2.8).
+WINDOW_START = True
+#: Outer iterations stop once no measured point's albedo changes by more than this (relative), or by more
+#: than OUTER_NOISE times the relative Poisson noise of its window's energy, ``1 / sqrt(counts)``, where that
+#: is larger (:func:`outer_tolerance`; docs/design.md section 2.8).
 OUTER_TOL = 1e-3
+OUTER_NOISE = 0.1
 #: Inexact outer steps (docs/design.md section 2.5): each outer step's PCG stops once its residual has
 #: fallen by the forcing term eta, at most FORCING_MAX (the first step's), then
 #: ``eta = FORCING_GAMMA (||r0_k|| / ||r0_k-1||)^2`` from the steps' starting residuals (the objective's
@@ -138,6 +144,7 @@ class FitResult:
     noise_floor: tuple[float, float, float] | None = None   # per channel, 1/mm^2 (section 2.8)
     floor_fraction: float = 0.0      # observed pairs at or below the noise floor
     retarget_seconds: float = 0.0    # outer steps' forward model, targets, weights and factors (device)
+    outer_changes: list[float] = field(default_factory=list)  # each outer step's largest relative albedo change
 
     def summary(self) -> dict:
         """The ``subedit fit --json`` record."""
@@ -311,6 +318,42 @@ def log_targets(tensor: StencilTensor) -> np.ndarray:
     return y
 
 
+def outer_tolerance(energy: np.ndarray, floor: np.ndarray) -> np.ndarray:
+    """Largest relative albedo change ``(p, 3)`` of an outer step at which the steps stop (:data:`OUTER_TOL`).
+
+    ``energy`` is each point's sum of measured Rd over its window ``(p, 3)``, ``floor`` the one-count level
+    ``f`` per channel: ``energy / f`` counts, whose relative Poisson noise ``1 / sqrt(counts)`` is how well
+    the capture determines the albedo at all; a step that moves it by :data:`OUTER_NOISE` of that changes
+    nothing the data can tell. Never below :data:`OUTER_TOL` (noise-free data, ``f = 0``).
+    """
+    counts = np.asarray(energy, np.float64) / np.maximum(np.asarray(floor, np.float64), 1e-300)
+    noise = np.where(counts > 0, 1.0 / np.sqrt(np.maximum(counts, 1e-300)), 0.0)
+    return np.maximum(OUTER_TOL, OUTER_NOISE * noise)
+
+
+def window_start(total: np.ndarray, count: np.ndarray, floor: np.ndarray) -> np.ndarray:
+    """Knots ``(m, n + 1, 3)`` that start the noise-aware steps: ``ln`` of each point's mean Rd around each knot.
+
+    ``total`` and ``count`` are the hat-weighted sums of the measured Rd (zeros included) and of the
+    observations over a point's entry and exit pairs (:meth:`~subedit.fit.solver.ForwardModel.window_sums`):
+    their ratio estimates ``P(r_q)`` of a locally homogeneous sample without bias, where a log-domain fit
+    of the positive pairs flattens at the one-count level. A knot whose pairs are all zero starts at half a
+    count spread over them (``0.5 f / max(count, 1)``); knots without observations copy the nearest knot
+    inside that has some (outward first). docs/design.md section 2.8.
+    """
+    total, count = np.asarray(total, np.float64), np.asarray(count, np.float64)
+    floor = np.asarray(floor, np.float64)
+    seen = count > 0
+    mean = np.where(total > 0, total / np.where(seen, count, 1.0), 0.5 * floor / np.maximum(count, 1.0))
+    x = np.where(seen, np.log(np.maximum(mean, 1e-300)), 0.0)
+    n1 = x.shape[1]
+    q = np.arange(n1)[None, :, None]
+    inner = np.maximum.accumulate(np.where(seen, q, -1), axis=1)               # last seen knot at or inside q
+    outer = np.minimum.accumulate(np.where(seen, q, n1)[:, ::-1], axis=1)[:, ::-1]  # first seen at or beyond q
+    source = np.where(inner >= 0, inner, np.minimum(outer, n1 - 1))
+    return np.take_along_axis(x, source, axis=1).astype(np.float32)
+
+
 def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
                progress: Callable[[int, float], None] | None = None) -> FitResult:
     """Fit the SubEdit representation to a stencil tensor; see the module docstring."""
@@ -325,9 +368,20 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     measurements = tensor.observed()
     observed = measurements if options.weights == "poisson" else valid
     rd = np.where(measurements, tensor.rd, np.float32(0.0)).astype(np.float32, copy=False)
-    y = log_targets(tensor)
-    # The first solve is the log-domain least squares on the positive pairs; poisson refines it.
-    omega = pair_weights(tensor, "uniform" if options.weights == "poisson" else options.weights)
+    refine = (options.forward == "pixel" or options.weights == "poisson") and options.outer_iters > 0
+    # A capture whose beams leave texels out (e.g. --beams stride:4) cannot split each pair's Rd
+    # between a beam's profile and its beam-less neighbour's: every beam is fitted to its own window
+    # as if its neighbours shared its profile, and the others are interpolated (section 2.8).
+    local = not tensor.captured.all()
+    # The noise-aware steps start from each point's window means, zeros included (section 2.8), instead of
+    # the log-domain least squares on the positive pairs, whose targets and weights are then not needed.
+    windowed = WINDOW_START and refine and options.weights == "poisson" and not local
+    if windowed:
+        y = omega = np.zeros(tensor.rd.shape, np.float32)  # set by the first retarget
+    else:
+        y = log_targets(tensor)
+        # The first solve is the log-domain least squares on the positive pairs; poisson refines it.
+        omega = pair_weights(tensor, "uniform" if options.weights == "poisson" else options.weights)
     stencil = solver.build_stencil(tensor.offsets, tensor.radii_mm, rs, n)
     node_r, node_w = pixel_nodes(tensor, options.forward)
     floor = noise_floor(tensor)
@@ -335,17 +389,14 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     start = time.perf_counter()
     # Both weighting schemes have mean 1 over the valid pairs (see pair_weights).
     system = solver.NormalSystem(y, omega, stencil, tensor.width, tensor.height, options.lam, options.device,
-                                 mean_weight=1.0)
+                                 mean_weight=1.0, assemble=not windowed)
     forward = solver.ForwardModel(system, rd, measurements, node_r, node_w)
     # The pairs the support counts (poisson: every measurement, else the valid ones), on the device once.
     observed_device = forward.observed if options.weights == "poisson" else forward.upload_mask(valid)
-    x0 = system.local_estimate()
+    window = forward.window_sums() if windowed else None
+    x0 = window_start(*window, floor) if windowed else system.local_estimate()
     solver.wp.synchronize_device(system.device)
     setup = time.perf_counter() - start
-    # A capture whose beams leave texels out (e.g. --beams stride:4) cannot split each pair's Rd
-    # between a beam's profile and its beam-less neighbour's: every beam is fitted to its own window
-    # as if its neighbours shared its profile, and the others are interpolated (section 2.8).
-    local = not tensor.captured.all()
 
     def solve_step(start_x, tol: float, **kwargs) -> tuple[np.ndarray, solver.SolveResult]:
         if local:
@@ -357,9 +408,11 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
                            precondition=options.precondition, **kwargs)
         return out.x, out
 
-    refine = (options.forward == "pixel" or options.weights == "poisson") and options.outer_iters > 0
-    x, result = solve_step(x0, max(options.tol, START_TOL) if refine else options.tol, progress=progress)
-    iterations, history, seconds = result.iterations, list(result.history), setup + result.seconds
+    if windowed:
+        x, iterations, history, seconds = x0, 0, [], setup
+    else:
+        x, result = solve_step(x0, max(options.tol, START_TOL) if refine else options.tol, progress=progress)
+        iterations, history, seconds = result.iterations, list(result.history), setup + result.seconds
 
     min_pairs = options.min_pairs if options.min_pairs is not None else n + 1
     supported = (forward.point_support(observed_device) >= min_pairs).all(axis=1)
@@ -368,24 +421,30 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     unmeasured = ~tensor.captured
     # Each step's albedos are the next step's "before" (computed once), over the measured points only.
     before = _albedo(x, measured, rs) if refine else None
-    retarget = 0.0
+    if refine:
+        energy = window[0].sum(axis=1)[measured] / 2.0 if windowed else rd[measured].sum(axis=1, dtype=np.float64)
+        tolerance = outer_tolerance(energy, floor if options.weights == "poisson" else np.zeros(3))
+    retarget, changes = 0.0, []
     forcing, gradient = inexact_steps(options.tol)
     while refine and outer < options.outer_iters:
         begin = time.perf_counter()
         x_device = _device(x, system)  # one upload: the targets' linearisation point and the solve's start
-        forward.retarget(x_device, options.weights, floor, local=local)
+        rhs = forward.retarget(x_device, options.weights, floor, local=local)  # the CPU's one pass returns A^T W y
         solver.wp.synchronize_device(system.device)
         retarget += time.perf_counter() - begin
-        step, result = solve_step(x_device, forcing, relative_to_start=True)
+        step, result = solve_step(x_device, forcing, relative_to_start=True, rhs=rhs)
         forcing = gradient(result)
         # A trust region: no knot moves by more than a factor e per step (the fixed point is unchanged).
         x, outer = x + np.clip(step - x, -MAX_STEP, MAX_STEP), outer + 1
         iterations, seconds = iterations + result.iterations, seconds + result.seconds
         history.extend(result.history)
+        if progress:  # the window start has no first solve: the steps carry the progress
+            progress(iterations, result.residual)
         after = _albedo(x, measured, rs)
         change = np.abs(after / np.maximum(before, 1e-30) - 1.0)
         before = after
-        if measured.any() and np.nanmax(change) <= OUTER_TOL:
+        changes.append(float(np.nanmax(change)) if change.size else 0.0)
+        if measured.any() and (change <= tolerance).all():
             break
 
     support = knot_support(system, forward.observed if options.weights == "poisson" else None)
@@ -419,7 +478,7 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
                      device=str(system.device), phat=phat, history=history, warnings=notes,
                      measured=int(measured.sum()), interpolated=int(unmeasured.sum()), filled_error=filled_error,
                      outer_iterations=outer, noise_floor=tuple(float(f) for f in floor),
-                     floor_fraction=floor_fraction, retarget_seconds=retarget)
+                     floor_fraction=floor_fraction, retarget_seconds=retarget, outer_changes=changes)
 
 
 def inexact_steps(tol: float) -> tuple[float, Callable[[solver.SolveResult], float]]:
@@ -447,8 +506,9 @@ def inexact_steps(tol: float) -> tuple[float, Callable[[solver.SolveResult], flo
 
 
 def _albedo(x: np.ndarray, points: np.ndarray, max_radius: float) -> np.ndarray:
-    """Albedos ``(p, 3)`` of the knots ``x`` ``(m, n + 1, 3)`` at the ``points`` mask, from a contiguous copy."""
-    return profile.albedo(np.ascontiguousarray(x[points].transpose(0, 2, 1)), max_radius)
+    """Albedos ``(p, 3)`` at the ``points`` mask of the knots ``x`` ``(m, n + 1, 3)`` made monotone, as they are
+    stored (:func:`monotone_log_profiles`): a rising knot in a tail that no data reaches moves no stored albedo."""
+    return profile.albedo(monotone_log_profiles(x[points].transpose(0, 2, 1)), max_radius)
 
 
 def _device(x: np.ndarray, system: solver.NormalSystem):

@@ -42,6 +42,10 @@ TILE_POINTS = 64
 #: Whether a CPU system uses the one-pass per-point product (NormalSystem.one_pass); off, it runs the
 #: per-pair product and per-knot gather that CUDA runs (the tests fit both ways on the CPU).
 CPU_ONE_PASS = True
+#: Whether a one-pass CPU system assembles each noise-aware outer step in one pass over the pairs (kernel
+#: poisson_step, from mirrored copies of the measurements made once per fit); off, the targets, blocks and
+#: right-hand side are three passes (poisson_targets, point_blocks, point_gather), as CUDA runs them.
+CPU_FUSED_STEP = True
 TILE_KNOTS = 1024   # a knot's list of stencil entries, a reduction's chunk, a point's banded solve
 TILE_ITEMS = 65536
 
@@ -207,6 +211,34 @@ def point_gather(z: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int3
         out[i, s + 1] = out[i, s + 1] + coef[k, s + 1] * t
 
 
+@wp.kernel
+def window_sums(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3),
+                offsets: wp.array2d(dtype=wp.int32), segment: wp.array(dtype=wp.int32), coef: wp.array2d(dtype=float),
+                width: int, height: int, first_item: int, total: wp.array2d(dtype=wp.vec3),
+                count: wp.array2d(dtype=wp.vec3)):
+    """total_iq = (A^T Rd)_iq and count_iq = (A^T O)_iq over point i's entry and exit pairs in one pass: their
+    ratio is the hat-weighted mean of the measured Rd, zeros included, around radius r_q of point i (the
+    window start of the outer steps, docs/design.md section 2.8)."""
+    i = wp.tid() + first_item
+    for q in range(total.shape[1]):
+        total[i, q] = wp.vec3(0.0)
+        count[i, q] = wp.vec3(0.0)
+    px = i % width
+    py = i // width
+    for k in range(offsets.shape[0]):
+        t = rd[i, k]
+        o = observed[i, k]
+        p = neighbour(px, py, -offsets[k, 0], -offsets[k, 1], width, height)
+        if p >= 0:
+            t = t + rd[p, k]
+            o = o + observed[p, k]
+        s = segment[k]
+        total[i, s] = total[i, s] + coef[k, s] * t
+        total[i, s + 1] = total[i, s + 1] + coef[k, s + 1] * t
+        count[i, s] = count[i, s] + coef[k, s] * o
+        count[i, s + 1] = count[i, s + 1] + coef[k, s + 1] * o
+
+
 @wp.func
 def smoothness_counts(q: int, n: int) -> wp.vec2:
     """Row q of L^T L on its diagonal and first off-diagonal (docs/design.md section 2.4; rows t of L are
@@ -276,11 +308,12 @@ def normal_product(x: wp.array2d(dtype=wp.vec3), coupling: wp.array2d(dtype=wp.v
                    band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.vec3),
                    band2: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int32),
                    segment: wp.array(dtype=wp.int32), coef: wp.array2d(dtype=float), width: int, height: int,
-                   first_item: int, out: wp.array2d(dtype=wp.vec3)):
+                   scale: wp.vec3, first_item: int, out: wp.array2d(dtype=wp.vec3)):
     """out_i = B_i x_i + sum_k c_ik a_k (a_k . x_{i + d_k}): the normal product of point i in one pass.
 
     B_i is point i's pentadiagonal diagonal block (data, lambda^2 L^T L and ridge) and c the coupling
-    weights, both from point_blocks. One thread per point sums its stencil in order, so the result
+    weights times ``scale`` (1, or the weights' normalisation when poisson_step left them unscaled), both
+    from point_blocks or poisson_step. One thread per point sums its stencil in order, so the result
     does not depend on how the points are split into tiles (docs/design.md sections 2.5, 5.11).
     """
     i = wp.tid() + first_item
@@ -302,6 +335,7 @@ def normal_product(x: wp.array2d(dtype=wp.vec3), coupling: wp.array2d(dtype=wp.v
         c = coupling[i, k]
         if c[0] == 0.0 and c[1] == 0.0 and c[2] == 0.0:
             continue  # the self pair (in B_i), a pair outside the sample, or no data
+        c = wp.cw_mul(c, scale)
         j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
         s = segment[k]
         a0 = coef[k, s]
@@ -514,7 +548,8 @@ class NormalSystem:
     """The fit's normal equations on one Warp device: operator, preconditioner, right-hand side."""
 
     def __init__(self, y: np.ndarray, omega: np.ndarray, stencil: Stencil, width: int, height: int,
-                 lam: float, device: str = "cpu", ridge_scale: float = 1e-6, mean_weight: float | None = None):
+                 lam: float, device: str = "cpu", ridge_scale: float = 1e-6, mean_weight: float | None = None,
+                 assemble: bool = True):
         self.device = resolve_device(device)
         dev = self.device
         m, k = y.shape[:2]
@@ -550,7 +585,10 @@ class NormalSystem:
         if self.one_pass:
             self.mirror = arr(mirror, wp.int32)
             self.coupling = wp.zeros((m, k), dtype=wp.vec3, device=dev)
-        self.update_weights()
+            self.coupling_scale = wp.vec3(1.0)
+        # assemble=False: the caller sets the weights before the first solve (ForwardModel.retarget).
+        if assemble:
+            self.update_weights()
         self._valid, self._valid_source = None, None  # the validity mask, uploaded once by errors()
 
     def zeros(self) -> wp.array:
@@ -586,7 +624,7 @@ class NormalSystem:
         bands = self._bands(self_factor=4.0)
         self.factor = self._factor(4.0, bands)
         if self.one_pass:
-            self.bands = bands
+            self.bands, self.coupling_scale = bands, wp.vec3(1.0)
 
     def forward(self, x: wp.array, out: wp.array) -> None:
         """``out = W A x`` over all pairs."""
@@ -607,8 +645,8 @@ class NormalSystem:
         """``out = (A^T W A + lambda^2 L^T L + mu I) x``."""
         if self.one_pass:
             self.launch(normal_product, self.shape[0], [
-                x, self.coupling, *self.bands, self.offsets, self.segment, self.coef, self.width, self.height], [out],
-                min_items=TILE_POINTS)
+                x, self.coupling, *self.bands, self.offsets, self.segment, self.coef, self.width, self.height,
+                self.coupling_scale], [out], min_items=TILE_POINTS)
             return
         self.forward(x, self.pairs)
         self.gather(self.pairs, x, self.reg, self.ridge, out)
@@ -671,18 +709,22 @@ class _Dots:
 
 def solve(system: NormalSystem, x0: wp.array | None = None, tol: float = 1e-4, max_iters: int = 200,
           precondition: bool = True, progress: Callable[[int, float], None] | None = None,
-          relative_to_start: bool = False) -> SolveResult:
+          relative_to_start: bool = False, rhs: wp.array | None = None) -> SolveResult:
     """Preconditioned CG on the normal equations, three channels at once.
 
     Stops when ``||r|| / ||b|| <= tol`` in every channel or after ``max_iters`` iterations; with
     ``relative_to_start`` the test is against the starting residual instead (a warm-started step
     of an outer iteration, whose change is small against ``b``). ``precondition=False`` runs plain
-    CG (for comparison).
+    CG (for comparison). ``rhs``: ``A^T W y`` when the caller has it already (ForwardModel.retarget's one pass).
     """
     dev = system.device
     start = time.perf_counter()
-    b, x = system.zeros(), system.zeros()
-    system.rhs(b)
+    x = system.zeros()
+    if rhs is None:
+        b = system.zeros()
+        system.rhs(b)
+    else:
+        b = rhs
     if x0 is not None:
         wp.copy(x, x0)
     r, z, p, q = system.zeros(), system.zeros(), system.zeros(), system.zeros()
@@ -887,6 +929,109 @@ def poisson_targets(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.i
 
 
 @wp.kernel
+def pair_records(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3),
+                 offsets: wp.array2d(dtype=wp.int32), mirror: wp.array(dtype=wp.int32), width: int, height: int,
+                 first_item: int, own: wp.array2d(dtype=wp.vec3), mirrored: wp.array2d(dtype=wp.vec3)):
+    """own_ik = Rd_ik where observed, else -1; mirrored_ik = own of the mirrored pair (j, k'), j = i + d_k,
+    d_k' = -d_k (-1 outside the sample): made once per fit, so poisson_step reads both in point i's row."""
+    i = wp.tid() + first_item
+    px = i % width
+    py = i // width
+    for k in range(offsets.shape[0]):
+        a = wp.vec3(-1.0)
+        b = wp.vec3(-1.0)
+        j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
+        if j >= 0:
+            for c in range(3):
+                if observed[i, k][c] > 0.0:
+                    a[c] = rd[i, k][c]
+                if observed[j, mirror[k]][c] > 0.0:
+                    b[c] = rd[j, mirror[k]][c]
+        own[i, k] = a
+        mirrored[i, k] = b
+
+
+@wp.kernel
+def poisson_step(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32), x: wp.array2d(dtype=wp.vec3),
+                 own: wp.array2d(dtype=wp.vec3), mirrored: wp.array2d(dtype=wp.vec3),
+                 offsets: wp.array2d(dtype=wp.int32), segment: wp.array(dtype=wp.int32), coef: wp.array2d(dtype=float),
+                 first: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), zero: int, floor: wp.vec3,
+                 width: int, height: int, first_item: int, coupling: wp.array2d(dtype=wp.vec3),
+                 band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.vec3), rhs: wp.array2d(dtype=wp.vec3),
+                 weight_sum: wp.array(dtype=wp.vec3)):
+    """One Fisher-scoring step's system for point i in one sequential pass over its row (the CPU's).
+
+    Pair (i, k) and its mirror (j, k') share the model mu (equal radii, the same two profiles), so each
+    entry k gives both working responses y = A x + 2 (Rd - mu) / mu and weights w = mu^2 / (f (mu + f))
+    (poisson_targets), from ``own`` and ``mirrored`` (pair_records): the coupling c_ik = w_ik + w_jk', the
+    data part of point i's block and its right-hand side sum_k a_k (w_ik y_ik + w_jk' y_jk') (point_blocks and
+    point_gather; docs/design.md sections 2.5, 2.8, 2.10), all before the weights' normalisation, which
+    ``scale_blocks`` and normal_product's ``scale`` apply. ``weight_sum``: sum_k w_ik, for that normalisation.
+    """
+    i = wp.tid() + first_item
+    for q in range(band0.shape[1]):
+        band0[i, q] = wp.vec3(0.0)
+        band1[i, q] = wp.vec3(0.0)
+        rhs[i, q] = wp.vec3(0.0)
+    px = i % width
+    py = i // width
+    total = wp.vec3(0.0)
+    for k in range(offsets.shape[0]):
+        c = wp.vec3(0.0)
+        j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
+        a = own[i, k]
+        b = mirrored[i, k]
+        if j >= 0 and wp.max(wp.max(a), wp.max(b)) >= 0.0:
+            centre = pair_value(x, coef, first, count, i, j, k)
+            m = pair_model(model, pixel, centre, i, k)
+            wa = wp.vec3(0.0)
+            wb = wp.vec3(0.0)
+            t = wp.vec3(0.0)
+            for ch in range(3):
+                if m[ch] > 0.25 * LOG_ZERO:
+                    mu = wp.exp(0.5 * m[ch])
+                    if mu > MIN_PREDICTED:
+                        w = mu * mu / (floor[ch] * (mu + floor[ch]))
+                        if a[ch] >= 0.0:
+                            wa[ch] = w
+                            t[ch] = w * (centre[ch] + wp.min(2.0 * (a[ch] - mu) / mu, MAX_WORKING_RESIDUAL))
+                        if b[ch] >= 0.0:
+                            wb[ch] = w
+                            t[ch] = t[ch] + w * (centre[ch] + wp.min(2.0 * (b[ch] - mu) / mu, MAX_WORKING_RESIDUAL))
+            total = total + wa
+            s = segment[k]
+            a0 = coef[k, s]
+            a1 = coef[k, s + 1]
+            rhs[i, s] = rhs[i, s] + a0 * t
+            rhs[i, s + 1] = rhs[i, s + 1] + a1 * t
+            if k == zero:
+                band0[i, s] = band0[i, s] + (4.0 * a0 * a0) * wa  # the self pair's factor 4 (assemble_bands)
+            else:
+                c = wa + wb
+                band0[i, s] = band0[i, s] + (a0 * a0) * c
+                band0[i, s + 1] = band0[i, s + 1] + (a1 * a1) * c
+                band1[i, s] = band1[i, s] + (a0 * a1) * c
+        coupling[i, k] = c
+    weight_sum[i] = total
+
+
+@wp.kernel
+def scale_blocks(scale: wp.vec3, reg: float, ridge: float, first_item: int, band0: wp.array2d(dtype=wp.vec3),
+                 band1: wp.array2d(dtype=wp.vec3), band2: wp.array2d(dtype=wp.vec3), rhs: wp.array2d(dtype=wp.vec3)):
+    """Point i's block and right-hand side from poisson_step's: data parts times the weights' normalisation,
+    then lambda^2 L^T L and the ridge (as point_blocks adds them)."""
+    i = wp.tid() + first_item
+    n1 = band0.shape[1]
+    n = n1 - 1
+    for q in range(n1):
+        counts = smoothness_counts(q, n)
+        band0[i, q] = wp.cw_mul(band0[i, q], scale) + wp.vec3(reg * counts[0] + ridge)
+        band1[i, q] = wp.cw_mul(band1[i, q], scale) + wp.vec3(reg * counts[1])
+        band2[i, q] = wp.vec3(wp.where(q <= n - 2, reg, 0.0))
+        rhs[i, q] = wp.cw_mul(rhs[i, q], scale)
+
+
+@wp.kernel
 def scale_channels(a: wp.array(dtype=wp.vec3), factor: wp.vec3, first_item: int):
     e = wp.tid() + first_item
     a[e] = wp.cw_mul(a[e], factor)
@@ -959,7 +1104,8 @@ class ForwardModel:
         self._pixel_entries = wp.array(np.flatnonzero(pixel).astype(np.int32), dtype=wp.int32, device=dev)
         self.rd = wp.array(np.ascontiguousarray(rd, np.float32), dtype=wp.vec3, device=dev)
         self.observed = wp.array(np.ascontiguousarray(observed, np.float32), dtype=wp.vec3, device=dev)
-        self.y_meas = wp.clone(system.y)
+        self._y_meas = None  # the measured targets, kept before the first log-domain retarget
+        self._records = None  # pair_records' (own, mirrored), made at the first one-pass poisson step
         self.model = wp.zeros(system.pairs.shape, dtype=wp.vec3, device=dev)
         m, n1 = system.shape
         self._radial = (wp.array(np.full((m, 3), (n1 - 1) / system.max_radius, np.float32), dtype=wp.vec3,
@@ -984,6 +1130,15 @@ class ForwardModel:
             min_items=TILE_POINTS)
         return np.rint(out.numpy()).astype(np.int64)
 
+    def window_sums(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(A^T Rd, A^T O)`` per knot ``(m, n + 1, 3)`` each: every point's measured Rd (zeros included) and
+        observation count around each knot, from its entry and exit pairs (kernel ``window_sums``)."""
+        s = self.system
+        total, count = s.zeros(), s.zeros()
+        s.launch(window_sums, s.shape[0], [self.rd, self.observed, s.offsets, s.segment, s.coef, s.width, s.height],
+                 [total, count], min_items=TILE_POINTS)
+        return total.numpy(), count.numpy()
+
     def _dots_host(self, a: wp.array, b: wp.array) -> np.ndarray:
         self._dots(a, b, 3)
         return self._dots.slots.numpy()[3]
@@ -1001,13 +1156,18 @@ class ForwardModel:
                 s.width, s.height], [self.model])
         return self.model
 
-    def retarget(self, x: wp.array, scheme: str, floor: np.ndarray, local: bool = False) -> None:
+    def retarget(self, x: wp.array, scheme: str, floor: np.ndarray, local: bool = False) -> wp.array | None:
         """Set the system's targets (for ``poisson`` also its weights and preconditioner) for a solve from ``x``.
 
-        ``local``: for :meth:`NormalSystem.local_estimate`, every exit sharing its entry's profile.
+        ``local``: for :meth:`NormalSystem.local_estimate`, every exit sharing its entry's profile. On the CPU
+        (:attr:`NormalSystem.one_pass`, :data:`CPU_FUSED_STEP`) a ``poisson`` step assembles the blocks,
+        couplings and right-hand side in one pass (kernel ``poisson_step``) and returns the right-hand side
+        for :func:`solve` (the system's ``y`` and ``omega`` are then not set); otherwise None.
         """
         s = self.system
         self.predict(x, local=local, pixel_only=True)
+        if scheme == "poisson" and s.one_pass and CPU_FUSED_STEP and not local:
+            return self._poisson_step(x, floor)
         if scheme == "poisson":
             s.launch(poisson_targets, s.shape[0], [
                 self.model, self.pixel, x, self.rd, self.observed, s.offsets, s.coef, s.first, s.count,
@@ -1018,9 +1178,34 @@ class ForwardModel:
             s.launch(scale_channels, s.omega.size, [s.omega.flatten(), wp.vec3(*factor)])
             s.update_weights()
         else:
+            if self._y_meas is None:  # the system's targets are still the measured 2 ln Rd
+                self._y_meas = wp.clone(s.y)
             s.launch(log_targets, s.shape[0], [
-                self.model, self.pixel, x, self.y_meas, s.offsets, s.coef, s.first, s.count, int(local), s.width,
+                self.model, self.pixel, x, self._y_meas, s.offsets, s.coef, s.first, s.count, int(local), s.width,
                 s.height], [s.y], min_items=TILE_POINTS)
+
+    def _poisson_step(self, x: wp.array, floor: np.ndarray) -> wp.array:
+        """The one-pass Fisher-scoring system (kernels ``pair_records`` once, then ``poisson_step``, ``scale_blocks``)."""
+        s = self.system
+        m = s.shape[0]
+        if self._records is None:  # each pair's measurement and its mirror's, in point i's row
+            self._records = (wp.zeros(s.pairs.shape, dtype=wp.vec3, device=self.device),
+                             wp.zeros(s.pairs.shape, dtype=wp.vec3, device=self.device))
+            s.launch(pair_records, m, [self.rd, self.observed, s.offsets, s.mirror, s.width, s.height],
+                     list(self._records), min_items=TILE_POINTS)
+        bands = [s.zeros() for _ in range(3)]
+        rhs, weight_sum = s.zeros(), wp.zeros(m, dtype=wp.vec3, device=self.device)
+        s.launch(poisson_step, m, [
+            self.model, self.pixel, x, *self._records, s.offsets, s.segment, s.coef, s.first, s.count, s.stencil.zero,
+            wp.vec3(*np.asarray(floor, np.float32)), s.width, s.height], [s.coupling, bands[0], bands[1], rhs,
+                                                                         weight_sum], min_items=TILE_POINTS)
+        # Weights normalised to mean 1 over the observed pairs, as in retarget's other path.
+        mean = weight_sum.numpy().sum(axis=0, dtype=np.float64) / self._count
+        factor = wp.vec3(*np.where(mean > 0, 1.0 / np.maximum(mean, 1e-300), 1.0).astype(np.float32))
+        s.launch(scale_blocks, m, [factor, s.reg, s.ridge], [*bands, rhs], min_items=TILE_KNOTS)
+        s.bands, s.coupling_scale = bands, factor
+        s.factor = s._factor(4.0, bands)
+        return rhs
 
     def errors(self, table: wp.array, scale: wp.array | None = None, offset: wp.array | None = None,
                cut: bool = False) -> np.ndarray:
