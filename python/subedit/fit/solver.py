@@ -1185,7 +1185,7 @@ class ForwardModel:
                 s.height], [s.y], min_items=TILE_POINTS)
 
     def _poisson_step(self, x: wp.array, floor: np.ndarray) -> wp.array:
-        """The one-pass Fisher-scoring system (kernels ``pair_records`` once, then ``poisson_step``, ``scale_blocks``)."""
+        """The one-pass Fisher-scoring system: kernels ``pair_records`` (once), ``poisson_step``, ``scale_blocks``."""
         s = self.system
         m = s.shape[0]
         if self._records is None:  # each pair's measurement and its mirror's, in point i's row
