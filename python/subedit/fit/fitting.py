@@ -429,10 +429,11 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     while refine and outer < options.outer_iters:
         begin = time.perf_counter()
         x_device = _device(x, system)  # one upload: the targets' linearisation point and the solve's start
-        rhs = forward.retarget(x_device, options.weights, floor, local=local)  # the CPU's one pass returns A^T W y
+        # The CPU's one pass also returns the step's right-hand side and the normal product at x_device.
+        rhs, start_product = forward.retarget(x_device, options.weights, floor, local=local) or (None, None)
         solver.wp.synchronize_device(system.device)
         retarget += time.perf_counter() - begin
-        step, result = solve_step(x_device, forcing, relative_to_start=True, rhs=rhs)
+        step, result = solve_step(x_device, forcing, relative_to_start=True, rhs=rhs, start_product=start_product)
         forcing = gradient(result)
         # A trust region: no knot moves by more than a factor e per step (the fixed point is unchanged).
         x, outer = x + np.clip(step - x, -MAX_STEP, MAX_STEP), outer + 1
@@ -447,7 +448,11 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
         if measured.any() and (change <= tolerance).all():
             break
 
-    support = knot_support(system, forward.observed if options.weights == "poisson" else None)
+    # The window start's observation counts are this support already (A^T O, the same sums in the same order).
+    if windowed:
+        support = window[1]
+    else:
+        support = knot_support(system, forward.observed if options.weights == "poisson" else None)
     x = extrapolate_tails(x, support)
     x = interpolate_unmeasured(x, measured, unmeasured, tensor.width, tensor.height)
     filled = tensor.captured & ~supported

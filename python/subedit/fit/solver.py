@@ -709,13 +709,15 @@ class _Dots:
 
 def solve(system: NormalSystem, x0: wp.array | None = None, tol: float = 1e-4, max_iters: int = 200,
           precondition: bool = True, progress: Callable[[int, float], None] | None = None,
-          relative_to_start: bool = False, rhs: wp.array | None = None) -> SolveResult:
+          relative_to_start: bool = False, rhs: wp.array | None = None,
+          start_product: wp.array | None = None) -> SolveResult:
     """Preconditioned CG on the normal equations, three channels at once.
 
     Stops when ``||r|| / ||b|| <= tol`` in every channel or after ``max_iters`` iterations; with
     ``relative_to_start`` the test is against the starting residual instead (a warm-started step
     of an outer iteration, whose change is small against ``b``). ``precondition=False`` runs plain
-    CG (for comparison). ``rhs``: ``A^T W y`` when the caller has it already (ForwardModel.retarget's one pass).
+    CG (for comparison). ``rhs`` and ``start_product``: ``A^T W y`` and the normal product at ``x0`` when the
+    caller has them already (ForwardModel.retarget's one pass).
     """
     dev = system.device
     start = time.perf_counter()
@@ -728,7 +730,10 @@ def solve(system: NormalSystem, x0: wp.array | None = None, tol: float = 1e-4, m
     if x0 is not None:
         wp.copy(x, x0)
     r, z, p, q = system.zeros(), system.zeros(), system.zeros(), system.zeros()
-    system.apply(x, q)
+    if start_product is None:
+        system.apply(x, q)
+    else:
+        wp.copy(q, start_product)
     system.launch(subtract, b.size, [b.flatten(), q.flatten()], [r.flatten()])
     dots = _Dots(b.size, dev)
     dots(b, b, 3)
@@ -958,7 +963,7 @@ def poisson_step(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int3
                  first: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), zero: int, floor: wp.vec3,
                  width: int, height: int, first_item: int, coupling: wp.array2d(dtype=wp.vec3),
                  band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.vec3), rhs: wp.array2d(dtype=wp.vec3),
-                 weight_sum: wp.array(dtype=wp.vec3)):
+                 product: wp.array2d(dtype=wp.vec3), weight_sum: wp.array(dtype=wp.vec3)):
     """One Fisher-scoring step's system for point i in one sequential pass over its row (the CPU's).
 
     Pair (i, k) and its mirror (j, k') share the model mu (equal radii, the same two profiles), so each
@@ -966,13 +971,16 @@ def poisson_step(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int3
     (poisson_targets), from ``own`` and ``mirrored`` (pair_records): the coupling c_ik = w_ik + w_jk', the
     data part of point i's block and its right-hand side sum_k a_k (w_ik y_ik + w_jk' y_jk') (point_blocks and
     point_gather; docs/design.md sections 2.5, 2.8, 2.10), all before the weights' normalisation, which
-    ``scale_blocks`` and normal_product's ``scale`` apply. ``weight_sum``: sum_k w_ik, for that normalisation.
+    ``scale_blocks`` and normal_product's ``scale`` apply. ``weight_sum``: sum_k w_ik, for that normalisation;
+    ``product``: the couplings' part of the normal product at x, sum_k c_ik a_k (a_k . x_j) (normal_product's),
+    which the step's PCG starts from (scale_blocks adds B_i x_i).
     """
     i = wp.tid() + first_item
     for q in range(band0.shape[1]):
         band0[i, q] = wp.vec3(0.0)
         band1[i, q] = wp.vec3(0.0)
         rhs[i, q] = wp.vec3(0.0)
+        product[i, q] = wp.vec3(0.0)
     px = i % width
     py = i // width
     total = wp.vec3(0.0)
@@ -1011,15 +1019,20 @@ def poisson_step(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int3
                 band0[i, s] = band0[i, s] + (a0 * a0) * c
                 band0[i, s + 1] = band0[i, s + 1] + (a1 * a1) * c
                 band1[i, s] = band1[i, s] + (a0 * a1) * c
+                v = wp.cw_mul(c, a0 * x[j, s] + a1 * x[j, s + 1])
+                product[i, s] = product[i, s] + a0 * v
+                product[i, s + 1] = product[i, s + 1] + a1 * v
         coupling[i, k] = c
     weight_sum[i] = total
 
 
 @wp.kernel
-def scale_blocks(scale: wp.vec3, reg: float, ridge: float, first_item: int, band0: wp.array2d(dtype=wp.vec3),
-                 band1: wp.array2d(dtype=wp.vec3), band2: wp.array2d(dtype=wp.vec3), rhs: wp.array2d(dtype=wp.vec3)):
-    """Point i's block and right-hand side from poisson_step's: data parts times the weights' normalisation,
-    then lambda^2 L^T L and the ridge (as point_blocks adds them)."""
+def scale_blocks(scale: wp.vec3, reg: float, ridge: float, x: wp.array2d(dtype=wp.vec3), first_item: int,
+                 band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.vec3), band2: wp.array2d(dtype=wp.vec3),
+                 rhs: wp.array2d(dtype=wp.vec3), product: wp.array2d(dtype=wp.vec3)):
+    """Point i's block, right-hand side and normal product at x from poisson_step's: data parts times the
+    weights' normalisation, then lambda^2 L^T L and the ridge (as point_blocks adds them); product becomes
+    B_i x_i + scale sum_k c_ik a_k (a_k . x_j), normal_product's (N x)_i."""
     i = wp.tid() + first_item
     n1 = band0.shape[1]
     n = n1 - 1
@@ -1029,6 +1042,17 @@ def scale_blocks(scale: wp.vec3, reg: float, ridge: float, first_item: int, band
         band1[i, q] = wp.cw_mul(band1[i, q], scale) + wp.vec3(reg * counts[1])
         band2[i, q] = wp.vec3(wp.where(q <= n - 2, reg, 0.0))
         rhs[i, q] = wp.cw_mul(rhs[i, q], scale)
+    for q in range(n1):
+        v = wp.cw_mul(band0[i, q], x[i, q])
+        if q + 1 < n1:
+            v = v + wp.cw_mul(band1[i, q], x[i, q + 1])
+        if q >= 1:
+            v = v + wp.cw_mul(band1[i, q - 1], x[i, q - 1])
+        if q + 2 < n1:
+            v = v + wp.cw_mul(band2[i, q], x[i, q + 2])
+        if q >= 2:
+            v = v + wp.cw_mul(band2[i, q - 2], x[i, q - 2])
+        product[i, q] = v + wp.cw_mul(scale, product[i, q])
 
 
 @wp.kernel
@@ -1156,13 +1180,15 @@ class ForwardModel:
                 s.width, s.height], [self.model])
         return self.model
 
-    def retarget(self, x: wp.array, scheme: str, floor: np.ndarray, local: bool = False) -> wp.array | None:
+    def retarget(self, x: wp.array, scheme: str, floor: np.ndarray, local: bool = False
+                 ) -> tuple[wp.array, wp.array] | None:
         """Set the system's targets (for ``poisson`` also its weights and preconditioner) for a solve from ``x``.
 
         ``local``: for :meth:`NormalSystem.local_estimate`, every exit sharing its entry's profile. On the CPU
         (:attr:`NormalSystem.one_pass`, :data:`CPU_FUSED_STEP`) a ``poisson`` step assembles the blocks,
         couplings and right-hand side in one pass (kernel ``poisson_step``) and returns the right-hand side
-        for :func:`solve` (the system's ``y`` and ``omega`` are then not set); otherwise None.
+        and the normal product at ``x`` for :func:`solve` (the system's ``y`` and ``omega`` are then not set);
+        otherwise None.
         """
         s = self.system
         self.predict(x, local=local, pixel_only=True)
@@ -1184,7 +1210,7 @@ class ForwardModel:
                 self.model, self.pixel, x, self._y_meas, s.offsets, s.coef, s.first, s.count, int(local), s.width,
                 s.height], [s.y], min_items=TILE_POINTS)
 
-    def _poisson_step(self, x: wp.array, floor: np.ndarray) -> wp.array:
+    def _poisson_step(self, x: wp.array, floor: np.ndarray) -> tuple[wp.array, wp.array]:
         """The one-pass Fisher-scoring system: kernels ``pair_records`` (once), ``poisson_step``, ``scale_blocks``."""
         s = self.system
         m = s.shape[0]
@@ -1194,18 +1220,18 @@ class ForwardModel:
             s.launch(pair_records, m, [self.rd, self.observed, s.offsets, s.mirror, s.width, s.height],
                      list(self._records), min_items=TILE_POINTS)
         bands = [s.zeros() for _ in range(3)]
-        rhs, weight_sum = s.zeros(), wp.zeros(m, dtype=wp.vec3, device=self.device)
+        rhs, product, weight_sum = s.zeros(), s.zeros(), wp.zeros(m, dtype=wp.vec3, device=self.device)
         s.launch(poisson_step, m, [
             self.model, self.pixel, x, *self._records, s.offsets, s.segment, s.coef, s.first, s.count, s.stencil.zero,
             wp.vec3(*np.asarray(floor, np.float32)), s.width, s.height], [s.coupling, bands[0], bands[1], rhs,
-                                                                         weight_sum], min_items=TILE_POINTS)
+                                                                         product, weight_sum], min_items=TILE_POINTS)
         # Weights normalised to mean 1 over the observed pairs, as in retarget's other path.
         mean = weight_sum.numpy().sum(axis=0, dtype=np.float64) / self._count
         factor = wp.vec3(*np.where(mean > 0, 1.0 / np.maximum(mean, 1e-300), 1.0).astype(np.float32))
-        s.launch(scale_blocks, m, [factor, s.reg, s.ridge], [*bands, rhs], min_items=TILE_KNOTS)
+        s.launch(scale_blocks, m, [factor, s.reg, s.ridge, x], [*bands, rhs, product], min_items=TILE_KNOTS)
         s.bands, s.coupling_scale = bands, factor
         s.factor = s._factor(4.0, bands)
-        return rhs
+        return rhs, product
 
     def errors(self, table: wp.array, scale: wp.array | None = None, offset: wp.array | None = None,
                cut: bool = False) -> np.ndarray:

@@ -1,0 +1,128 @@
+"""The fit's outer steps (issue 16 item 1, issue 15 low photon counts; docs/design.md sections 2.5, 2.8, 2.10):
+the window start and the noise-relative stopping rule reach the fixed point of many steps in fewer steps, and
+the CPU's one-pass Fisher-scoring step assembles the system the three passes assemble."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from subedit import capture, fit
+from subedit.fit import fitting, solver
+from subedit.model import analytic
+
+
+@pytest.fixture(scope="module")
+def tensor(tmp_path_factory):
+    """A 20 x 20 veined wax at 0.2 mm, rs = 1.6 mm (K = 197), 4000 photons: shot noise, zeros in the tails."""
+    weight = analytic.marble_pattern(20, 20, seed=5)
+    material = analytic.blended_material(weight, analytic.YELLOW_WAX, analytic.BLUE_WAX, max_radius=1.6,
+                                         pixel_pitch=0.2, segments=8)
+    folder = tmp_path_factory.mktemp("outer") / "cap"
+    capture.generate_capture(material, folder, noise=capture.NoiseModel(photons=4000), seed=7)
+    return capture.ingest(folder)
+
+
+def counts_noise(tensor) -> np.ndarray:
+    """Each point's relative Poisson noise of its window's energy, 1 / sqrt(counts), per channel (H, W, 3)."""
+    rd = np.where(tensor.observed(), tensor.rd, 0.0).sum(axis=1, dtype=np.float64)
+    sigma = 1.0 / np.sqrt(np.maximum(rd / fitting.noise_floor(tensor), 1.0))
+    return sigma.reshape(tensor.height, tensor.width, 3)
+
+
+def fixed_steps(tensor, steps: int, window: bool) -> fit.FitResult:
+    """A fit of exactly ``steps`` outer steps (no stopping rule) from the window start or the former one."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(fitting, "WINDOW_START", window)
+        patch.setattr(fitting, "OUTER_NOISE", 0.0)
+        patch.setattr(fitting, "OUTER_TOL", 0.0)
+        return fit.fit_tensor(tensor, fit.FitOptions(segments=8, outer_iters=steps))
+
+
+def test_fewer_steps_reach_the_fixed_point_of_many(tensor, monkeypatch):
+    """Many steps from either start end at the same material (the objective of section 2.8 is unchanged); the
+    default fit (window start, noise-relative rule) stops after fewer steps than the former start and rule,
+    within the same tolerance of that material, and stores it with the former's error (within 1 %).
+
+    Tolerance: 40 steps leave each albedo moving by well under 1e-3 a step (linear convergence), against the
+    albedos' own Poisson noise sigma of 1-4 % (1 / sqrt(counts) of each window); the rule stops once no albedo
+    moves by 0.1 sigma, so with a measured ratio of at most 0.7 a step what is left is 0.1 x 0.7 / 0.3 ~ 0.25
+    sigma at most: within 0.25 sigma the data cannot tell the materials apart.
+    """
+    window, former = fixed_steps(tensor, 40, True), fixed_steps(tensor, 40, False)
+    sigma = counts_noise(tensor)
+    measured = (window.error_map >= 0)[..., None] & np.ones(3, bool)
+    apart = np.abs(window.material.albedo / former.material.albedo - 1.0)
+    assert (apart[measured] <= 0.25 * sigma[measured]).all(), float((apart / sigma)[measured].max())
+    fast = fit.fit_tensor(tensor, fit.FitOptions(segments=8))
+    moved = np.abs(fast.material.albedo / window.material.albedo - 1.0)
+    assert (moved[measured] <= 0.25 * sigma[measured]).all(), float((moved / sigma)[measured].max())
+    monkeypatch.setattr(fitting, "WINDOW_START", False)
+    monkeypatch.setattr(fitting, "OUTER_NOISE", 0.0)
+    before = fit.fit_tensor(tensor, fit.FitOptions(segments=8))
+    assert fast.outer_iterations < before.outer_iterations, (fast.outer_changes, before.outer_changes)
+    assert len(fast.outer_changes) == fast.outer_iterations
+    assert fast.error[1] <= 1.01 * before.error[1] and fast.model_error[1] <= 1.01 * before.model_error[1]
+
+
+def test_window_start_means_and_gaps():
+    """ln of the hat-weighted window mean; a knot of zeros at half a count over its pairs; unseen knots copied."""
+    total = np.array([[[4.0], [1.0], [0.0], [0.0], [0.0]]])
+    count = np.array([[[2.0], [4.0], [8.0], [0.5], [0.0]]])
+    floor = np.array([0.1])
+    x = fitting.window_start(total, count, floor)[0, :, 0]
+    np.testing.assert_allclose(x, np.log([2.0, 0.25, 0.05 / 8.0, 0.05, 0.05]), rtol=1e-6)
+    first_unseen = fitting.window_start(np.array([[[0.0], [3.0]]]), np.array([[[0.0], [1.0]]]), floor)[0, :, 0]
+    np.testing.assert_allclose(first_unseen, np.log([3.0, 3.0]), rtol=1e-6)
+
+
+def test_outer_tolerance_is_never_below_outer_tol():
+    tol = fitting.outer_tolerance(np.array([[1e6, 100.0, 0.0]]), np.array([1.0, 1.0, 1.0]))
+    np.testing.assert_allclose(tol, [[fitting.OUTER_TOL, fitting.OUTER_NOISE * 0.1, fitting.OUTER_TOL]])
+
+
+def _forward(tensor, segments=8):
+    stencil = solver.build_stencil(tensor.offsets, tensor.radii_mm, tensor.max_radius_mm, segments)
+    zeros = np.zeros(tensor.rd.shape, np.float32)
+    system = solver.NormalSystem(zeros, zeros, stencil, tensor.width, tensor.height, 0.01, "cpu", mean_weight=1.0,
+                                 assemble=False)
+    node_r, node_w = fitting.pixel_nodes(tensor, "pixel")
+    observed = tensor.observed()
+    rd = np.where(observed, tensor.rd, np.float32(0.0)).astype(np.float32)
+    return system, solver.ForwardModel(system, rd, observed, node_r, node_w)
+
+
+def test_one_pass_step_equals_the_three_passes(tensor, monkeypatch):
+    """poisson_step (one pass over each point's row, from the mirrored measurements) assembles the blocks, the
+    couplings, the right-hand side and the normal product at x that poisson_targets, point_blocks and
+    point_gather assemble: the same terms summed in another order, so equal to float32 rounding (2e-5 of the
+    largest entry: sums of up to 2 K = 98 terms at float32's 6e-8, and one normalisation)."""
+    system, forward = _forward(tensor)
+    assert system.one_pass
+    floor = fitting.noise_floor(tensor)
+    x = solver.wp.array(fitting.window_start(*forward.window_sums(), floor), dtype=solver.wp.vec3, device="cpu")
+    rhs, product = forward.retarget(x, "poisson", floor)
+    one = {f"band{b}": system.bands[b].numpy() for b in range(3)}
+    one.update(coupling=system.coupling.numpy() * np.asarray(system.coupling_scale), rhs=rhs.numpy(),
+               product=product.numpy(), factor=system.factor[0].numpy())
+    monkeypatch.setattr(solver, "CPU_FUSED_STEP", False)
+    assert forward.retarget(x, "poisson", floor) is None
+    b, nx = system.zeros(), system.zeros()
+    system.rhs(b)
+    system.apply(x, nx)
+    three = {f"band{b}": system.bands[b].numpy() for b in range(3)}
+    three.update(coupling=system.coupling.numpy(), rhs=b.numpy(), product=nx.numpy(), factor=system.factor[0].numpy())
+    for name, value in three.items():
+        np.testing.assert_allclose(one[name], value, rtol=0, atol=2e-5 * np.abs(value).max(), err_msg=name)
+
+
+def test_one_pass_step_fits_the_same_material(tensor, monkeypatch):
+    """The whole fit with the one-pass step and with the three passes: the same material to float32 rounding
+    carried through the steps (1e-4 relative), in the same number of steps and iterations."""
+    options = fit.FitOptions(segments=8)
+    one = fit.fit_tensor(tensor, options)
+    monkeypatch.setattr(solver, "CPU_FUSED_STEP", False)
+    three = fit.fit_tensor(tensor, options)
+    assert one.outer_iterations == three.outer_iterations and one.iterations == three.iterations
+    for name in ("albedo", "range", "shape"):
+        np.testing.assert_allclose(getattr(one.material, name), getattr(three.material, name), rtol=1e-4)
+    np.testing.assert_allclose(one.error, three.error, rtol=1e-4)
