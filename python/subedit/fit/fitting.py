@@ -53,9 +53,13 @@ MAX_STEP = 1.0
 WINDOW_START = True
 #: Outer iterations stop once no measured point's albedo changes by more than this (relative), or by more
 #: than OUTER_NOISE times the relative Poisson noise of its window's energy, ``1 / sqrt(counts)``, where that
-#: is larger (:func:`outer_tolerance`; docs/design.md section 2.8).
+#: is larger (:func:`outer_tolerance`), but for at most a fraction OUTER_STRAGGLERS of the measured albedos,
+#: which may change by up to OUTER_STRAGGLER_FACTOR times their tolerance (:func:`outer_converged`;
+#: docs/design.md section 2.8).
 OUTER_TOL = 1e-3
 OUTER_NOISE = 0.1
+OUTER_STRAGGLERS = 1e-3
+OUTER_STRAGGLER_FACTOR = 4.0
 #: Inexact outer steps (docs/design.md section 2.5): each outer step's PCG stops once its residual has
 #: fallen by the forcing term eta, at most FORCING_MAX (the first step's), then
 #: ``eta = FORCING_GAMMA (||r0_k|| / ||r0_k-1||)^2`` from the steps' starting residuals (the objective's
@@ -331,6 +335,18 @@ def outer_tolerance(energy: np.ndarray, floor: np.ndarray) -> np.ndarray:
     return np.maximum(OUTER_TOL, OUTER_NOISE * noise)
 
 
+def outer_converged(change: np.ndarray, tolerance: np.ndarray) -> bool:
+    """Whether the outer steps stop: every relative albedo change ``(p, 3)`` within its ``tolerance``
+    (:func:`outer_tolerance`) but for at most :data:`OUTER_STRAGGLERS` of them, themselves within
+    :data:`OUTER_STRAGGLER_FACTOR` times it. A few texels converge slowly (about 0.9 a step) while the
+    rest have long settled; at 110² ten of 36,300 held the steps from their eighth to past the sixteenth.
+    Never later than the former rule (every change within ``OUTER_TOL``), since the tolerance is at least that.
+    """
+    over = change > tolerance
+    allowed = int(OUTER_STRAGGLERS * change.size)
+    return int(over.sum()) <= allowed and bool((change <= OUTER_STRAGGLER_FACTOR * tolerance).all())
+
+
 def window_start(total: np.ndarray, count: np.ndarray, floor: np.ndarray) -> np.ndarray:
     """Knots ``(m, n + 1, 3)`` that start the noise-aware steps: ``ln`` of each point's mean Rd around each knot.
 
@@ -445,7 +461,7 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
         change = np.abs(after / np.maximum(before, 1e-30) - 1.0)
         before = after
         changes.append(float(np.nanmax(change)) if change.size else 0.0)
-        if measured.any() and (change <= tolerance).all():
+        if measured.any() and outer_converged(change, tolerance):
             break
 
     # The window start's observation counts are this support already (A^T O, the same sums in the same order).
