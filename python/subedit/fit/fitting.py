@@ -393,7 +393,7 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     # the log-domain least squares on the positive pairs, whose targets and weights are then not needed.
     windowed = WINDOW_START and refine and options.weights == "poisson" and not local
     if windowed:
-        y = omega = np.zeros(tensor.rd.shape, np.float32)  # set by the first retarget
+        y = omega = np.zeros(tensor.rd.shape, np.float32)  # set by the first retarget (the system copies both)
     else:
         y = log_targets(tensor)
         # The first solve is the log-domain least squares on the positive pairs; poisson refines it.
