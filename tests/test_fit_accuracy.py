@@ -57,13 +57,31 @@ def test_pixel_quadrature_matches_fine_quadrature():
         assert (weights[k] * np.exp(-6.0 * radii[k])).sum() == pytest.approx(fine, rel=5e-3)
 
 
+def lattice_term(tensor, phat: np.ndarray, subsamples: int = 32) -> float:
+    """``albedo / window energy - 1`` of a perfect fit: the albedo integrates the mean fitted profile over
+    the disc ``r <= rs``, the window sums whole pixels (their means, ``subsamples^2`` midpoints each) whose
+    centres lie within ``rs``. At ``rs`` = 4 pixels the pixels cover 49 h^2 of the disc's 50.3 h^2: +1.5 %
+    (benchmarks/fitbench/albedo.py reports the same term)."""
+    mean = phat.reshape(-1, 3, phat.shape[-1]).mean(axis=0)
+    t = (np.arange(subsamples) + 0.5) / subsamples - 0.5
+    sx, sy = (a.ravel() for a in np.meshgrid(t, t))
+    d = tensor.offsets.astype(np.float64)
+    r = np.hypot(d[:, :1] + sx, d[:, 1:] + sy).ravel() * PITCH
+    pixels = profile.eval_profile(mean[:, None, :], r[None, :], RS).sum(axis=1) * PITCH**2 / sx.size
+    return float((profile.albedo(mean, RS) / pixels).mean() - 1.0)
+
+
 def test_albedo_equals_the_captured_energy(dense):
     """The pixel-area model keeps the beam pixel's peak: albedo within 1.5 % of the energy in the
-    capture (4000 photons: the energy's own noise is ~0.3 %); the centre-sample fit loses 5-10 %."""
+    capture (4000 photons: the energy's own noise is ~0.3 %), once the window's own lattice term is
+    taken out (what a perfect fit shows: +1.5 % here, rs being 4 pixels); the centre-sample fit loses
+    5-10 %."""
     energy = window_energy(dense)
     new = fit.fit_tensor(dense, fit.FitOptions(segments=12))
     old = fit.fit_tensor(dense, fit.FitOptions(segments=12, forward="centre", weights="uniform"))
-    assert new.material.albedo.mean() == pytest.approx(energy, rel=0.015)
+    lattice = lattice_term(dense, new.phat)
+    assert 0.01 < lattice < 0.02
+    assert new.material.albedo.mean() == pytest.approx(energy * (1 + lattice), rel=0.015)
     assert old.material.albedo.mean() < 0.95 * energy
 
 
