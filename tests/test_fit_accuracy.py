@@ -85,6 +85,23 @@ def test_albedo_equals_the_captured_energy(dense):
     assert old.material.albedo.mean() < 0.95 * energy
 
 
+def test_low_photon_albedo_equals_the_captured_energy(tmp_path):
+    """The issue's case: a 32 x 32 slab at pitch 0.4 mm, rs 5.6 mm, 1,000 photons per beam (most of the
+    stencil at zero or one count): the interior albedo within 3 % of the energy the capture holds (the
+    goal; that energy's own noise over the 16 whole-window beams is about 0.6 %, and at rs = 14 pixels
+    the window's lattice term is below 0.2 %). Without the curvature prior it is about 9 % low."""
+    pitch, rs, size = 0.4, 5.6, 32
+    volume = volumes.library_entry("homogeneous").volume(size, size, pitch, SLAB)
+    montecarlo.simulate_capture(volume, tmp_path / "cap", size, size, pitch, rs, photons=1000, seed=0)
+    tensor = capture.ingest(tmp_path / "cap")
+    reach = int(rs / pitch + 1e-9)
+    xy = tensor.point_xy()
+    inside = ((xy >= reach) & (xy < size - reach)).all(axis=1)
+    energy = float((tensor.rd[inside].sum(axis=1) * pitch**2).mean())
+    albedo = fit.fit_tensor(tensor).material.albedo.reshape(-1, 3)[inside].mean()
+    assert albedo == pytest.approx(energy, rel=0.03)
+
+
 def test_zeros_are_observations_and_the_floor_is_reported(tmp_path):
     tensor = slab_capture(tmp_path / "low", 12, 100)
     assert tensor.zero is not None and tensor.zero.sum() == tensor.invalid_counts["non_positive"]
