@@ -303,6 +303,22 @@ def point_blocks(omega: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.
         band2[i, q] = band2[i, q] + wp.vec3(wp.where(q <= n - 2, reg, 0.0))
 
 
+@wp.func
+def block_row(band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.vec3),
+              band2: wp.array2d(dtype=wp.vec3), x: wp.array2d(dtype=wp.vec3), i: int, q: int, n1: int):
+    """Row q of point i's pentadiagonal block times x_i: (B_i x_i)_q from its three stored bands."""
+    v = wp.cw_mul(band0[i, q], x[i, q])
+    if q + 1 < n1:
+        v = v + wp.cw_mul(band1[i, q], x[i, q + 1])
+    if q >= 1:
+        v = v + wp.cw_mul(band1[i, q - 1], x[i, q - 1])
+    if q + 2 < n1:
+        v = v + wp.cw_mul(band2[i, q], x[i, q + 2])
+    if q >= 2:
+        v = v + wp.cw_mul(band2[i, q - 2], x[i, q - 2])
+    return v
+
+
 @wp.kernel
 def normal_product(x: wp.array2d(dtype=wp.vec3), coupling: wp.array2d(dtype=wp.vec3),
                    band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.vec3),
@@ -319,15 +335,7 @@ def normal_product(x: wp.array2d(dtype=wp.vec3), coupling: wp.array2d(dtype=wp.v
     i = wp.tid() + first_item
     n1 = x.shape[1]
     for q in range(n1):
-        v = wp.cw_mul(band0[i, q], x[i, q])
-        if q + 1 < n1:
-            v = v + wp.cw_mul(band1[i, q], x[i, q + 1])
-        if q >= 1:
-            v = v + wp.cw_mul(band1[i, q - 1], x[i, q - 1])
-        if q + 2 < n1:
-            v = v + wp.cw_mul(band2[i, q], x[i, q + 2])
-        if q >= 2:
-            v = v + wp.cw_mul(band2[i, q - 2], x[i, q - 2])
+        v = block_row(band0, band1, band2, x, i, q, n1)
         out[i, q] = v
     px = i % width
     py = i // width
@@ -1043,15 +1051,7 @@ def scale_blocks(scale: wp.vec3, reg: float, ridge: float, x: wp.array2d(dtype=w
         band2[i, q] = wp.vec3(wp.where(q <= n - 2, reg, 0.0))
         rhs[i, q] = wp.cw_mul(rhs[i, q], scale)
     for q in range(n1):
-        v = wp.cw_mul(band0[i, q], x[i, q])
-        if q + 1 < n1:
-            v = v + wp.cw_mul(band1[i, q], x[i, q + 1])
-        if q >= 1:
-            v = v + wp.cw_mul(band1[i, q - 1], x[i, q - 1])
-        if q + 2 < n1:
-            v = v + wp.cw_mul(band2[i, q], x[i, q + 2])
-        if q >= 2:
-            v = v + wp.cw_mul(band2[i, q - 2], x[i, q - 2])
+        v = block_row(band0, band1, band2, x, i, q, n1)
         product[i, q] = v + wp.cw_mul(scale, product[i, q])
 
 
