@@ -127,6 +127,16 @@ def neighbour(px: int, py: int, dx: int, dy: int, width: int, height: int) -> in
 
 
 @wp.func
+def pair_exit(i: int, px: int, py: int, dx: int, dy: int, width: int, height: int, local: int) -> int:
+    """The exit point whose profile pair (i, d) uses: pixel ``(px + dx, py + dy)`` (-1 outside the sample),
+    or the entry ``i`` itself where ``local`` (the local-homogeneous model of sparse captures, section 2.8)."""
+    j = neighbour(px, py, dx, dy, width, height)
+    if j >= 0 and local != 0:
+        return i
+    return j
+
+
+@wp.func
 def pair_value(x: wp.array2d(dtype=wp.vec3), coef: wp.array2d(dtype=float), first: wp.array(dtype=wp.int32),
                count: wp.array(dtype=wp.int32), i: int, j: int, k: int) -> wp.vec3:
     """(A x)_ik = sum_q a_kq (x_i[q] + x_j[q]): eq. 8 with the entry's coefficients (section 2.8)."""
@@ -838,11 +848,9 @@ def pixel_pairs(table: wp.array2d(dtype=wp.vec3), scale: wp.array(dtype=wp.vec3)
     e = wp.tid() + first_item
     i = e // entries.shape[0]
     k = entries[e - i * entries.shape[0]]
-    j = neighbour(i % width, i // width, offsets[k, 0], offsets[k, 1], width, height)
+    j = pair_exit(i, i % width, i // width, offsets[k, 0], offsets[k, 1], width, height, local)
     res = wp.vec3(LOG_ZERO)
     if j >= 0:
-        if local != 0:
-            j = i
         for c in range(3):
             top = float(LOG_ZERO)
             acc = float(0.0)
@@ -890,11 +898,9 @@ def log_targets(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32
     px = i % width
     py = i // width
     for k in range(y.shape[1]):
-        j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
+        j = pair_exit(i, px, py, offsets[k, 0], offsets[k, 1], width, height, local)
         out = wp.vec3(0.0)
         if j >= 0:
-            if local != 0:
-                j = i
             centre = pair_value(x, coef, first, count, i, j, k)
             m = pair_model(model, pixel, centre, i, k)
             for c in range(3):
@@ -922,13 +928,11 @@ def poisson_targets(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.i
     px = i % width
     py = i // width
     for k in range(y.shape[1]):
-        j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
+        j = pair_exit(i, px, py, offsets[k, 0], offsets[k, 1], width, height, local)
         yv = wp.vec3(0.0)
         om = wp.vec3(0.0)
         seen = observed[i, k]
         if j >= 0 and (seen[0] > 0.0 or seen[1] > 0.0 or seen[2] > 0.0):
-            if local != 0:
-                j = i
             centre = pair_value(x, coef, first, count, i, j, k)
             m = pair_model(model, pixel, centre, i, k)
             for c in range(3):
