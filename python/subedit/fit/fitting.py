@@ -454,7 +454,7 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     # the log-domain least squares on the positive pairs, whose targets and weights are then not needed.
     windowed = WINDOW_START and refine and options.weights == "poisson" and not local
     if windowed:
-        y = omega = np.zeros(tensor.rd.shape, np.float32)  # set by the first retarget (the system copies both)
+        y = omega = None  # set by the first retarget (the CPU's fused step needs neither)
     else:
         y = log_targets(tensor)
         # The first solve is the log-domain least squares on the positive pairs; poisson refines it.

@@ -73,6 +73,10 @@ class Stencil:
     count: np.ndarray | None = None   # (K,) int32 how many knots from there
     mirror: np.ndarray | None = None  # (K,) int32 the entry of offset -d_k (-1 where the stencil lacks it)
     radii: np.ndarray | None = None   # (K,) float64 r_k, mm
+    seg_order: np.ndarray | None = None  # (K,) int32 the entries by segment (stable: stencil order within one)
+    seg_start: np.ndarray | None = None  # (n + 2,) int32 segment q's entries are seg_order[seg_start[q]:...]
+    ring: np.ndarray | None = None       # (K,) int32 entry k's ring: its index among the distinct radii
+    ring_radii: np.ndarray | None = None  # (D,) float32 the distinct radii, mm
 
 
 def hat_coefficients(radii_mm: np.ndarray, max_radius: float, segments: int) -> np.ndarray:
@@ -106,11 +110,18 @@ def build_stencil(offsets: np.ndarray, radii_mm: np.ndarray, max_radius: float, 
     flat = [pair for e in entries for pair in e]
     index = {(int(dx), int(dy)): k for k, (dx, dy) in enumerate(offsets)}
     mirror = np.array([index.get((-int(dx), -int(dy)), -1) for dx, dy in offsets], np.int32)
+    # The per-point kernels visit a point's entries segment by segment, so each knot's sums stay in
+    # registers (docs/design.md section 2.5); the last segment list, of knot n, is empty.
+    seg_order = np.argsort(seg, kind="stable").astype(np.int32)
+    seg_start = np.searchsorted(seg[seg_order], np.arange(segments + 2)).astype(np.int32)
+    # Entries of one radius share their profiles' values: the rings the profile tables are taken on.
+    ring_radii, ring = np.unique(np.asarray(radii_mm, np.float64), return_inverse=True)
     return Stencil(offsets=np.ascontiguousarray(offsets, np.int32), segment=seg, weight=w, zero=int(zero[0]),
                    knot_start=start, knot_entry=np.array([k for k, _ in flat], np.int32),
                    knot_coef=np.array([c for _, c in flat], np.float32), segments=segments,
                    max_radius=float(max_radius), coef=coef, first=first, count=count, mirror=mirror,
-                   radii=np.asarray(radii_mm, np.float64))
+                   radii=np.asarray(radii_mm, np.float64), seg_order=seg_order, seg_start=seg_start,
+                   ring=ring.astype(np.int32), ring_radii=ring_radii.astype(np.float32))
 
 
 # --------------------------------------------------------------------------- kernels
@@ -223,30 +234,40 @@ def point_gather(z: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int3
 
 @wp.kernel
 def window_sums(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3),
-                offsets: wp.array2d(dtype=wp.int32), segment: wp.array(dtype=wp.int32), coef: wp.array2d(dtype=float),
-                width: int, height: int, first_item: int, total: wp.array2d(dtype=wp.vec3),
-                count: wp.array2d(dtype=wp.vec3)):
+                offsets: wp.array2d(dtype=wp.int32), seg_order: wp.array(dtype=wp.int32),
+                seg_start: wp.array(dtype=wp.int32), coef: wp.array2d(dtype=float), width: int, height: int,
+                first_item: int, total: wp.array2d(dtype=wp.vec3), count: wp.array2d(dtype=wp.vec3)):
     """total_iq = (A^T Rd)_iq and count_iq = (A^T O)_iq over point i's entry and exit pairs in one pass: their
     ratio is the hat-weighted mean of the measured Rd, zeros included, around radius r_q of point i (the
-    window start of the outer steps, docs/design.md section 2.8)."""
+    window start of the outer steps, docs/design.md section 2.8). Segment by segment, as normal_product."""
     i = wp.tid() + first_item
-    for q in range(total.shape[1]):
-        total[i, q] = wp.vec3(0.0)
-        count[i, q] = wp.vec3(0.0)
     px = i % width
     py = i // width
-    for k in range(offsets.shape[0]):
-        t = rd[i, k]
-        o = observed[i, k]
-        p = neighbour(px, py, -offsets[k, 0], -offsets[k, 1], width, height)
-        if p >= 0:
-            t = t + rd[p, k]
-            o = o + observed[p, k]
-        s = segment[k]
-        total[i, s] = total[i, s] + coef[k, s] * t
-        total[i, s + 1] = total[i, s + 1] + coef[k, s + 1] * t
-        count[i, s] = count[i, s] + coef[k, s] * o
-        count[i, s + 1] = count[i, s + 1] + coef[k, s + 1] * o
+    total_carry = wp.vec3(0.0)
+    count_carry = wp.vec3(0.0)
+    for q in range(total.shape[1]):
+        total_low = total_carry
+        count_low = count_carry
+        total_high = wp.vec3(0.0)
+        count_high = wp.vec3(0.0)
+        for e in range(seg_start[q], seg_start[q + 1]):
+            k = seg_order[e]
+            t = rd[i, k]
+            o = observed[i, k]
+            p = neighbour(px, py, -offsets[k, 0], -offsets[k, 1], width, height)
+            if p >= 0:
+                t = t + rd[p, k]
+                o = o + observed[p, k]
+            a0 = coef[k, q]
+            a1 = coef[k, q + 1]
+            total_low = total_low + a0 * t
+            total_high = total_high + a1 * t
+            count_low = count_low + a0 * o
+            count_high = count_high + a1 * o
+        total[i, q] = total_low
+        count[i, q] = count_low
+        total_carry = total_high
+        count_carry = count_high
 
 
 @wp.func
@@ -333,34 +354,38 @@ def block_row(band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.vec3)
 def normal_product(x: wp.array2d(dtype=wp.vec3), coupling: wp.array2d(dtype=wp.vec3),
                    band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.vec3),
                    band2: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int32),
-                   segment: wp.array(dtype=wp.int32), coef: wp.array2d(dtype=float), width: int, height: int,
-                   scale: wp.vec3, first_item: int, out: wp.array2d(dtype=wp.vec3)):
-    """out_i = B_i x_i + sum_k c_ik a_k (a_k . x_{i + d_k}): the normal product of point i in one pass.
+                   seg_order: wp.array(dtype=wp.int32), seg_start: wp.array(dtype=wp.int32),
+                   coef: wp.array2d(dtype=float), width: int, height: int, scale: wp.vec3, first_item: int,
+                   out: wp.array2d(dtype=wp.vec3)):
+    """out_i = B_i x_i + scale sum_k c_ik a_k (a_k . x_{i + d_k}): the normal product of point i in one pass.
 
     B_i is point i's pentadiagonal diagonal block (data, lambda^2 L^T L and ridge) and c the coupling
-    weights times ``scale`` (1, or the weights' normalisation when poisson_step left them unscaled), both
-    from point_blocks or poisson_step. One thread per point sums its stencil in order, so the result
-    does not depend on how the points are split into tiles (docs/design.md sections 2.5, 5.11).
+    weights, times ``scale`` (1, or the weights' normalisation when poisson_step left them unscaled), both
+    from point_blocks or poisson_step. One thread per point visits its stencil segment by segment: an entry
+    of segment q touches knots q and q + 1, so both sums stay in registers and knot q is written once
+    (section 2.5). The order is fixed, so the result does not depend on how the points are split into
+    tiles (sections 2.5, 5.11).
     """
     i = wp.tid() + first_item
     n1 = x.shape[1]
-    for q in range(n1):
-        v = block_row(band0, band1, band2, x, i, q, n1)
-        out[i, q] = v
     px = i % width
     py = i // width
-    for k in range(offsets.shape[0]):
-        c = coupling[i, k]
-        if c[0] == 0.0 and c[1] == 0.0 and c[2] == 0.0:
-            continue  # the self pair (in B_i), a pair outside the sample, or no data
-        c = wp.cw_mul(c, scale)
-        j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
-        s = segment[k]
-        a0 = coef[k, s]
-        a1 = coef[k, s + 1]
-        v = wp.cw_mul(c, a0 * x[j, s] + a1 * x[j, s + 1])
-        out[i, s] = out[i, s] + a0 * v
-        out[i, s + 1] = out[i, s + 1] + a1 * v
+    carry = wp.vec3(0.0)  # segment q - 1's part of knot q
+    for q in range(n1):
+        low = carry
+        high = wp.vec3(0.0)
+        for e in range(seg_start[q], seg_start[q + 1]):
+            k = seg_order[e]
+            c = coupling[i, k]
+            if c[0] != 0.0 or c[1] != 0.0 or c[2] != 0.0:  # 0: the self pair (in B_i), outside, or no data
+                j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
+                a0 = coef[k, q]
+                a1 = coef[k, q + 1]
+                v = wp.cw_mul(c, a0 * x[j, q] + a1 * x[j, q + 1])
+                low = low + a0 * v
+                high = high + a1 * v
+        out[i, q] = block_row(band0, band1, band2, x, i, q, n1) + wp.cw_mul(scale, low)
+        carry = high
 
 
 @wp.kernel
@@ -565,20 +590,23 @@ class SolveResult:
 class NormalSystem:
     """The fit's normal equations on one Warp device: operator, preconditioner, right-hand side."""
 
-    def __init__(self, y: np.ndarray, omega: np.ndarray, stencil: Stencil, width: int, height: int,
+    def __init__(self, y: np.ndarray | None, omega: np.ndarray | None, stencil: Stencil, width: int, height: int,
                  lam: float, device: str = "cpu", ridge_scale: float = 1e-6, mean_weight: float | None = None,
                  assemble: bool = True):
         self.device = resolve_device(device)
         dev = self.device
-        m, k = y.shape[:2]
+        m, k = width * height, len(stencil.offsets)
         self.shape = (m, stencil.segments + 1)
+        self.pair_shape = (m, k)
         self.width, self.height, self.stencil = width, height, stencil
         self.max_radius = float(stencil.max_radius)
         self.reg = float(lam) ** 2
         arr = lambda a, dtype: wp.array(np.ascontiguousarray(a), dtype=dtype, device=dev)  # noqa: E731
-        # float32 inputs upload without a host copy (these are the largest arrays of the fit).
-        self.y = arr(np.asarray(y, dtype=np.float32), wp.vec3)
-        self.omega = arr(np.asarray(omega, dtype=np.float32), wp.vec3)
+        # Targets and weights (copies: the system rewrites them): None leaves them to the first
+        # ForwardModel.retarget, which on the CPU's fused step never needs them (allocated when first used).
+        self._y = None if y is None else arr(np.asarray(y, dtype=np.float32), wp.vec3)
+        self._omega = None if omega is None else arr(np.asarray(omega, dtype=np.float32), wp.vec3)
+        self._pairs = None  # the per-pair product's scratch (the CUDA path's, and the log-domain targets')
         self.offsets = arr(stencil.offsets, wp.int32)
         self.segment = arr(stencil.segment, wp.int32)
         self.weight = arr(stencil.weight, float)
@@ -588,9 +616,11 @@ class NormalSystem:
         self.knot_start = arr(stencil.knot_start, wp.int32)
         self.knot_entry = arr(stencil.knot_entry, wp.int32)
         self.knot_coef = arr(stencil.knot_coef, float)
-        self.pairs = wp.zeros((m, k), dtype=wp.vec3, device=dev)
+        self.seg_order, self.seg_start = arr(stencil.seg_order, wp.int32), arr(stencil.seg_start, wp.int32)
         # The ridge is relative to the data's typical diagonal, so it only pins unreached directions.
         if mean_weight is None:
+            if omega is None:
+                raise ValueError("a system without weights needs its mean_weight")
             count = np.count_nonzero(omega)
             mean_weight = float(omega.sum(dtype=np.float64) / count) if count else 1.0
         self.ridge = ridge_scale * mean_weight * 2.0 * k / (stencil.segments + 1)
@@ -602,7 +632,7 @@ class NormalSystem:
                          and bool((stencil.count <= 2).all()))
         if self.one_pass:
             self.mirror = arr(mirror, wp.int32)
-            self.coupling = wp.zeros((m, k), dtype=wp.vec3, device=dev)
+            self.coupling = wp.empty((m, k), dtype=wp.vec3, device=dev)  # point_blocks or poisson_step writes all
             self.coupling_scale = wp.vec3(1.0)
         # assemble=False: the caller sets the weights before the first solve (ForwardModel.retarget).
         if assemble:
@@ -611,6 +641,27 @@ class NormalSystem:
 
     def zeros(self) -> wp.array:
         return wp.zeros(self.shape, dtype=wp.vec3, device=self.device)
+
+    @property
+    def y(self) -> wp.array:
+        """The targets ``2 ln Rd`` (or working responses) of every pair, ``(m, K)``."""
+        if self._y is None:
+            self._y = wp.zeros(self.pair_shape, dtype=wp.vec3, device=self.device)
+        return self._y
+
+    @property
+    def omega(self) -> wp.array:
+        """The pair weights ``W``, ``(m, K)``."""
+        if self._omega is None:
+            self._omega = wp.zeros(self.pair_shape, dtype=wp.vec3, device=self.device)
+        return self._omega
+
+    @property
+    def pairs(self) -> wp.array:
+        """Scratch of one value per pair, ``(m, K)``."""
+        if self._pairs is None:
+            self._pairs = wp.zeros(self.pair_shape, dtype=wp.vec3, device=self.device)
+        return self._pairs
 
     def launch(self, kernel, dim: int, inputs: list, outputs: list = (), min_items: int = TILE_ITEMS) -> None:
         """A 1-D launch of ``kernel`` (its ``first_item`` after ``inputs``), split into tiles on every CPU core
@@ -663,8 +714,8 @@ class NormalSystem:
         """``out = (A^T W A + lambda^2 L^T L + mu I) x``."""
         if self.one_pass:
             self.launch(normal_product, self.shape[0], [
-                x, self.coupling, *self.bands, self.offsets, self.segment, self.coef, self.width, self.height,
-                self.coupling_scale], [out], min_items=TILE_POINTS)
+                x, self.coupling, *self.bands, self.offsets, self.seg_order, self.seg_start, self.coef, self.width,
+                self.height, self.coupling_scale], [out], min_items=TILE_POINTS)
             return
         self.forward(x, self.pairs)
         self.gather(self.pairs, x, self.reg, self.ridge, out)
@@ -843,11 +894,12 @@ def pixel_pairs(table: wp.array2d(dtype=wp.vec3), scale: wp.array(dtype=wp.vec3)
     LOG_ZERO where j leaves the sample or the model is 0 there. ``local``: the exit's profile is
     taken to be the entry's (the local-homogeneous model of sparse captures). ``nodes[k]``: entry k's
     nodes are its first ones (one, the centre, beyond the near pixels). Item e is point e // E and
-    stencil entry ``entries[e % E]`` (E entries: all, or only the pixel-area ones).
+    stencil entry ``entries[e % E]`` (the E pixel-area entries), written to slot e % E of ``out`` (m, E).
     """
     e = wp.tid() + first_item
     i = e // entries.shape[0]
-    k = entries[e - i * entries.shape[0]]
+    slot = e - i * entries.shape[0]
+    k = entries[slot]
     j = pair_exit(i, i % width, i // width, offsets[k, 0], offsets[k, 1], width, height, local)
     res = wp.vec3(LOG_ZERO)
     if j >= 0:
@@ -869,19 +921,20 @@ def pixel_pairs(table: wp.array2d(dtype=wp.vec3), scale: wp.array(dtype=wp.vec3)
                 res[c] = 2.0 * top
                 if acc != 1.0:  # a pixel of many nodes (one node of weight 1 beyond the near pixels: ln 1 = 0)
                     res[c] = 2.0 * (top + wp.log(acc))
-    out[i, k] = res
+    out[i, slot] = res
 
 
 @wp.func
 def pair_model(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32), centre: wp.vec3, i: int,
                k: int) -> wp.vec3:
-    """2 ln mu_ik: the pixel-area model where entry k has one (pixel_pairs), else the centre sample (A x)_ik.
+    """2 ln mu_ik: the pixel-area model where entry k has one (pixel_pairs, in slot ``pixel[k] - 1``), else
+    the centre sample (A x)_ik.
 
     An entry modelled at its pixel's centre has one node of weight 1 at its own radius, where
     ln P_i + ln P_j is the centre operator's row (section 2.8), so only the near pixels are evaluated.
     """
     if pixel[k] != 0:
-        return model[i, k]
+        return model[i, pixel[k] - 1]
     return centre
 
 
@@ -969,73 +1022,156 @@ def pair_records(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.ve
 
 
 @wp.kernel
-def poisson_step(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32), x: wp.array2d(dtype=wp.vec3),
-                 own: wp.array2d(dtype=wp.vec3), mirrored: wp.array2d(dtype=wp.vec3),
-                 offsets: wp.array2d(dtype=wp.int32), segment: wp.array(dtype=wp.int32), coef: wp.array2d(dtype=float),
-                 first: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), zero: int, floor: wp.vec3,
-                 width: int, height: int, first_item: int, coupling: wp.array2d(dtype=wp.vec3),
-                 band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.vec3), rhs: wp.array2d(dtype=wp.vec3),
+def ring_profiles(table: wp.array2d(dtype=wp.vec3), scale: wp.array(dtype=wp.vec3), offset: wp.array(dtype=wp.vec3),
+                  cut: int, ring_radii: wp.array(dtype=float), first_item: int, halves: wp.array2d(dtype=wp.vec3)):
+    """halves[d, i] = sqrt(P_i(r_d)) = exp(ln P_i(r_d) / 2) at every ring radius r_d (node_log_profile's P).
+
+    A pair (i, j) of radius r_d models mu = sqrt(P_i(r_d) P_j(r_d)) = halves[d, i] halves[d, j] at its pixel
+    centre (eq. 8): one exponential per point and ring instead of one per pair (section 2.8). Ring-major,
+    so a point's pairs of one ring read neighbouring entries. The half-log is capped at 88 (exp stays
+    finite in float32; a profile that large is no measurement), and 0 stands for P = 0.
+    """
+    i = wp.tid() + first_item
+    for d in range(ring_radii.shape[0]):
+        h = wp.vec3(0.0)
+        for c in range(3):
+            v = node_log_profile(table, scale, offset, cut, i, c, ring_radii[d])
+            if v > 0.25 * LOG_ZERO:
+                h[c] = wp.exp(wp.min(0.5 * v, 88.0))
+        halves[d, i] = h
+
+
+@wp.func
+def pair_mean(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32), halves: wp.array2d(dtype=wp.vec3),
+              ring: wp.array(dtype=wp.int32), i: int, j: int, k: int) -> wp.vec3:
+    """mu_ik, the pair's modelled Rd: the pixel-area model where entry k has one (pixel_pairs, ``2 ln mu`` in
+    its slot ``pixel[k] - 1``), else the centre sample halves[d, i] halves[d, j] (ring_profiles)."""
+    if pixel[k] != 0:
+        m = model[i, pixel[k] - 1]
+        mu = wp.vec3(0.0)
+        for c in range(3):
+            if m[c] > 0.25 * LOG_ZERO:
+                mu[c] = wp.exp(0.5 * m[c])
+        return mu
+    d = ring[k]
+    return wp.cw_mul(halves[d, i], halves[d, j])
+
+
+@wp.func
+def scoring_terms(a: float, b: float, mu: float, f: float) -> wp.vec3:
+    """(w_a, w_b, w_a r_a + w_b r_b) of one channel of a pair and its mirror: the Fisher weight
+    w = mu^2 / (f (mu + f)) and working residual r = min(2 (Rd - mu) / mu, MAX) of each measurement Rd >= 0
+    (a or b; -1: none), with one division: w r = min(2 (Rd - mu) g, MAX w), g = mu / (f (mu + f))."""
+    g = mu / (f * (mu + f))
+    w = mu * g
+    cap = MAX_WORKING_RESIDUAL * w
+    wa = float(0.0)
+    wb = float(0.0)
+    t = float(0.0)
+    if a >= 0.0:
+        wa = w
+        t = wp.min(2.0 * (a - mu) * g, cap)
+    if b >= 0.0:
+        wb = w
+        t = t + wp.min(2.0 * (b - mu) * g, cap)
+    return wp.vec3(wa, wb, t)
+
+
+@wp.kernel
+def poisson_step(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32), halves: wp.array2d(dtype=wp.vec3),
+                 ring: wp.array(dtype=wp.int32), x: wp.array2d(dtype=wp.vec3), own: wp.array2d(dtype=wp.vec3),
+                 mirrored: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int32),
+                 seg_order: wp.array(dtype=wp.int32), seg_start: wp.array(dtype=wp.int32),
+                 coef: wp.array2d(dtype=float), zero: int, floor: wp.vec3, width: int, height: int, first_item: int,
+                 coupling: wp.array2d(dtype=wp.vec3), band0: wp.array2d(dtype=wp.vec3),
+                 band1: wp.array2d(dtype=wp.vec3), gradient: wp.array2d(dtype=wp.vec3),
                  product: wp.array2d(dtype=wp.vec3), weight_sum: wp.array(dtype=wp.vec3)):
     """One Fisher-scoring step's system for point i in one sequential pass over its row (the CPU's).
 
-    Pair (i, k) and its mirror (j, k') share the model mu (equal radii, the same two profiles), so each
-    entry k gives both working responses y = A x + 2 (Rd - mu) / mu and weights w = mu^2 / (f (mu + f))
-    (poisson_targets), from ``own`` and ``mirrored`` (pair_records): the coupling c_ik = w_ik + w_jk', the
-    data part of point i's block and its right-hand side sum_k a_k (w_ik y_ik + w_jk' y_jk') (point_blocks and
-    point_gather; docs/design.md sections 2.5, 2.8, 2.10), all before the weights' normalisation, which
-    ``scale_blocks`` and normal_product's ``scale`` apply. ``weight_sum``: sum_k w_ik, for that normalisation;
-    ``product``: the couplings' part of the normal product at x, sum_k c_ik a_k (a_k . x_j) (normal_product's),
-    which the step's PCG starts from (scale_blocks adds B_i x_i).
+    Pair (i, k) and its mirror (j, k') share the model mu (equal radii, the same two profiles; pair_mean),
+    so each entry k gives both weights w = mu^2 / (f (mu + f)) and working residuals r = 2 (Rd - mu) / mu
+    (poisson_targets) from ``own`` and ``mirrored`` (pair_records): the coupling c_ik = w_ik + w_jk', the
+    data part of point i's block, its data gradient sum_k a_k (w_ik r_ik + w_jk' r_jk') = (A^T W r)_i and the
+    couplings' part of the normal product at x, sum_k c_ik a_k (a_k . x_j) (normal_product's), all before
+    the weights' normalisation, which ``scale_blocks`` applies. The step's right-hand side is then
+    A^T W (A x + r) = (N x)_i - (lambda^2 L^T L + mu I) x_i + (A^T W r)_i (docs/design.md sections 2.5, 2.8,
+    2.10), and its PCG starts from N x. ``weight_sum``: sum_k w_ik, for the normalisation. The entries are
+    visited segment by segment (normal_product), so each knot's sums stay in registers.
     """
     i = wp.tid() + first_item
-    for q in range(band0.shape[1]):
-        band0[i, q] = wp.vec3(0.0)
-        band1[i, q] = wp.vec3(0.0)
-        rhs[i, q] = wp.vec3(0.0)
-        product[i, q] = wp.vec3(0.0)
+    n1 = band0.shape[1]
     px = i % width
     py = i // width
     total = wp.vec3(0.0)
-    for k in range(offsets.shape[0]):
-        c = wp.vec3(0.0)
-        j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
-        a = own[i, k]
-        b = mirrored[i, k]
-        if j >= 0 and wp.max(wp.max(a), wp.max(b)) >= 0.0:
-            centre = pair_value(x, coef, first, count, i, j, k)
-            m = pair_model(model, pixel, centre, i, k)
-            wa = wp.vec3(0.0)
-            wb = wp.vec3(0.0)
-            t = wp.vec3(0.0)
-            for ch in range(3):
-                if m[ch] > 0.25 * LOG_ZERO:
-                    mu = wp.exp(0.5 * m[ch])
-                    if mu > MIN_PREDICTED:
-                        w = mu * mu / (floor[ch] * (mu + floor[ch]))
-                        if a[ch] >= 0.0:
-                            wa[ch] = w
-                            t[ch] = w * (centre[ch] + wp.min(2.0 * (a[ch] - mu) / mu, MAX_WORKING_RESIDUAL))
-                        if b[ch] >= 0.0:
-                            wb[ch] = w
-                            t[ch] = t[ch] + w * (centre[ch] + wp.min(2.0 * (b[ch] - mu) / mu, MAX_WORKING_RESIDUAL))
-            total = total + wa
-            s = segment[k]
-            a0 = coef[k, s]
-            a1 = coef[k, s + 1]
-            rhs[i, s] = rhs[i, s] + a0 * t
-            rhs[i, s + 1] = rhs[i, s + 1] + a1 * t
-            if k == zero:
-                band0[i, s] = band0[i, s] + (4.0 * a0 * a0) * wa  # the self pair's factor 4 (assemble_bands)
-            else:
-                c = wa + wb
-                band0[i, s] = band0[i, s] + (a0 * a0) * c
-                band0[i, s + 1] = band0[i, s + 1] + (a1 * a1) * c
-                band1[i, s] = band1[i, s] + (a0 * a1) * c
-                v = wp.cw_mul(c, a0 * x[j, s] + a1 * x[j, s + 1])
-                product[i, s] = product[i, s] + a0 * v
-                product[i, s + 1] = product[i, s + 1] + a1 * v
-        coupling[i, k] = c
+    grad_carry = wp.vec3(0.0)  # segment q - 1's parts of knot q
+    diag_carry = wp.vec3(0.0)
+    prod_carry = wp.vec3(0.0)
+    for q in range(n1):
+        grad_low = grad_carry
+        diag_low = diag_carry
+        prod_low = prod_carry
+        grad_high = wp.vec3(0.0)
+        diag_high = wp.vec3(0.0)
+        prod_high = wp.vec3(0.0)
+        off = wp.vec3(0.0)
+        for e in range(seg_start[q], seg_start[q + 1]):
+            k = seg_order[e]
+            c = wp.vec3(0.0)
+            j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
+            a = own[i, k]
+            b = mirrored[i, k]
+            if j >= 0 and wp.max(wp.max(a), wp.max(b)) >= 0.0:
+                mu = pair_mean(model, pixel, halves, ring, i, j, k)
+                wa = wp.vec3(0.0)
+                wb = wp.vec3(0.0)
+                t = wp.vec3(0.0)
+                for ch in range(3):
+                    if mu[ch] > MIN_PREDICTED:
+                        terms = scoring_terms(a[ch], b[ch], mu[ch], floor[ch])
+                        wa[ch] = terms[0]
+                        wb[ch] = terms[1]
+                        t[ch] = terms[2]
+                total = total + wa
+                a0 = coef[k, q]
+                a1 = coef[k, q + 1]
+                grad_low = grad_low + a0 * t
+                grad_high = grad_high + a1 * t
+                if k == zero:
+                    diag_low = diag_low + (4.0 * a0 * a0) * wa  # the self pair's factor 4 (assemble_bands)
+                else:
+                    c = wa + wb
+                    diag_low = diag_low + (a0 * a0) * c
+                    diag_high = diag_high + (a1 * a1) * c
+                    off = off + (a0 * a1) * c
+                    v = wp.cw_mul(c, a0 * x[j, q] + a1 * x[j, q + 1])
+                    prod_low = prod_low + a0 * v
+                    prod_high = prod_high + a1 * v
+            coupling[i, k] = c
+        band0[i, q] = diag_low
+        band1[i, q] = off
+        gradient[i, q] = grad_low
+        product[i, q] = prod_low
+        grad_carry = grad_high
+        diag_carry = diag_high
+        prod_carry = prod_high
     weight_sum[i] = total
+
+
+@wp.func
+def regulariser_row(reg: float, ridge: float, x: wp.array2d(dtype=wp.vec3), i: int, q: int, n1: int) -> wp.vec3:
+    """Row q of (lambda^2 L^T L + mu I) x_i (the non-data part of B_i; smoothness_counts' bands)."""
+    n = n1 - 1
+    counts = smoothness_counts(q, n)
+    v = (reg * counts[0] + ridge) * x[i, q]
+    if q + 1 < n1:
+        v = v + (reg * counts[1]) * x[i, q + 1]
+    if q >= 1:
+        v = v + (reg * smoothness_counts(q - 1, n)[1]) * x[i, q - 1]
+    if q + 2 < n1 and q <= n - 2:
+        v = v + reg * x[i, q + 2]
+    if q >= 2:
+        v = v + reg * x[i, q - 2]
+    return v
 
 
 @wp.kernel
@@ -1044,7 +1180,8 @@ def scale_blocks(scale: wp.vec3, reg: float, ridge: float, x: wp.array2d(dtype=w
                  rhs: wp.array2d(dtype=wp.vec3), product: wp.array2d(dtype=wp.vec3)):
     """Point i's block, right-hand side and normal product at x from poisson_step's: data parts times the
     weights' normalisation, then lambda^2 L^T L and the ridge (as point_blocks adds them); product becomes
-    B_i x_i + scale sum_k c_ik a_k (a_k . x_j), normal_product's (N x)_i."""
+    (N x)_i = B_i x_i + scale sum_k c_ik a_k (a_k . x_j), normal_product's, and rhs (the data gradient on
+    entry) A^T W y = (N x)_i - (lambda^2 L^T L + mu I) x_i + scale (A^T W r)_i (poisson_step)."""
     i = wp.tid() + first_item
     n1 = band0.shape[1]
     n = n1 - 1
@@ -1053,10 +1190,10 @@ def scale_blocks(scale: wp.vec3, reg: float, ridge: float, x: wp.array2d(dtype=w
         band0[i, q] = wp.cw_mul(band0[i, q], scale) + wp.vec3(reg * counts[0] + ridge)
         band1[i, q] = wp.cw_mul(band1[i, q], scale) + wp.vec3(reg * counts[1])
         band2[i, q] = wp.vec3(wp.where(q <= n - 2, reg, 0.0))
-        rhs[i, q] = wp.cw_mul(rhs[i, q], scale)
     for q in range(n1):
-        v = block_row(band0, band1, band2, x, i, q, n1)
-        product[i, q] = v + wp.cw_mul(scale, product[i, q])
+        v = block_row(band0, band1, band2, x, i, q, n1) + wp.cw_mul(scale, product[i, q])
+        product[i, q] = v
+        rhs[i, q] = v - regulariser_row(reg, ridge, x, i, q, n1) + wp.cw_mul(scale, rhs[i, q])
 
 
 @wp.kernel
@@ -1066,21 +1203,29 @@ def scale_channels(a: wp.array(dtype=wp.vec3), factor: wp.vec3, first_item: int)
 
 
 @wp.kernel
-def model_error(model: wp.array2d(dtype=wp.vec3), rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3),
-                first_item: int, err: wp.array(dtype=float)):
-    """e_i = ||Rd_meas(i, .) - mu(i, .)|| / ||Rd_meas(i, .)|| over i's observed pairs, channels summed (section 2.7)."""
+def model_error(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32), halves: wp.array2d(dtype=wp.vec3),
+                ring: wp.array(dtype=wp.int32), rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3),
+                offsets: wp.array2d(dtype=wp.int32), width: int, height: int, first_item: int,
+                err: wp.array(dtype=float)):
+    """e_i = ||Rd_meas(i, .) - mu(i, .)|| / ||Rd_meas(i, .)|| over i's observed pairs, channels summed (section 2.7);
+    mu is pair_mean's, 0 where the exit leaves the sample."""
     i = wp.tid() + first_item
+    px = i % width
+    py = i // width
     num = float(0.0)
     den = float(0.0)
-    for k in range(model.shape[1]):
-        for c in range(3):
-            if observed[i, k][c] > 0.0:
-                meas = rd[i, k][c]
-                fit = float(0.0)
-                if model[i, k][c] > 0.25 * LOG_ZERO:
-                    fit = wp.exp(0.5 * model[i, k][c])
-                num += (meas - fit) * (meas - fit)
-                den += meas * meas
+    for k in range(offsets.shape[0]):
+        seen = observed[i, k]
+        if seen[0] > 0.0 or seen[1] > 0.0 or seen[2] > 0.0:
+            j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
+            mu = wp.vec3(0.0)
+            if j >= 0:
+                mu = pair_mean(model, pixel, halves, ring, i, j, k)
+            for c in range(3):
+                if seen[c] > 0.0:
+                    meas = rd[i, k][c]
+                    num += (meas - mu[c]) * (meas - mu[c])
+                    den += meas * meas
     err[i] = wp.where(den > 0.0, wp.sqrt(num / wp.max(den, 1.0e-30)), -1.0)
 
 
@@ -1126,19 +1271,27 @@ class ForwardModel:
         centred = (count == 1) & (node_w[:, 0] == 1.0) & (radii is not None)
         if radii is not None:
             centred &= np.isclose(node_r[:, 0], radii, rtol=1e-6, atol=1e-9)
-        pixel = ~centred
-        self.pixel = wp.array(pixel.astype(np.int32), dtype=wp.int32, device=dev)
-        self._all = wp.array(np.arange(len(count), dtype=np.int32), dtype=wp.int32, device=dev)
-        self._pixel_entries = wp.array(np.flatnonzero(pixel).astype(np.int32), dtype=wp.int32, device=dev)
-        self.rd = wp.array(np.ascontiguousarray(rd, np.float32), dtype=wp.vec3, device=dev)
-        self.observed = wp.array(np.ascontiguousarray(observed, np.float32), dtype=wp.vec3, device=dev)
+        entries = np.flatnonzero(~centred)
+        # pixel[k]: 1 + entry k's slot in :attr:`model` (m, E), which holds only the E pixel-area entries; 0: centred.
+        slot = np.zeros(len(count), np.int32)
+        slot[entries] = np.arange(1, len(entries) + 1, dtype=np.int32)
+        self.pixel = wp.array(slot, dtype=wp.int32, device=dev)
+        self._pixel_entries = wp.array(entries.astype(np.int32), dtype=wp.int32, device=dev)
+        # The two largest arrays of the fit: the CPU reads the caller's float32 arrays in place (each copy
+        # would write 12 bytes per pair and fault in fresh pages); CUDA uploads them.
+        self.rd = _pair_array(rd, dev)
+        self.observed = _pair_array(observed, dev)
         self._y_meas = None  # the measured targets, kept before the first log-domain retarget
         self._records = None  # pair_records' (own, mirrored), made at the first one-pass poisson step
-        self.model = wp.zeros(system.pairs.shape, dtype=wp.vec3, device=dev)
         m, n1 = system.shape
+        self.model = wp.zeros((m, max(len(entries), 1)), dtype=wp.vec3, device=dev)
+        stencil = system.stencil
+        self.ring = wp.array(stencil.ring, dtype=wp.int32, device=dev)
+        self.ring_radii = wp.array(stencil.ring_radii, dtype=float, device=dev)
+        self.halves = wp.empty((len(stencil.ring_radii), m), dtype=wp.vec3, device=dev)  # ring_profiles' table
         self._radial = (wp.array(np.full((m, 3), (n1 - 1) / system.max_radius, np.float32), dtype=wp.vec3,
                                  device=dev), wp.zeros(m, dtype=wp.vec3, device=dev))
-        self._dots = _Dots(system.pairs.size, dev)
+        self._dots = _Dots(m * stencil.offsets.shape[0], dev)
         count = self._dots_host(self.observed, self.observed)
         self._count = np.maximum(count, 1.0)
 
@@ -1163,8 +1316,8 @@ class ForwardModel:
         observation count around each knot, from its entry and exit pairs (kernel ``window_sums``)."""
         s = self.system
         total, count = s.zeros(), s.zeros()
-        s.launch(window_sums, s.shape[0], [self.rd, self.observed, s.offsets, s.segment, s.coef, s.width, s.height],
-                 [total, count], min_items=TILE_POINTS)
+        s.launch(window_sums, s.shape[0], [self.rd, self.observed, s.offsets, s.seg_order, s.seg_start, s.coef,
+                                           s.width, s.height], [total, count], min_items=TILE_POINTS)
         return total.numpy(), count.numpy()
 
     def _dots_host(self, a: wp.array, b: wp.array) -> np.ndarray:
@@ -1172,16 +1325,19 @@ class ForwardModel:
         return self._dots.slots.numpy()[3]
 
     def predict(self, table: wp.array, scale: wp.array | None = None, offset: wp.array | None = None,
-                cut: bool = False, local: bool = False, pixel_only: bool = False) -> wp.array:
-        """``2 ln mu`` of every pair into :attr:`model`, from fitted knots (default) or stored parameters;
-        ``pixel_only``: only of the entries modelled over their pixel's area (:attr:`pixel`)."""
+                cut: bool = False, local: bool = False) -> wp.array:
+        """``2 ln mu`` of the pairs modelled over their pixel's area into :attr:`model` (slot ``pixel[k] - 1``),
+        and every point's ``sqrt P`` at the rings into :attr:`halves`, which give the other pairs' ``mu``
+        (kernels ``pixel_pairs``, ``ring_profiles``), from fitted knots (default) or stored parameters."""
         s = self.system
         scale, offset = (scale, offset) if scale is not None else self._radial
-        entries = self._pixel_entries if pixel_only else self._all
+        entries = self._pixel_entries
         if entries.shape[0]:
             s.launch(pixel_pairs, s.shape[0] * entries.shape[0], [
                 table, scale, offset, int(cut), s.offsets, self.node_r, self.node_w, self.nodes, entries, int(local),
                 s.width, s.height], [self.model])
+        s.launch(ring_profiles, s.shape[0], [table, scale, offset, int(cut), self.ring_radii], [self.halves],
+                 min_items=TILE_POINTS)
         return self.model
 
     def retarget(self, x: wp.array, scheme: str, floor: np.ndarray, local: bool = False
@@ -1195,7 +1351,7 @@ class ForwardModel:
         otherwise None.
         """
         s = self.system
-        self.predict(x, local=local, pixel_only=True)
+        self.predict(x, local=local)
         if scheme == "poisson" and s.one_pass and CPU_FUSED_STEP and not local:
             return self._poisson_step(x, floor)
         if scheme == "poisson":
@@ -1218,17 +1374,17 @@ class ForwardModel:
         """The one-pass Fisher-scoring system: kernels ``pair_records`` (once), ``poisson_step``, ``scale_blocks``."""
         s = self.system
         m = s.shape[0]
-        if self._records is None:  # each pair's measurement and its mirror's, in point i's row
-            self._records = (wp.zeros(s.pairs.shape, dtype=wp.vec3, device=self.device),
-                             wp.zeros(s.pairs.shape, dtype=wp.vec3, device=self.device))
+        if self._records is None:  # each pair's measurement and its mirror's, in point i's row (every one written)
+            self._records = (wp.empty(s.pair_shape, dtype=wp.vec3, device=self.device),
+                             wp.empty(s.pair_shape, dtype=wp.vec3, device=self.device))
             s.launch(pair_records, m, [self.rd, self.observed, s.offsets, s.mirror, s.width, s.height],
                      list(self._records), min_items=TILE_POINTS)
         bands = [s.zeros() for _ in range(3)]
         rhs, product, weight_sum = s.zeros(), s.zeros(), wp.zeros(m, dtype=wp.vec3, device=self.device)
         s.launch(poisson_step, m, [
-            self.model, self.pixel, x, *self._records, s.offsets, s.segment, s.coef, s.first, s.count, s.stencil.zero,
-            wp.vec3(*np.asarray(floor, np.float32)), s.width, s.height], [s.coupling, bands[0], bands[1], rhs,
-                                                                         product, weight_sum], min_items=TILE_POINTS)
+            self.model, self.pixel, self.halves, self.ring, x, *self._records, s.offsets, s.seg_order, s.seg_start,
+            s.coef, s.stencil.zero, wp.vec3(*np.asarray(floor, np.float32)), s.width, s.height],
+            [s.coupling, bands[0], bands[1], rhs, product, weight_sum], min_items=TILE_POINTS)
         # Weights normalised to mean 1 over the observed pairs, as in retarget's other path.
         mean = weight_sum.numpy().sum(axis=0, dtype=np.float64) / self._count
         factor = wp.vec3(*np.where(mean > 0, 1.0 / np.maximum(mean, 1e-300), 1.0).astype(np.float32))
@@ -1241,7 +1397,14 @@ class ForwardModel:
                cut: bool = False) -> np.ndarray:
         """Per-point relative error of the predicted pixels against the observed ones (-1 where none)."""
         self.predict(table, scale, offset, cut)
-        err = wp.zeros(self.system.shape[0], dtype=float, device=self.device)
-        self.system.launch(model_error, self.system.shape[0], [self.model, self.rd, self.observed], [err],
-                           min_items=TILE_POINTS)
+        s = self.system
+        err = wp.zeros(s.shape[0], dtype=float, device=self.device)
+        s.launch(model_error, s.shape[0], [self.model, self.pixel, self.halves, self.ring, self.rd, self.observed,
+                                           s.offsets, s.width, s.height], [err], min_items=TILE_POINTS)
         return err.numpy()
+
+
+def _pair_array(values: np.ndarray, device) -> wp.array:
+    """An ``(m, K, 3)`` array of float32 as a ``vec3`` device array: the same memory on the CPU, a copy on CUDA."""
+    host = np.ascontiguousarray(values, np.float32)
+    return wp.array(host, dtype=wp.vec3, device=device, copy=device.is_cuda)
