@@ -126,3 +126,70 @@ def test_one_pass_step_fits_the_same_material(tensor, monkeypatch):
     for name in ("albedo", "range", "shape"):
         np.testing.assert_allclose(getattr(one.material, name), getattr(three.material, name), rtol=1e-4)
     np.testing.assert_allclose(one.error, three.error, rtol=1e-4)
+
+
+def reference_log_profile(table: np.ndarray, scale: np.ndarray, offset: np.ndarray, rho: np.ndarray,
+                          cut: bool) -> np.ndarray:
+    """ln P_i(rho) ``(m, R, 3)`` of knots ``table`` ``(m, n + 1, 3)`` at radii ``rho`` ``(R,)``, as node_log_profile
+    interpolates them (float64; -inf beyond the last knot where ``cut``)."""
+    n = table.shape[1] - 1
+    pos = rho[None, :, None] * scale[:, None, :]
+    seg = np.clip(np.floor(pos).astype(int), 0, n - 1)
+    w = pos - seg
+    lo = np.take_along_axis(table, seg, axis=1)
+    hi = np.take_along_axis(table, seg + 1, axis=1)
+    value = offset[:, None, :] + (1.0 - w) * lo + w * hi
+    return np.where(cut & (pos > n * 1.000001), -np.inf, value)
+
+
+def reference_errors(tensor, system, forward, table, scale, offset, cut) -> np.ndarray:
+    """Per-point relative error of the pixel-area model over every observed pair, from its definition:
+    mu_ik = sum_q w_kq sqrt(P_i(rho_kq) P_j(rho_kq)) (docs/design.md section 2.8), 0 where j leaves the sample."""
+    node_r, node_w = fitting.pixel_nodes(tensor, "pixel")
+    m, k = tensor.num_points, tensor.num_offsets
+    log_p = reference_log_profile(table, scale, offset, node_r.ravel(), cut).reshape(m, k, -1, 3)
+    px, py = np.arange(m) % tensor.width, np.arange(m) // tensor.width
+    qx, qy = px[:, None] + tensor.offsets[None, :, 0], py[:, None] + tensor.offsets[None, :, 1]
+    inside = (qx >= 0) & (qx < tensor.width) & (qy >= 0) & (qy < tensor.height)
+    j = np.where(inside, qy * tensor.width + qx, 0)
+    exit_log = log_p[j, np.arange(k)[None, :]]  # (m, K, Q, 3): P_j at entry k's nodes
+    mu = (node_w[None, :, :, None] * np.exp(0.5 * (log_p + exit_log))).sum(axis=2)
+    mu = np.where(inside[..., None], mu, 0.0)
+    seen = tensor.observed()
+    rd = np.where(seen, tensor.rd, 0.0).astype(np.float64)
+    num = np.where(seen, (rd - mu) ** 2, 0.0).sum(axis=(1, 2))
+    den = np.where(seen, rd**2, 0.0).sum(axis=(1, 2))
+    return np.where(den > 0, np.sqrt(num / np.maximum(den, 1e-30)), -1.0)
+
+
+def test_ring_tables_and_errors_equal_their_definitions(tensor):
+    """The ring tables hold sqrt P_i at the stencil's distinct radii, and the error evaluation from them (plus
+    the near pixels' node sums) is the pixel-area model's error pair by pair, for fitted knots and for a
+    stored material (cut beyond its range): float32 tables and sums against float64, so 1e-5 relative
+    (the error sums about 2 K = 394 terms per point at float32's 6e-8)."""
+    system, forward = _forward(tensor)
+    stencil = system.stencil
+    np.testing.assert_array_equal(stencil.ring_radii[stencil.ring], stencil.radii.astype(np.float32))
+    assert len(stencil.ring_radii) == len(np.unique(stencil.radii)) < len(stencil.radii)
+    floor = fitting.noise_floor(tensor)
+    x = fitting.window_start(*forward.window_sums(), floor)
+    table = solver.wp.array(x, dtype=solver.wp.vec3, device="cpu")
+    scale = np.full((tensor.num_points, 3), stencil.segments / system.max_radius)
+    forward.predict(table)
+    want = np.exp(0.5 * reference_log_profile(x.astype(np.float64), scale, np.zeros_like(scale),
+                                              stencil.ring_radii.astype(np.float64), cut=False))
+    np.testing.assert_allclose(forward.halves.numpy(), want.transpose(1, 0, 2), rtol=1e-5)
+    np.testing.assert_allclose(forward.errors(table), reference_errors(tensor, system, forward, x, scale,
+                                                                        np.zeros_like(scale), False), rtol=1e-5)
+    # A stored material: ln S on its own knots, scale m / alpha, offset ln(C / alpha^2), P = 0 beyond alpha.
+    phat = x.reshape(tensor.height, tensor.width, stencil.segments + 1, 3).transpose(0, 1, 3, 2)
+    stored = fitting.stored_material(phat, tensor.max_radius_mm, tensor.pixel_pitch_mm)
+    stored = stored.with_arrays(range=(0.7 * stored.range).astype(stored.range.dtype))  # pairs beyond the range
+    alpha = stored.range.reshape(-1, 3).astype(np.float64)
+    log_shape = np.log(np.maximum(stored.shape.astype(np.float64), 1e-30)).reshape(-1, 3, stored.shape_segments + 1)
+    log_shape = log_shape.transpose(0, 2, 1)
+    offset = np.log(stored.albedo.reshape(-1, 3).astype(np.float64)) - 2 * np.log(alpha)
+    scale = stored.shape_segments / alpha
+    np.testing.assert_allclose(fitting.stored_errors(forward, stored),
+                               reference_errors(tensor, system, forward, log_shape, scale, offset, True),
+                               rtol=1e-5, atol=1e-7)
