@@ -193,3 +193,12 @@ def test_ring_tables_and_errors_equal_their_definitions(tensor):
     np.testing.assert_allclose(fitting.stored_errors(forward, stored),
                                reference_errors(tensor, system, forward, log_shape, scale, offset, True),
                                rtol=1e-5, atol=1e-7)
+
+
+def test_window_counts_give_the_point_support(tensor):
+    """The window start's counts sum to each point's pairs (fitting.window_support), exactly the support kernel's."""
+    system, forward = _forward(tensor)
+    _, count = forward.window_sums()
+    observed = tensor.observed()
+    np.testing.assert_array_equal(fitting.window_support(count, observed[:, system.stencil.zero]),
+                                  forward.point_support())

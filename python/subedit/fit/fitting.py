@@ -431,6 +431,18 @@ def window_start(total: np.ndarray, count: np.ndarray, floor: np.ndarray) -> np.
     return np.take_along_axis(x, source, axis=1).astype(np.float32)
 
 
+def window_support(count: np.ndarray, self_observed: np.ndarray) -> np.ndarray:
+    """Pairs each point takes part in (:meth:`~subedit.fit.solver.ForwardModel.point_support`) from the window
+    counts ``(m, n + 1, 3)``: the hat coefficients of an entry sum to 1 over the knots, so a point's counts
+    sum to its entry and exit pairs, with the self pair ``self_observed`` ``(m, 3)`` counted twice.
+
+    Each knot's count is a float32 sum of at most two segments' entries (a few hundred ones), exact to
+    well under half a pair, so the rounded total is the integer count.
+    """
+    total = np.asarray(count, np.float64).sum(axis=1) - np.asarray(self_observed, np.float64)
+    return np.rint(total).astype(np.int64)
+
+
 def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
                progress: Callable[[int, float], None] | None = None) -> FitResult:
     """Fit the SubEdit representation to a stencil tensor; see the module docstring."""
@@ -497,7 +509,9 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
         iterations, history, seconds = result.iterations, list(result.history), setup + result.seconds
 
     min_pairs = options.min_pairs if options.min_pairs is not None else n + 1
-    supported = (forward.point_support(observed_device) >= min_pairs).all(axis=1)
+    support_counts = window_support(window[1], measurements[:, stencil.zero]) if windowed else \
+        forward.point_support(observed_device)
+    supported = (support_counts >= min_pairs).all(axis=1)
     measured = supported & tensor.captured
     outer = 0
     unmeasured = ~tensor.captured
