@@ -213,23 +213,29 @@ def gather_normal(z: wp.array2d(dtype=wp.vec3), x: wp.array2d(dtype=wp.vec3),
 
 @wp.kernel
 def point_gather(z: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int32),
-                 segment: wp.array(dtype=wp.int32), coef: wp.array2d(dtype=float), width: int, height: int,
-                 first_item: int, out: wp.array2d(dtype=wp.vec3)):
+                 seg_order: wp.array(dtype=wp.int32), seg_start: wp.array(dtype=wp.int32),
+                 coef: wp.array2d(dtype=float), width: int, height: int, first_item: int,
+                 out: wp.array2d(dtype=wp.vec3)):
     """out_i = (A^T z)_i: point i gathers its entry pairs (i, k) and exit pairs (i - d_k, k) in one pass
-    over its stencil (gather_normal without the regulariser, one thread per point: the CPU's)."""
+    over its stencil, segment by segment (gather_normal without the regulariser, one thread per point:
+    the CPU's; normal_product)."""
     i = wp.tid() + first_item
-    for q in range(out.shape[1]):
-        out[i, q] = wp.vec3(0.0)
     px = i % width
     py = i // width
-    for k in range(offsets.shape[0]):
-        t = z[i, k]
-        p = neighbour(px, py, -offsets[k, 0], -offsets[k, 1], width, height)
-        if p >= 0:
-            t = t + z[p, k]
-        s = segment[k]
-        out[i, s] = out[i, s] + coef[k, s] * t
-        out[i, s + 1] = out[i, s + 1] + coef[k, s + 1] * t
+    carry = wp.vec3(0.0)
+    for q in range(out.shape[1]):
+        low = carry
+        high = wp.vec3(0.0)
+        for e in range(seg_start[q], seg_start[q + 1]):
+            k = seg_order[e]
+            t = z[i, k]
+            p = neighbour(px, py, -offsets[k, 0], -offsets[k, 1], width, height)
+            if p >= 0:
+                t = t + z[p, k]
+            low = low + coef[k, q] * t
+            high = high + coef[k, q + 1] * t
+        out[i, q] = low
+        carry = high
 
 
 @wp.kernel
@@ -291,7 +297,8 @@ def smoothness_counts(q: int, n: int) -> wp.vec2:
 
 @wp.kernel
 def point_blocks(omega: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int32),
-                 mirror: wp.array(dtype=wp.int32), segment: wp.array(dtype=wp.int32), coef: wp.array2d(dtype=float),
+                 mirror: wp.array(dtype=wp.int32), seg_order: wp.array(dtype=wp.int32),
+                 seg_start: wp.array(dtype=wp.int32), coef: wp.array2d(dtype=float),
                  zero: int, self_factor: float, width: int, height: int, reg: float, ridge: float, first_item: int,
                  coupling: wp.array2d(dtype=wp.vec3), band0: wp.array2d(dtype=wp.vec3),
                  band1: wp.array2d(dtype=wp.vec3), band2: wp.array2d(dtype=wp.vec3)):
@@ -300,38 +307,40 @@ def point_blocks(omega: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.
     c_ik = w_ik + w_jk' (j = i + d_k, d_k' = -d_k; 0 for the self pair): pair (i, k) and pair (j, k')
     join the same two points with the same coefficients a_k (equal radii), so the normal matrix's
     block (i, j) is c_ik a_k a_k^T and the data part of block (i, i) is sum_k c_ik a_k a_k^T plus the
-    self pair's ``self_factor`` w_i0 (section 2.5); then lambda^2 L^T L and the ridge.
+    self pair's ``self_factor`` w_i0 (section 2.5); then lambda^2 L^T L and the ridge. Segment by
+    segment, as normal_product.
     """
     i = wp.tid() + first_item
     n1 = band0.shape[1]
     n = n1 - 1
-    for q in range(n1):
-        band0[i, q] = wp.vec3(0.0)
-        band1[i, q] = wp.vec3(0.0)
-        band2[i, q] = wp.vec3(0.0)
     px = i % width
     py = i // width
-    for k in range(offsets.shape[0]):
-        c = wp.vec3(0.0)
-        s = segment[k]
-        a0 = coef[k, s]
-        a1 = coef[k, s + 1]
-        if k == zero:
-            band0[i, s] = band0[i, s] + (self_factor * a0 * a0) * omega[i, k]
-        else:
-            j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
-            if j >= 0:
-                c = omega[i, k] + omega[j, mirror[k]]
-                band0[i, s] = band0[i, s] + (a0 * a0) * c
-                band0[i, s + 1] = band0[i, s + 1] + (a1 * a1) * c
-                band1[i, s] = band1[i, s] + (a0 * a1) * c
-        coupling[i, k] = c
-    # lambda^2 L^T L and the ridge, as in assemble_bands.
+    carry = wp.vec3(0.0)  # segment q - 1's part of knot q's diagonal
     for q in range(n1):
+        diag = carry
+        high = wp.vec3(0.0)
+        off = wp.vec3(0.0)
+        for e in range(seg_start[q], seg_start[q + 1]):
+            k = seg_order[e]
+            c = wp.vec3(0.0)
+            a0 = coef[k, q]
+            a1 = coef[k, q + 1]
+            if k == zero:
+                diag = diag + (self_factor * a0 * a0) * omega[i, k]
+            else:
+                j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
+                if j >= 0:
+                    c = omega[i, k] + omega[j, mirror[k]]
+                    diag = diag + (a0 * a0) * c
+                    high = high + (a1 * a1) * c
+                    off = off + (a0 * a1) * c
+            coupling[i, k] = c
+        # lambda^2 L^T L and the ridge, as in assemble_bands.
         counts = smoothness_counts(q, n)
-        band0[i, q] = band0[i, q] + wp.vec3(reg * counts[0] + ridge)
-        band1[i, q] = band1[i, q] + wp.vec3(reg * counts[1])
-        band2[i, q] = band2[i, q] + wp.vec3(wp.where(q <= n - 2, reg, 0.0))
+        band0[i, q] = diag + wp.vec3(reg * counts[0] + ridge)
+        band1[i, q] = off + wp.vec3(reg * counts[1])
+        band2[i, q] = wp.vec3(wp.where(q <= n - 2, reg, 0.0))
+        carry = high
 
 
 @wp.func
@@ -673,8 +682,8 @@ class NormalSystem:
         s = self.stencil
         if self.one_pass:  # the coupling weights come with them
             self.launch(point_blocks, self.shape[0], [
-                self.omega, self.offsets, self.mirror, self.segment, self.coef, s.zero, self_factor, self.width,
-                self.height, self.reg, self.ridge], [self.coupling, *bands], min_items=TILE_POINTS)
+                self.omega, self.offsets, self.mirror, self.seg_order, self.seg_start, self.coef, s.zero, self_factor,
+                self.width, self.height, self.reg, self.ridge], [self.coupling, *bands], min_items=TILE_POINTS)
             return bands
         self.launch(assemble_bands, self.shape[0] * self.shape[1], [
             self.omega, self.offsets, self.coef, self.first, self.count, self.knot_start, self.knot_entry,
@@ -703,8 +712,8 @@ class NormalSystem:
     def gather(self, z: wp.array, x: wp.array, reg: float, ridge: float, out: wp.array) -> None:
         """``out = A^T z + reg L^T L x + ridge x``."""
         if self.one_pass and reg == 0.0 and ridge == 0.0:
-            self.launch(point_gather, self.shape[0], [z, self.offsets, self.segment, self.coef, self.width,
-                                                      self.height], [out], min_items=TILE_POINTS)
+            self.launch(point_gather, self.shape[0], [z, self.offsets, self.seg_order, self.seg_start, self.coef,
+                                                      self.width, self.height], [out], min_items=TILE_POINTS)
             return
         self.launch(gather_normal, self.shape[0] * self.shape[1], [
             z, x, self.offsets, self.knot_start, self.knot_entry, self.knot_coef, self.width, self.height,
