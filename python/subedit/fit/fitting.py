@@ -312,11 +312,15 @@ def pixel_nodes(tensor: StencilTensor, forward: str, far_nodes: int | None = Non
     centre_r, centre_w = tensor.radii_mm[:, None], np.ones((tensor.num_offsets, 1))
     if forward == "centre":
         return centre_r, centre_w
-    node_r, node_w = pixel_quadrature(tensor.offsets, tensor.pixel_pitch_mm)
     near = (tensor.radii_mm <= NEAR_PIXELS * tensor.pixel_pitch_mm * (1 + 1e-9))[:, None]
     if far_nodes is None:
-        far_r, far_w = np.broadcast_to(centre_r, node_r.shape), np.broadcast_to(np.eye(1, PIXEL_NODES), node_w.shape)
+        far_r = np.broadcast_to(centre_r, (tensor.num_offsets, PIXEL_NODES))
+        far_w = np.broadcast_to(np.eye(1, PIXEL_NODES), far_r.shape)
+        # Only the near pixels take the area rule: tabulate theirs alone (9 of K = 1257 at rs = 20 pixels).
+        node_r, node_w, rows = far_r.copy(), far_w.copy(), near[:, 0]
+        node_r[rows], node_w[rows] = pixel_quadrature(tensor.offsets[rows], tensor.pixel_pitch_mm)
     else:
+        node_r, node_w = pixel_quadrature(tensor.offsets, tensor.pixel_pitch_mm)
         pad = ((0, 0), (0, node_r.shape[1] - far_nodes))
         far_r, far_w = (np.pad(a, pad) for a in pixel_quadrature(tensor.offsets, tensor.pixel_pitch_mm, far_nodes))
         far_r = np.where(far_w > 0, np.minimum(far_r, tensor.max_radius_mm), centre_r)
@@ -339,15 +343,71 @@ def noise_floor(tensor: StencilTensor) -> np.ndarray:
     return floors
 
 
-def at_floor_fraction(rd: np.ndarray, observed: np.ndarray, floor: np.ndarray) -> float:
-    """Fraction of the ``observed`` pairs whose ``rd`` is at or below the noise ``floor`` (per channel, +1e-6)."""
+#: Points per block of the passes over the pair tensors (:func:`pair_noise`): a block of K = 1257 entries is
+#: a quarter of a MB of float32, so its temporaries stay in cache.
+PAIR_BLOCK = 16
+
+
+@dataclass(frozen=True)
+class PairNoise:
+    """What the noise model takes from the measured pairs, in one pass over them (:func:`pair_noise`)."""
+
+    observed: int          # observed (pair, channel) entries
+    at_floor: int          # of which at or below the noise floor (per channel, +1e-6)
+    shot_weight: float     # sum over the pairs of W = Rd^2 / (f (Rd + f)) (0 at zeros), float32 terms
+
+    @property
+    def floor_fraction(self) -> float:
+        """Fraction of the observed pairs at the noise floor."""
+        return float(self.at_floor / max(self.observed, 1))
+
+    def curvature_weight(self, knots_per_pixel: float, prior: float | None) -> float:
+        """:func:`curvature_weight` from these sums."""
+        if prior is None or self.observed == 0:
+            return 0.0
+        mean = self.shot_weight / self.observed
+        return 4.0 * knots_per_pixel**3 / (prior * prior * mean) if mean > 0 else 0.0
+
+
+def pair_noise(rd: np.ndarray, observed: np.ndarray, floor: np.ndarray) -> PairNoise:
+    """The observed pairs, those at the noise ``floor`` and the sum of their shot-noise weights, in one pass.
+
+    ``rd`` float32 ``(m, K, 3)`` (0 where not measured), ``observed`` its mask. Each block of
+    :data:`PAIR_BLOCK` points is read once as rows of ``3 K`` entries against the per-channel constants
+    repeated along the row (a ``(3,)`` constant broadcast over the channel axis would make every
+    elementwise loop three long). The weights are the float32 terms ``v (v / (f (v + f)))`` of
+    :func:`curvature_weight`, summed in float64; the floor count is :func:`at_floor_fraction`'s comparison.
+    """
+    m, k = rd.shape[0], rd.shape[1]
+    values, mask = rd.reshape(m, 3 * k), observed.reshape(m, 3 * k)
+    f = np.tile(np.asarray(floor, np.float32), k)
+    limit = np.tile(_floor_limit(floor), k)
+    count, at = 0, 0
+    total = np.zeros(3 * k)
+    for start in range(0, m, PAIR_BLOCK):
+        v, o = values[start:start + PAIR_BLOCK], mask[start:start + PAIR_BLOCK]
+        count += int(np.count_nonzero(o))
+        at += int(np.count_nonzero(o & (v <= limit)))
+        w = v + f
+        w *= f
+        np.divide(v, w, out=w)
+        w *= v
+        total += np.add.reduce(w, axis=0, dtype=np.float64)
+    return PairNoise(observed=count, at_floor=at, shot_weight=float(total.reshape(k, 3).sum(axis=0).sum()))
+
+
+def _floor_limit(floor: np.ndarray) -> np.ndarray:
+    """The largest float32 not above ``floor (1 + 1e-6)``, per channel: for float32 ``rd``, ``rd <= exact`` in
+    float64 holds exactly when ``rd <=`` it does, which compares in float32 without a float64 copy."""
     exact = np.asarray(floor, np.float64) * (1 + 1e-6)
-    # For float32 rd, rd <= exact holds exactly when rd <= the largest float32 not above exact: comparing
-    # in float32 gives the same count without a float64 copy of the tensor.
     limit = exact.astype(np.float32)
     limit = np.where(limit.astype(np.float64) > exact, np.nextafter(limit, np.float32(-np.inf)), limit)
-    at = np.count_nonzero(observed & (rd <= limit.astype(np.float32)))
-    return float(at / max(np.count_nonzero(observed), 1))
+    return limit.astype(np.float32)
+
+
+def at_floor_fraction(rd: np.ndarray, observed: np.ndarray, floor: np.ndarray) -> float:
+    """Fraction of the ``observed`` pairs whose ``rd`` is at or below the noise ``floor`` (per channel, +1e-6)."""
+    return pair_noise(rd, observed, floor).floor_fraction
 
 
 def curvature_weight(rd: np.ndarray, observed: np.ndarray, floor: np.ndarray, knots_per_pixel: float,
@@ -361,18 +421,11 @@ def curvature_weight(rd: np.ndarray, observed: np.ndarray, floor: np.ndarray, kn
     each squared second difference; in the normalised weights that is ``4 knots_per_pixel^3 / (prior^2
     mean W)``, ``mean W`` over the ``observed`` pairs of the measured ``rd`` (0 at zeros) and channels. The
     more photons, the less it weighs: a noise-free capture (``f`` at float32's resolution of the peak) is
-    left to ``lambda``.
+    left to ``lambda``. The sums are :func:`pair_noise`'s.
     """
-    count = np.count_nonzero(observed)
-    if prior is None or count == 0:
+    if prior is None:
         return 0.0
-    total = 0.0
-    for c in range(3):
-        f = np.float32(floor[c])
-        v = rd[..., c]
-        total += float(np.sum(v * (v / (f * (v + f))), dtype=np.float64))  # 0 where rd is 0
-    mean = total / count
-    return 4.0 * knots_per_pixel**3 / (prior * prior * mean) if mean > 0 else 0.0
+    return pair_noise(rd, observed, floor).curvature_weight(knots_per_pixel, prior)
 
 
 def log_targets(tensor: StencilTensor) -> np.ndarray:
@@ -463,9 +516,10 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     node_r, node_w = pixel_nodes(tensor, options.forward, options.far_nodes)
     floor = noise_floor(tensor)
     # The noise-aware objective adds its curvature prior to the paper's regulariser (both on L^T L).
+    noise = pair_noise(rd, observed, floor)  # one pass: the prior's mean weight and the floor fraction
     prior = 0.0
     if options.weights == "poisson":
-        prior = curvature_weight(rd, observed, floor, tensor.pixel_pitch_mm * n / rs, options.curvature_prior)
+        prior = noise.curvature_weight(tensor.pixel_pitch_mm * n / rs, options.curvature_prior)
     lam = float(np.sqrt(options.lam**2 + prior))
     prep = time.perf_counter() - start
     start = time.perf_counter()
@@ -550,7 +604,7 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     if min(tensor.width, tensor.height) < span:
         notes.append(f"the sample ({tensor.width}x{tensor.height} px) is narrower than 2 rs = {span:.0f} px: "
                      "profiles at the largest radii rest on few pairs; consider a smaller fit radius rs")
-    floor_fraction = at_floor_fraction(rd, observed, floor)
+    floor_fraction = noise.floor_fraction
     if floor_fraction > FLOOR_WARNING_FRACTION:
         notes.append(f"{100 * floor_fraction:.0f} % of the measured pairs are at the capture's noise floor (zero or "
                      "one count): the profiles' tails rest on the noise model; more photons per beam or a smaller "
@@ -671,13 +725,15 @@ def stored_material(phat: np.ndarray, max_radius: float, pixel_pitch: float, *,
     if m < n or m % n:
         raise OptionError("shape_segments", m, f"must be a multiple of the fit's {n} segments")
     mono = monotone_log_profiles(phat)
-    material = SubEditMaterial.from_log_profiles(mono, max_radius=max_radius, pixel_pitch=pixel_pitch,
-                                                 shape_segments=m)
+    # SubEditMaterial.from_log_profiles, keeping the float64 albedo for the projection's ln(C / alpha^2).
+    albedo, alpha, sampled = profile.log_profile_to_params(mono, max_radius, shape_segments=m)
+    material = SubEditMaterial(albedo=albedo, range=alpha, shape=sampled, max_radius=max_radius,
+                               pixel_pitch=pixel_pitch, segments=n)
     if shapes == "sampled":
         return material.with_arrays(shape=profile.consistent_shape(material.shape))
     alpha = material.range.astype(np.float64)
     if shapes == "projected":
-        shape = project_shapes(mono, alpha, max_radius, pixel_pitch, material.shape)
+        shape = project_shapes(mono, alpha, max_radius, pixel_pitch, material.shape, albedo=albedo)
     else:
         if radii is None:
             radii = stencil_radii(stencil_offsets(max_radius, pixel_pitch), max_radius, pixel_pitch)
@@ -693,10 +749,12 @@ def stored_material(phat: np.ndarray, max_radius: float, pixel_pitch: float, *,
 #: residual, and a profile the shape knots can carry is still reproduced exactly.
 _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(2)
 _GAUSS_X, _GAUSS_W = (_GAUSS_X + 1.0) / 2.0, _GAUSS_W / 2.0  # from [-1, 1] to [0, 1]
+#: Profiles per block of :func:`project_shapes`' assembly (4 m nodes each: 0.8 MB a float64 array at m = 24).
+PROJECT_BLOCK = 1024
 
 
 def project_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, pixel_pitch: float,
-                   sampled: np.ndarray) -> np.ndarray:
+                   sampled: np.ndarray, albedo: np.ndarray | None = None) -> np.ndarray:
     """Shapes ``(..., m + 1)`` whose log-linear interpolation on ``u_k = k / m`` best fits the log profiles
     ``(..., n + 1)``; ``m`` is the knot count of ``sampled`` (the shapes sampled there), a multiple of ``n``.
 
@@ -707,37 +765,43 @@ def project_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, pixel
     (section 5.4). Since ``alpha / m <= rs / n``, a shape segment ``[q alpha / m, (q + 1) alpha / m]``
     holds at most one radial knot ``k rs / n`` inside; split there, both log profiles are linear
     on each part, which two Gauss-Legendre nodes integrate. The system, its pins and the kept
-    albedo are :func:`_solve_shapes`'.
+    albedo are :func:`_solve_shapes'`. ``albedo`` is the profiles' own (:func:`profile.albedo`), when
+    the caller has it.
     """
     phat = np.asarray(phat, np.float64)
     n, m = phat.shape[-1] - 1, np.shape(sampled)[-1] - 1
     rows, alphas = phat.reshape(-1, n + 1), np.asarray(alpha, np.float64).reshape(-1)
     priors = np.asarray(sampled, np.float64).reshape(-1, m + 1)
-    out = np.empty_like(priors)
+    albedos = None if albedo is None else np.asarray(albedo, np.float64).reshape(-1)
+    diag, rhs, upper = np.zeros_like(priors), np.zeros_like(priors), np.empty((len(priors), m))
     spacing = max_radius / n
-    # In blocks of SHAPE_BLOCK profiles: a block's 4 m nodes per profile then stay a few MB.
-    for start in range(0, len(rows), profile.SHAPE_BLOCK):
-        block = slice(start, start + profile.SHAPE_BLOCK)
+    u = profile.shape_knots(m)
+    # Assembled in blocks of PROJECT_BLOCK profiles, node-major: each array is (node, profile, segment), so a
+    # block's temporaries (4 m nodes per profile) stay within the caches; solved all at once (25 row steps).
+    step = PROJECT_BLOCK
+    for start in range(0, len(rows), step):
+        block = slice(start, start + step)
         a = alphas[block, None]
-        r0, r1 = a * profile.shape_knots(m)[:-1], a * profile.shape_knots(m)[1:]     # (B, m) shape segments
+        r0, r1 = a * u[:-1], a * u[1:]                                                  # (B, m) shape segments
         split = np.minimum((np.floor(r0 / spacing) + 1.0) * spacing, r1)               # the radial knot inside
-        parts = np.stack([r0, split, split, r1], axis=-1).reshape(r0.shape + (2, 2))   # (B, m, part, end)
-        lo, length = parts[..., :1], parts[..., 1:] - parts[..., :1]
-        r = (lo + length * _GAUSS_X).reshape(r0.shape + (-1,))                          # (B, m, 2 x 2 nodes)
-        mass = 2.0 * np.pi * r * (length * _GAUSS_W).reshape(r.shape) / pixel_pitch**2
-        w = (r - r0[..., None]) / (r1 - r0)[..., None]                                 # hat weight of knot q + 1
-        log_p = profile.eval_log_profile(rows[block, None, None, :], r, max_radius)
-        weight = mass * np.exp(2.0 * (log_p - rows[block].max(axis=-1)[:, None, None]))
-        target = log_p - _log_offset(rows[block], alphas[block], max_radius)[:, None, None]
-        lower, upper_w = weight * (1.0 - w), weight * w
-        diag = np.zeros((len(a), m + 1))
-        diag[:, :-1] += (lower * (1.0 - w)).sum(-1)
-        diag[:, 1:] += (upper_w * w).sum(-1)
-        rhs = np.zeros((len(a), m + 1))
-        rhs[:, :-1] += (lower * target).sum(-1)
-        rhs[:, 1:] += (upper_w * target).sum(-1)
-        out[block] = _solve_shapes(priors[block], diag, (lower * w).sum(-1), rhs)
-    return out.reshape(phat.shape[:-1] + (m + 1,))
+        ends = ((r0, split - r0), (split, r1 - split))                                  # each part's start, length
+        r = np.stack([lo + length * x for lo, length in ends for x in _GAUSS_X])        # (4, B, m): 2 parts x 2
+        mass = np.stack([length * g for _, length in ends for g in _GAUSS_W])
+        mass = 2.0 * np.pi * r * mass / pixel_pitch**2
+        w = (r - r0) / (r1 - r0)                                                        # hat weight of knot q + 1
+        x = rows[block]
+        log_p = profile.eval_log_profile(x[None, :, None, :], r, max_radius)
+        weight = mass * np.exp(2.0 * (log_p - x.max(axis=-1)[:, None]))
+        c = profile.albedo(x, max_radius) if albedos is None else albedos[block]
+        target = log_p - (np.log(c) - 2.0 * np.log(alphas[block]))[:, None]           # ln(C / alpha^2) apart
+        upper_w = weight * w
+        lower = weight * (1.0 - w)
+        diag[block, :-1] += np.einsum("jbq,jbq->bq", lower, 1.0 - w)
+        diag[block, 1:] += np.einsum("jbq,jbq->bq", upper_w, w)
+        rhs[block, :-1] += np.einsum("jbq,jbq->bq", lower, target)
+        rhs[block, 1:] += np.einsum("jbq,jbq->bq", upper_w, target)
+        upper[block] = np.einsum("jbq,jbq->bq", lower, w)
+    return _solve_shapes(priors, diag, upper, rhs).reshape(phat.shape[:-1] + (m + 1,))
 
 
 def project_shapes_on_radii(phat: np.ndarray, alpha: np.ndarray, max_radius: float, sampled: np.ndarray,
@@ -801,30 +865,47 @@ def _solve_shapes(sampled: np.ndarray, diag: np.ndarray, upper: np.ndarray, rhs:
     rhs[..., -1] += pin * prior[..., -1]
     # Keep the energy: the linearised constraint g . (z - z0) = 1 - I(z0) on the shape integral I, by a
     # Lagrange multiplier (two tridiagonal solves), so the stored profile integrates to the fitted albedo.
-    z0 = _thomas(upper, diag, rhs)
-    base = profile.shape_integral(np.exp(z0))
-    grad = profile.shape_integral_gradient(np.exp(z0))
-    v = _thomas(upper, diag, grad)
+    factor = _thomas_factor(upper, diag)
+    z0 = _thomas_solve(factor, rhs)
+    shape = np.exp(z0)
+    base = profile.shape_integral(shape)
+    grad = profile.shape_integral_gradient(shape)
+    v = _thomas_solve(factor, grad)
     lam = (1.0 - base) / np.maximum((grad * v).sum(-1), 1e-300)
     return np.exp(z0 + lam[..., None] * v)
 
 
-def _thomas(upper: np.ndarray, diag: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """Solve symmetric tridiagonal systems (last axis) with super-diagonal ``upper``, batched."""
-    n1 = diag.shape[-1]
-    c, d = np.zeros_like(diag), np.zeros_like(diag)
-    c[..., 0] = upper[..., 0] / diag[..., 0] if n1 > 1 else 0.0
-    d[..., 0] = rhs[..., 0] / diag[..., 0]
+def _thomas_factor(upper: np.ndarray, diag: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The Thomas algorithm's elimination of tridiagonal systems (last axis), for :func:`_thomas_solve`.
+
+    Knot-major (``(n + 1, ...)`` copies), so that each step of the recurrences reads one contiguous row of
+    all the systems; the same operations in the same order as along the last axis, where every read strides.
+    """
+    upper, diag = (np.ascontiguousarray(np.moveaxis(a, -1, 0)) for a in (upper, diag))
+    n1 = len(diag)
+    c, denom = np.zeros_like(diag), diag.copy()
+    c[0] = upper[0] / diag[0] if n1 > 1 else 0.0
     for q in range(1, n1):
-        denom = diag[..., q] - upper[..., q - 1] * c[..., q - 1]
+        denom[q] = diag[q] - upper[q - 1] * c[q - 1]
         if q < n1 - 1:
-            c[..., q] = upper[..., q] / denom
-        d[..., q] = (rhs[..., q] - upper[..., q - 1] * d[..., q - 1]) / denom
-    x = np.zeros_like(diag)
-    x[..., -1] = d[..., -1]
+            c[q] = upper[q] / denom[q]
+    return upper, c, denom
+
+
+def _thomas_solve(factor: tuple[np.ndarray, np.ndarray, np.ndarray], rhs: np.ndarray) -> np.ndarray:
+    """Solutions ``(..., n + 1)`` of the systems :func:`_thomas_factor` eliminated, for right-hand sides ``rhs``."""
+    upper, c, denom = factor
+    rhs = np.ascontiguousarray(np.moveaxis(rhs, -1, 0))
+    n1 = len(denom)
+    d = np.zeros_like(denom)
+    d[0] = rhs[0] / denom[0]
+    for q in range(1, n1):
+        d[q] = (rhs[q] - upper[q - 1] * d[q - 1]) / denom[q]
+    x = np.zeros_like(denom)
+    x[-1] = d[-1]
     for q in range(n1 - 2, -1, -1):
-        x[..., q] = d[..., q] - c[..., q] * x[..., q + 1]
-    return x
+        x[q] = d[q] - c[q] * x[q + 1]
+    return np.ascontiguousarray(np.moveaxis(x, 0, -1))
 
 
 def monotone_log_profiles(phat: np.ndarray) -> np.ndarray:
@@ -835,7 +916,7 @@ def monotone_log_profiles(phat: np.ndarray) -> np.ndarray:
     lost or saturated self pixel) is lifted to the next knot, then a running minimum runs outward,
     so albedo, range and shape all describe the same decaying profile.
     """
-    mono = np.array(phat, dtype=np.float64, copy=True)
+    mono = np.array(phat, dtype=np.float64, order="C")  # a copy, in the knots' order for what follows
     mono[..., 0] = np.maximum(mono[..., 0], mono[..., 1])
     return np.minimum.accumulate(mono, axis=-1)
 

@@ -21,6 +21,8 @@ profile distance carry no quadrature error; the only approximation in a round tr
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 #: Relative threshold that defines the scattering range: ``P(alpha) = RANGE_EPS * max P``.
@@ -51,14 +53,15 @@ def _interp_last_axis(values: np.ndarray, t: np.ndarray) -> np.ndarray:
     values = np.asarray(values, dtype=np.float64)
     n = values.shape[-1] - 1
     t = np.asarray(t, dtype=np.float64)
-    k = np.clip(np.floor(t), 0, n - 1).astype(np.int64)
+    k = np.clip(np.floor(t), 0, n - 1).astype(np.intp)
     w = t - k
-    shape = np.broadcast_shapes(values.shape[:-1], t.shape)
-    v = np.broadcast_to(values, shape + values.shape[-1:])
-    k = np.broadcast_to(k, shape)[..., None]
-    lo = np.take_along_axis(v, k, axis=-1)[..., 0]
-    hi = np.take_along_axis(v, k + 1, axis=-1)[..., 0]
-    return (1.0 - np.broadcast_to(w, shape)) * lo + np.broadcast_to(w, shape) * hi
+    # Both ends by one flat take each (a row's offset plus its segment), not take_along_axis over the values
+    # broadcast to every position: the same elements, read without an index array per axis.
+    lead = values.shape[:-1]
+    index = (np.arange(math.prod(lead), dtype=np.intp) * (n + 1)).reshape(lead) + k
+    flat = np.ascontiguousarray(values).reshape(-1)
+    lo, hi = np.take(flat, index), np.take(flat, index + 1)
+    return (1.0 - w) * lo + w * hi
 
 
 def eval_log_profile(phat: np.ndarray, r: np.ndarray, max_radius: float) -> np.ndarray:
@@ -122,9 +125,50 @@ def segment_moments(log_values: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 def albedo(phat: np.ndarray, max_radius: float) -> np.ndarray:
-    """Albedo ``C = 2 pi int_0^rs P(r) r dr`` of log profiles (docs/design.md section 3, 2 pi convention)."""
-    n = np.shape(phat)[-1] - 1
-    return 2.0 * np.pi * segment_moments(phat, knots(max_radius, n)).sum(axis=-1)
+    """Albedo ``C = 2 pi int_0^rs P(r) r dr`` of log profiles (docs/design.md section 3, 2 pi convention).
+
+    :func:`segment_moments` on the uniform radial knots, in blocks of :data:`SHAPE_BLOCK` profiles
+    (:func:`_knot_moments_block`): one ``exp`` per knot and one ``expm1`` per segment, in cache.
+    """
+    phat = np.asarray(phat, dtype=np.float64)
+    n = phat.shape[-1] - 1
+    rows = phat.reshape(-1, n + 1)
+    total = np.empty(len(rows))
+    for start in range(0, len(rows), SHAPE_BLOCK):
+        total[start:start + SHAPE_BLOCK] = _knot_moments_block(rows[start:start + SHAPE_BLOCK], max_radius / n).sum(-1)
+    return (2.0 * np.pi * total).reshape(phat.shape[:-1])[()]
+
+
+def _knot_moments_block(f: np.ndarray, h: float) -> np.ndarray:
+    """:func:`segment_moments` ``(B, n)`` of log profiles ``(B, n + 1)`` on the knots ``k h``.
+
+    With ``x0 = k h`` and ``L = h`` a segment's moment is ``e^a h^2 (k E1(s) + E2(s))``, ``s = b - a``,
+    ``E1 = (e^s - 1) / s`` and ``E2 = (e^s (s - 1) + 1) / s^2 = ((e^s - 1)(s - 1) + s) / s^2``: both from one
+    ``expm1``, E2's numerator cancelling to ``O(eps / s)`` relative (``O(eps / s^2)`` as ``e^s (s - 1) + 1``);
+    their series where ``|s| < 1e-3``. A segment whose ``s`` is not finite (a zero profile's ``-inf``
+    knots) is taken as flat, as :func:`segment_moments` takes it.
+    """
+    a = f[:, :-1]
+    with np.errstate(invalid="ignore"):
+        s = f[:, 1:] - a
+    s = np.where(np.isfinite(s), s, 0.0)
+    small = np.abs(s) < 1e-3
+    safe = np.where(small, 1.0, s)
+    excess = np.expm1(safe)
+    with np.errstate(over="ignore", invalid="ignore"):
+        e1 = excess / safe
+        e2 = excess * (safe - 1.0)
+        e2 += safe
+        e2 /= safe * safe
+    if np.any(small):
+        x = s[small]
+        e1[small] = 1.0 + x / 2.0 + x * x / 6.0 + x**3 / 24.0
+        e2[small] = 0.5 + x / 3.0 + x * x / 8.0 + x**3 / 30.0
+    e1 *= np.arange(f.shape[-1] - 1, dtype=np.float64)
+    e1 += e2
+    e1 *= np.exp(a)
+    e1 *= h * h
+    return e1
 
 
 def scattering_range(phat: np.ndarray, max_radius: float, eps: float = RANGE_EPS) -> np.ndarray:
@@ -234,31 +278,51 @@ def _shape_moments_block(s: np.ndarray) -> np.ndarray:
     return moments
 
 
-def _moment2_factor(x: np.ndarray) -> np.ndarray:
-    """``int_0^1 e^(x t) t^2 dt = (e^x (x^2 - 2 x + 2) - 2) / x^3``, stable at ``x -> 0``."""
-    x = np.asarray(x, dtype=np.float64)
-    small = np.abs(x) < 1e-2
-    xs = np.where(small, 1.0, x)
-    out = np.asarray((np.exp(xs) * (xs * (xs - 2.0) + 2.0) - 2.0) / (xs * xs * xs))
-    if np.any(small):
-        xs = x[small]
-        out[small] = 1.0 / 3.0 + xs / 4.0 + xs * xs / 10.0 + xs**3 / 36.0 + xs**4 / 168.0
-    return out
-
-
 def shape_integral_gradient(shape: np.ndarray) -> np.ndarray:
     """``d/d ln S_q`` of :func:`shape_integral`, ``(..., n + 1)``: ``2 pi int phi_q(u) S(u) u du`` for the hat
-    ``phi_q`` of knot ``q``, in closed form per segment (section 2.2's moments with one more power of t)."""
-    log_s = np.log(np.asarray(shape, dtype=np.float64))
-    n = log_s.shape[-1] - 1
+    ``phi_q`` of knot ``q``, in closed form per segment (section 2.2's moments with one more power of t).
+
+    Per segment ``[u0, u0 + h]`` with ``S`` from ``S_k`` by slope ``s``: ``int S u = S_k h (u0 E1 + h E2)``
+    and its right hat's share ``S_k h (u0 E2 + h E3)``, ``Em(s) = int_0^1 e^(s t) t^(m-1) dt``, all three
+    from one ``expm1`` (``(e^s - 1)(s^2 - 2s + 2) + s^2 - 2s = s^3 E3``, cancelling to ``O(eps / s^2)``
+    relative) and their series where ``|s| < 1e-2``; in blocks of :data:`SHAPE_BLOCK` shapes.
+    """
+    shape = np.asarray(shape, dtype=np.float64)
+    rows = shape.reshape(-1, shape.shape[-1])
+    grad = np.empty(rows.shape)
+    for start in range(0, len(rows), SHAPE_BLOCK):
+        grad[start:start + SHAPE_BLOCK] = _gradient_block(rows[start:start + SHAPE_BLOCK])
+    return grad.reshape(shape.shape)
+
+
+def _gradient_block(s: np.ndarray) -> np.ndarray:
+    """:func:`shape_integral_gradient` of shapes ``(B, n + 1)``."""
+    n = s.shape[-1] - 1
     h = 1.0 / n
-    a, slope = log_s[..., :-1], np.diff(log_s, axis=-1)
+    with np.errstate(divide="ignore"):
+        log_s = np.log(s)
+    with np.errstate(invalid="ignore"):
+        slope = np.diff(log_s, axis=-1)
+    small = np.abs(slope) < 1e-2
+    x = np.where(small, 1.0, slope)
+    excess = np.expm1(x)
+    with np.errstate(over="ignore", invalid="ignore"):
+        e1 = excess / x
+        x2 = x * x
+        e2 = (excess * (x - 1.0) + x) / x2
+        e3 = (excess * (x2 - 2.0 * x + 2.0) + x2 - 2.0 * x) / (x2 * x)
+    if np.any(small):
+        t = slope[small]
+        e1[small] = 1.0 + t / 2.0 + t * t / 6.0 + t**3 / 24.0 + t**4 / 120.0
+        e2[small] = 0.5 + t / 3.0 + t * t / 8.0 + t**3 / 30.0 + t**4 / 144.0
+        e3[small] = 1.0 / 3.0 + t / 4.0 + t * t / 10.0 + t**3 / 36.0 + t**4 / 168.0
     u0 = np.arange(n) * h
-    whole = np.exp(a) * h * (u0 * _expm1_over_x(slope) + h * _moment1_factor(slope))       # int S u over the segment
-    upper = np.exp(a) * h * (u0 * _moment1_factor(slope) + h * _moment2_factor(slope))     # ... times t, the right hat
-    grad = np.zeros(log_s.shape)
-    grad[..., :-1] += whole - upper
-    grad[..., 1:] += upper
+    scale = np.exp(log_s[:, :-1]) * h          # S_k h (0 for a zero knot, as exp(-inf))
+    whole = scale * (u0 * e1 + h * e2)        # int S u over the segment
+    upper = scale * (u0 * e2 + h * e3)        # ... times t, the right hat
+    grad = np.zeros(s.shape)
+    grad[:, :-1] += whole - upper
+    grad[:, 1:] += upper
     return 2.0 * np.pi * grad
 
 

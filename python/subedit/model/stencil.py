@@ -79,6 +79,18 @@ def pixel_quadrature(offsets: np.ndarray, pixel_pitch_mm: float, nodes: int = PI
     linear within each bin; the beam's own pixel is one of the entries like any other.
     """
     d = np.asarray(offsets, dtype=np.float64).reshape(-1, 2)
+    # A pixel's distances depend on |dx| and |dy| alone, in either order: the sub-sample grid is symmetric (in
+    # binary exactly for the default 32; to rounding otherwise), so each class of the stencil's eightfold
+    # symmetry is tabulated once, its bins' sums in another order (equal to float64 rounding).
+    folded = np.sort(np.abs(d), axis=1)
+    classes, inverse = np.unique(folded, axis=0, return_inverse=True)
+    radii, weights = _pixel_bins(classes, pixel_pitch_mm, nodes, subsamples)
+    inverse = inverse.reshape(-1)
+    return radii[inverse], weights[inverse]
+
+
+def _pixel_bins(d: np.ndarray, pixel_pitch_mm: float, nodes: int, subsamples: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`pixel_quadrature` of the offsets ``d`` ``(K, 2)``, each tabulated on its own sub-samples."""
     t = (np.arange(subsamples) + 0.5) / subsamples - 0.5
     sx, sy = (a.ravel() for a in np.meshgrid(t, t))
     r = np.hypot(d[:, :1] + sx, d[:, 1:] + sy) * pixel_pitch_mm                      # (K, S^2)
