@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from subedit import capture, fit
 from subedit.fit import fitting, solver
-from subedit.model import analytic
+from subedit.model import analytic, profile, stencil
 
 
 @pytest.fixture(scope="module")
@@ -30,6 +30,33 @@ def reference_targets(tensor) -> np.ndarray:
 
 def reference_floor_fraction(rd, observed, floor) -> float:
     return float((observed & (rd <= floor * (1 + 1e-6))).sum() / max(observed.sum(), 1))
+
+
+# The host work around the solver (issue 16, item 1; docs/design.md section 2.10): the blocked and
+# tabulated paths against the formulas they replaced.
+
+def reference_pair_noise(rd, observed, floor) -> fitting.PairNoise:
+    """The per-channel loops of curvature_weight and the float64 comparison of the floor fraction."""
+    total = 0.0
+    for c in range(3):
+        f, v = np.float32(floor[c]), rd[..., c]
+        total += float(np.sum(v * (v / (f * (v + f))), dtype=np.float64))
+    at = int((observed & (rd <= floor * (1 + 1e-6))).sum())
+    return fitting.PairNoise(observed=int(observed.sum()), at_floor=at, shot_weight=total)
+
+
+def reference_albedo(x, points, max_radius) -> np.ndarray:
+    """The outer steps' albedo check by the general segment_moments formula, profile by profile's last axis."""
+    mono = np.array(x[points].transpose(0, 2, 1), dtype=np.float64)
+    mono[..., 0] = np.maximum(mono[..., 0], mono[..., 1])
+    mono = np.minimum.accumulate(mono, axis=-1)
+    return 2.0 * np.pi * profile.segment_moments(mono, profile.knots(max_radius, mono.shape[-1] - 1)).sum(-1)
+
+
+def reference_pixel_quadrature(offsets, pixel_pitch, nodes=stencil.PIXEL_NODES) -> tuple[np.ndarray, np.ndarray]:
+    """Every pixel tabulated on its own sub-samples, without the symmetry classes."""
+    return stencil._pixel_bins(np.asarray(offsets, np.float64).reshape(-1, 2), pixel_pitch, nodes,
+                               stencil.PIXEL_SUBSAMPLES)
 
 
 def test_preparation_equals_the_reference_formulas(tensor):
@@ -64,12 +91,15 @@ def test_device_support_counts_equal_the_host_loop(tensor):
 def test_the_fast_fit_gives_the_reference_material(tensor, monkeypatch):
     """The whole fit, with every replaced helper swapped back for its reference formula, stores the same
     material: the same float32 operations in the same order, so equal to float32 rounding (in practice
-    bit for bit; 1e-6 relative allows a reordered sum)."""
+    bit for bit; 1e-6 relative allows a reordered sum). The albedo check's and the pixel table's inputs
+    differ by float64 rounding (1e-9 relative at most), far below any stopping tolerance."""
     options = fit.FitOptions(segments=8, outer_iters=3)
     fast = fit.fit_tensor(tensor, options)
     with monkeypatch.context() as patch:
         patch.setattr(fitting, "log_targets", reference_targets)
-        patch.setattr(fitting, "at_floor_fraction", reference_floor_fraction)
+        patch.setattr(fitting, "pair_noise", reference_pair_noise)
+        patch.setattr(fitting, "_albedo", reference_albedo)
+        patch.setattr(fitting, "pixel_quadrature", reference_pixel_quadrature)
         patch.setattr(solver.ForwardModel, "point_support",
                       lambda self, mask=None: fitting.pair_support(tensor, tensor.observed()))
         slow = fit.fit_tensor(tensor, options)
@@ -78,6 +108,7 @@ def test_the_fast_fit_gives_the_reference_material(tensor, monkeypatch):
         np.testing.assert_allclose(getattr(fast.material, name), getattr(slow.material, name), rtol=1e-6, atol=0)
     np.testing.assert_allclose(fast.error_map, slow.error_map, rtol=1e-6, atol=1e-9)
     assert fast.floor_fraction == slow.floor_fraction and fast.filled == slow.filled
+    np.testing.assert_allclose(fast.outer_changes, slow.outer_changes, rtol=1e-6)
     assert fast.noise_floor == slow.noise_floor
 
 
@@ -168,3 +199,70 @@ def test_cuda_kernels_fit_the_same_material_on_the_cpu(tensor, monkeypatch):
     for name in ("albedo", "range"):
         np.testing.assert_allclose(getattr(pairs.material, name), getattr(one_pass.material, name), rtol=1e-3)
     np.testing.assert_allclose(pairs.error, one_pass.error, rtol=1e-3)
+
+
+def test_noise_sums_equal_the_reference_formulas(tensor):
+    """One blocked pass gives the counts exactly and the shot-noise weight sum to float64 rounding of
+    the same float32 terms summed in another order (at most n eps relative for n positive terms)."""
+    observed = tensor.observed()
+    rd = np.where(observed, tensor.rd, np.float32(0.0))
+    floor = fitting.noise_floor(tensor)
+    fast, slow = fitting.pair_noise(rd, observed, floor), reference_pair_noise(rd, observed, floor)
+    assert (fast.observed, fast.at_floor) == (slow.observed, slow.at_floor) and 0 < fast.at_floor < fast.observed
+    assert fast.shot_weight == pytest.approx(slow.shot_weight, rel=rd.size * np.finfo(np.float64).eps)
+    assert fitting.curvature_weight(rd, observed, floor, 0.5, 1.0) == pytest.approx(
+        slow.curvature_weight(0.5, 1.0), rel=rd.size * np.finfo(np.float64).eps)
+    assert fitting.at_floor_fraction(rd, observed, floor) == slow.floor_fraction
+    assert fitting.curvature_weight(rd, observed, floor, 0.5, None) == 0.0
+
+
+def test_pixel_quadrature_by_symmetry_equals_each_pixels_own():
+    """Tabulated once per class of the stencil's eightfold symmetry, every pixel's rule is the one its own
+    sub-samples give: the same masses, radii to float64 rounding of reordered bin sums (<= 1024 terms);
+    the pixel-area nodes of the near pixels alone equal the full table's."""
+    offsets = stencil.stencil_offsets(2.0, 0.3)
+    for nodes, subsamples in ((16, 32), (4, 7)):
+        radii, weights = stencil.pixel_quadrature(offsets, 0.3, nodes, subsamples)
+        own_r, own_w = stencil._pixel_bins(offsets.astype(np.float64), 0.3, nodes, subsamples)  # one by one
+        np.testing.assert_array_equal(weights, own_w)
+        np.testing.assert_allclose(radii, own_r, rtol=1e-13, atol=0)
+    tensor = stencil.StencilTensor(width=1, height=1, pixel_pitch_mm=0.3, max_radius_mm=2.0, offsets=offsets,
+                                   radii_mm=stencil.stencil_radii(offsets, 2.0, 0.3),
+                                   rd=np.zeros((1, len(offsets), 3), np.float32),
+                                   valid=np.zeros((1, len(offsets), 3), bool), captured=np.ones(1, bool),
+                                   invalid_counts={})
+    node_r, node_w = fitting.pixel_nodes(tensor, "pixel")
+    full_r, full_w = stencil.pixel_quadrature(offsets, 0.3)
+    near = tensor.radii_mm <= fitting.NEAR_PIXELS * 0.3 * (1 + 1e-9)
+    np.testing.assert_array_equal(node_r[near], np.minimum(full_r[near], 2.0))
+    np.testing.assert_array_equal(node_w[near], full_w[near])
+    np.testing.assert_array_equal(node_r[~near], np.repeat(tensor.radii_mm[~near, None], stencil.PIXEL_NODES, 1))
+    np.testing.assert_array_equal(node_w[~near], np.eye(1, stencil.PIXEL_NODES).repeat((~near).sum(), 0))
+
+
+def test_tridiagonal_solves_equal_a_dense_solve():
+    """The knot-major Thomas elimination, shared by two right-hand sides, solves each diagonally dominant
+    system as a dense solve does (condition number below 3: 1e-13 relative)."""
+    rng = np.random.default_rng(7)
+    upper = rng.uniform(-1.0, 1.0, size=(5, 11))
+    diag = 2.5 + rng.uniform(0.0, 1.0, size=(5, 12))
+    factor = fitting._thomas_factor(upper, diag)
+    for rhs in (rng.normal(size=(5, 12)), rng.normal(size=(5, 12))):
+        x = fitting._thomas_solve(factor, rhs)
+        for i in range(5):
+            dense = np.diag(diag[i]) + np.diag(upper[i], 1) + np.diag(upper[i], -1)
+            np.testing.assert_allclose(x[i], np.linalg.solve(dense, rhs[i]), rtol=1e-13, atol=1e-13)
+
+
+def test_window_start_without_gaps_is_the_log_mean():
+    """Where every knot has observations the start is ln(total / count) per knot, as the gap-filling path gives."""
+    rng = np.random.default_rng(3)
+    count = rng.integers(1, 9, size=(4, 6, 3)).astype(np.float32)
+    total = (rng.uniform(0.0, 2.0, size=count.shape) * (rng.uniform(size=count.shape) > 0.2)).astype(np.float32)
+    floor = np.array([0.1, 0.2, 0.3])
+    x = fitting.window_start(total, count, floor)
+    mean = np.where(total > 0, total.astype(np.float64) / count, 0.5 * floor / count)
+    np.testing.assert_array_equal(x, np.log(mean).astype(np.float32))
+    gap = count.copy()
+    gap[0, 2] = 0.0
+    np.testing.assert_array_equal(fitting.window_start(total, gap, floor)[1:], x[1:])

@@ -261,3 +261,56 @@ def test_shape_integral_gradient_matches_central_differences():
     integral = lambda z: profile.shape_integral(np.exp(z))  # noqa: E731
     central = np.stack([(integral(log_s + eye[q]) - integral(log_s - eye[q])) / 2e-6 for q in range(9)], axis=-1)
     assert np.allclose(gradient, central, rtol=1e-6, atol=1e-9)
+
+
+def test_albedo_blocks_equal_the_segment_moments_formula():
+    """albedo's blocked path (one expm1 per segment, docs/design.md section 2.10) against the general
+    segment_moments sum, over slopes on both sides of the series' switch at |s| = 1e-3, flat segments and a
+    zero profile's -inf tail: within 1e-9 relative, the bound of the general formula's own cancellation
+    (``e^s (s - 1) + 1`` loses eps / s^2 = 2e-10 at s = 1e-3). A knot-major array (axis 0) gives the same."""
+    rng = np.random.default_rng(11)
+    steps = rng.choice([0.0, 1e-7, -5e-4, 9e-4, -1.1e-3, -0.3, 0.4, -3.0], size=(3000, 24))
+    phat = np.concatenate([np.zeros((3000, 1)), np.cumsum(steps, axis=-1)], axis=-1) + rng.uniform(-5, 2, (3000, 1))
+    phat[0, 10:] = -np.inf
+    phat[1] = -np.inf
+    with np.errstate(invalid="ignore"):  # -inf - -inf in the general formula's slopes
+        expected = 2.0 * np.pi * profile.segment_moments(phat, profile.knots(4.0, 24)).sum(-1)
+    got = profile.albedo(phat, 4.0)
+    np.testing.assert_allclose(got, expected, rtol=1e-9, atol=0)
+    assert got[1] == 0.0 and np.isfinite(got).all()
+    np.testing.assert_array_equal(profile.albedo(np.ascontiguousarray(phat.T), 4.0, axis=0), got)
+    assert isinstance(profile.albedo(phat[5], 4.0), np.floating)
+
+
+def test_interpolation_takes_the_knots_take_along_axis_takes():
+    """The flat takes of _interp_last_axis read the very elements a take_along_axis over the broadcast values
+    reads (bit for bit), for leading axes that broadcast either way."""
+    rng = np.random.default_rng(12)
+    values = rng.normal(size=(4, 1, 3, 1, 9))
+    t = rng.uniform(-1.0, 9.5, size=(1, 5, 3, 7))
+    shape = np.broadcast_shapes(values.shape[:-1], t.shape)
+    k = np.clip(np.floor(t), 0, 7).astype(np.int64)
+    v = np.broadcast_to(values, shape + (9,))
+    lo = np.take_along_axis(v, np.broadcast_to(k, shape)[..., None], axis=-1)[..., 0]
+    hi = np.take_along_axis(v, np.broadcast_to(k + 1, shape)[..., None], axis=-1)[..., 0]
+    expected = (1.0 - (t - k)) * lo + (t - k) * hi
+    np.testing.assert_array_equal(profile._interp_last_axis(values, t), expected)
+
+
+def test_shape_integral_gradient_matches_quadrature():
+    """The gradient's closed forms from one expm1 against adaptive quadrature of the hat times S u (1e-13
+    relative) on slopes around the series' switch at |s| = 1e-2, where ``s^3 E3`` cancels most (6 eps / s^2
+    = 1.3e-11): within 1e-10 relative."""
+    n = 6
+    log_s = np.array([0.0, -1e-2, -2.05e-2, -3.0e-2, -0.5, -0.5 - 2e-6, -2.5])
+    shape = np.exp(log_s)
+    gradient = profile.shape_integral_gradient(shape)
+
+    def hat_moment(q: int, a: float, b: float) -> float:
+        integrand = lambda u: max(0.0, 1.0 - abs(u * n - q)) * float(np.exp(np.interp(u, profile.shape_knots(n),  # noqa: E731
+                                                                                             log_s))) * u
+        return quad(integrand, a, b, epsabs=0.0, epsrel=1e-13)[0]
+
+    for q in range(n + 1):
+        parts = [(a, b) for a, b in (((q - 1) / n, q / n), (q / n, (q + 1) / n)) if 0 <= a and b <= 1]
+        assert gradient[q] == pytest.approx(2.0 * np.pi * sum(hat_moment(q, a, b) for a, b in parts), rel=1e-10)

@@ -476,6 +476,8 @@ def window_start(total: np.ndarray, count: np.ndarray, floor: np.ndarray) -> np.
     seen = count > 0
     mean = np.where(total > 0, total / np.where(seen, count, 1.0), 0.5 * floor / np.maximum(count, 1.0))
     x = np.where(seen, np.log(np.maximum(mean, 1e-300)), 0.0)
+    if seen.all():  # the usual case: no knot to copy from another
+        return x.astype(np.float32)
     n1 = x.shape[1]
     q = np.arange(n1)[None, :, None]
     inner = np.maximum.accumulate(np.where(seen, q, -1), axis=1)               # last seen knot at or inside q
@@ -676,8 +678,10 @@ def inexact_steps(tol: float) -> tuple[float, Callable[[solver.SolveResult], flo
 
 def _albedo(x: np.ndarray, points: np.ndarray, max_radius: float) -> np.ndarray:
     """Albedos ``(p, 3)`` at the ``points`` mask of the knots ``x`` ``(m, n + 1, 3)`` made monotone, as they are
-    stored (:func:`monotone_log_profiles`): a rising knot in a tail that no data reaches moves no stored albedo."""
-    return profile.albedo(monotone_log_profiles(x[points].transpose(0, 2, 1)), max_radius)
+    stored (:func:`monotone_log_profiles`): a rising knot in a tail that no data reaches moves no stored albedo.
+    Knot-major throughout (the outer steps' check runs it once a step)."""
+    knots = monotone_log_profiles(np.moveaxis(x[points], 1, 0), axis=0)  # (n + 1, p, 3)
+    return profile.albedo(knots, max_radius, axis=0)
 
 
 def _device(x: np.ndarray, system: solver.NormalSystem):
@@ -908,17 +912,19 @@ def _thomas_solve(factor: tuple[np.ndarray, np.ndarray, np.ndarray], rhs: np.nda
     return np.ascontiguousarray(np.moveaxis(x, 0, -1))
 
 
-def monotone_log_profiles(phat: np.ndarray) -> np.ndarray:
-    """Fitted log profiles made non-increasing in r before re-parameterising.
+def monotone_log_profiles(phat: np.ndarray, axis: int = -1) -> np.ndarray:
+    """Fitted log profiles made non-increasing in r before re-parameterising (knots along ``axis``).
 
     Noise can leave a spike or a dip along r; taking the albedo from the raw profile and then
     flattening only the shape would move the spike's energy into the core. A dip at r = 0 (a
     lost or saturated self pixel) is lifted to the next knot, then a running minimum runs outward,
-    so albedo, range and shape all describe the same decaying profile.
+    so albedo, range and shape all describe the same decaying profile. The result is a float64
+    copy in C order (with ``axis=0``, knot-major, the running minimum is one of consecutive rows).
     """
-    mono = np.array(phat, dtype=np.float64, order="C")  # a copy, in the knots' order for what follows
-    mono[..., 0] = np.maximum(mono[..., 0], mono[..., 1])
-    return np.minimum.accumulate(mono, axis=-1)
+    mono = np.array(phat, dtype=np.float64, order="C")
+    knots = np.moveaxis(mono, axis, 0)
+    knots[0] = np.maximum(knots[0], knots[1])
+    return np.minimum.accumulate(mono, axis=axis)
 
 
 def fit_errors(system: solver.NormalSystem, phat: np.ndarray, valid: np.ndarray

@@ -124,34 +124,37 @@ def segment_moments(log_values: np.ndarray, x: np.ndarray) -> np.ndarray:
     return np.exp(a) * length * (x0 * _expm1_over_x(s) + length * _moment1_factor(s))
 
 
-def albedo(phat: np.ndarray, max_radius: float) -> np.ndarray:
+def albedo(phat: np.ndarray, max_radius: float, axis: int = -1) -> np.ndarray:
     """Albedo ``C = 2 pi int_0^rs P(r) r dr`` of log profiles (docs/design.md section 3, 2 pi convention).
 
-    :func:`segment_moments` on the uniform radial knots, in blocks of :data:`SHAPE_BLOCK` profiles
-    (:func:`_knot_moments_block`): one ``exp`` per knot and one ``expm1`` per segment, in cache.
+    ``axis`` holds the ``n + 1`` knots (default the last). :func:`segment_moments` on the uniform radial
+    knots, summed by :func:`_knot_moments` in blocks of :data:`SHAPE_BLOCK` profiles, knot-major: a
+    profile set already knot-major (``axis=0``, contiguous) is read in place.
     """
-    phat = np.asarray(phat, dtype=np.float64)
-    n = phat.shape[-1] - 1
-    rows = phat.reshape(-1, n + 1)
-    total = np.empty(len(rows))
-    for start in range(0, len(rows), SHAPE_BLOCK):
-        total[start:start + SHAPE_BLOCK] = _knot_moments_block(rows[start:start + SHAPE_BLOCK], max_radius / n).sum(-1)
-    return (2.0 * np.pi * total).reshape(phat.shape[:-1])[()]
+    phat = np.moveaxis(np.asarray(phat, dtype=np.float64), axis, 0)
+    n = phat.shape[0] - 1
+    columns = phat.reshape(n + 1, -1)
+    total = np.empty(columns.shape[1])
+    for start in range(0, len(total), SHAPE_BLOCK):
+        block = np.ascontiguousarray(columns[:, start:start + SHAPE_BLOCK])
+        total[start:start + SHAPE_BLOCK] = _knot_moments(block, max_radius / n)
+    return (2.0 * np.pi * total).reshape(phat.shape[1:])[()]
 
 
-def _knot_moments_block(f: np.ndarray, h: float) -> np.ndarray:
-    """:func:`segment_moments` ``(B, n)`` of log profiles ``(B, n + 1)`` on the knots ``k h``.
+def _knot_moments(f: np.ndarray, h: float) -> np.ndarray:
+    """``int_0^rs e^f(r) r dr`` of knot-major log profiles ``(n + 1, B)`` on the knots ``k h``: ``(B,)``.
 
-    With ``x0 = k h`` and ``L = h`` a segment's moment is ``e^a h^2 (k E1(s) + E2(s))``, ``s = b - a``,
-    ``E1 = (e^s - 1) / s`` and ``E2 = (e^s (s - 1) + 1) / s^2 = ((e^s - 1)(s - 1) + s) / s^2``: both from one
-    ``expm1``, E2's numerator cancelling to ``O(eps / s)`` relative (``O(eps / s^2)`` as ``e^s (s - 1) + 1``);
-    their series where ``|s| < 1e-3``. A segment whose ``s`` is not finite (a zero profile's ``-inf``
-    knots) is taken as flat, as :func:`segment_moments` takes it.
+    With ``x0 = k h`` and ``L = h`` a segment's moment (:func:`segment_moments`) is ``e^a h^2 (k E1(s) +
+    E2(s))``, ``s = b - a``, ``E1 = (e^s - 1) / s`` and ``E2 = (e^s (s - 1) + 1) / s^2 = ((e^s - 1)(s - 1) + s)
+    / s^2``: both from one ``expm1``, E2's numerator cancelling to ``O(eps / s)`` relative (``O(eps / s^2)``
+    as ``e^s (s - 1) + 1``); their series where ``|s| < 1e-3``. A segment whose ``s`` is not finite (a zero
+    profile's ``-inf`` knots) is taken as flat, as :func:`segment_moments` takes it.
     """
-    a = f[:, :-1]
-    with np.errstate(invalid="ignore"):
-        s = f[:, 1:] - a
-    s = np.where(np.isfinite(s), s, 0.0)
+    a = f[:-1]
+    with np.errstate(invalid="ignore", over="ignore"):
+        s = f[1:] - a
+        if not np.isfinite(s.sum()):  # rare: one sum tells, where a mask costs two passes
+            s = np.where(np.isfinite(s), s, 0.0)
     small = np.abs(s) < 1e-3
     safe = np.where(small, 1.0, s)
     excess = np.expm1(safe)
@@ -160,15 +163,15 @@ def _knot_moments_block(f: np.ndarray, h: float) -> np.ndarray:
         e2 = excess * (safe - 1.0)
         e2 += safe
         e2 /= safe * safe
-    if np.any(small):
-        x = s[small]
-        e1[small] = 1.0 + x / 2.0 + x * x / 6.0 + x**3 / 24.0
-        e2[small] = 0.5 + x / 3.0 + x * x / 8.0 + x**3 / 30.0
-    e1 *= np.arange(f.shape[-1] - 1, dtype=np.float64)
+    index = np.flatnonzero(small)
+    if len(index):
+        x = np.take(s, index)
+        np.put(e1, index, 1.0 + x / 2.0 + x * x / 6.0 + x**3 / 24.0)
+        np.put(e2, index, 0.5 + x / 3.0 + x * x / 8.0 + x**3 / 30.0)
+    e1 *= np.arange(len(a), dtype=np.float64)[:, None]
     e1 += e2
     e1 *= np.exp(a)
-    e1 *= h * h
-    return e1
+    return e1.sum(axis=0) * (h * h)
 
 
 def scattering_range(phat: np.ndarray, max_radius: float, eps: float = RANGE_EPS) -> np.ndarray:
