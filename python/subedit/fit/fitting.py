@@ -924,7 +924,11 @@ def monotone_log_profiles(phat: np.ndarray, axis: int = -1) -> np.ndarray:
     mono = np.array(phat, dtype=np.float64, order="C")
     knots = np.moveaxis(mono, axis, 0)
     knots[0] = np.maximum(knots[0], knots[1])
-    return np.minimum.accumulate(mono, axis=axis)
+    if axis % mono.ndim == mono.ndim - 1:
+        return np.minimum.accumulate(mono, axis=-1)
+    for q in range(1, len(knots)):  # row by row: ufunc.accumulate would stride along the outer axis
+        np.minimum(knots[q], knots[q - 1], out=knots[q])
+    return mono
 
 
 def fit_errors(system: solver.NormalSystem, phat: np.ndarray, valid: np.ndarray
