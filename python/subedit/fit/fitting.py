@@ -794,7 +794,16 @@ def project_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, pixel
         mass = 2.0 * np.pi * r * mass / pixel_pitch**2
         w = (r - r0) / (r1 - r0)                                                        # hat weight of knot q + 1
         x = rows[block]
-        log_p = profile.eval_log_profile(x[None, :, None, :], r, max_radius)
+        # ln P at the nodes (eq. 5): each part lies in one radial segment, the first's or the next, so its two
+        # knots are read once for both of its nodes (profile.eval_log_profile would find them node by node).
+        first = np.minimum(np.floor(r0 / spacing), n - 1).astype(np.intp)
+        log_p, flat = np.empty_like(r), x.reshape(-1)
+        for part, k in enumerate((first, np.minimum(first + 1, n - 1))):
+            index = np.arange(0, x.size, n + 1)[:, None] + k
+            lo_p, hi_p = np.take(flat, index), np.take(flat, index + 1)
+            for node in (2 * part, 2 * part + 1):
+                t = r[node] * (n / max_radius) - k
+                log_p[node] = (1.0 - t) * lo_p + t * hi_p
         weight = mass * np.exp(2.0 * (log_p - x.max(axis=-1)[:, None]))
         c = profile.albedo(x, max_radius) if albedos is None else albedos[block]
         target = log_p - (np.log(c) - 2.0 * np.log(alphas[block]))[:, None]           # ln(C / alpha^2) apart
