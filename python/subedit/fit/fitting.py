@@ -769,7 +769,7 @@ def project_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, pixel
     (section 5.4). Since ``alpha / m <= rs / n``, a shape segment ``[q alpha / m, (q + 1) alpha / m]``
     holds at most one radial knot ``k rs / n`` inside; split there, both log profiles are linear
     on each part, which two Gauss-Legendre nodes integrate. The system, its pins and the kept
-    albedo are :func:`_solve_shapes'`. ``albedo`` is the profiles' own (:func:`profile.albedo`), when
+    albedo are :func:`_solve_shapes`'. ``albedo`` is the profiles' own (:func:`profile.albedo`), when
     the caller has it.
     """
     phat = np.asarray(phat, np.float64)
@@ -782,9 +782,8 @@ def project_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, pixel
     u = profile.shape_knots(m)
     # Assembled in blocks of PROJECT_BLOCK profiles, node-major: each array is (node, profile, segment), so a
     # block's temporaries (4 m nodes per profile) stay within the caches; solved all at once (25 row steps).
-    step = PROJECT_BLOCK
-    for start in range(0, len(rows), step):
-        block = slice(start, start + step)
+    for start in range(0, len(rows), PROJECT_BLOCK):
+        block = slice(start, start + PROJECT_BLOCK)
         a = alphas[block, None]
         r0, r1 = a * u[:-1], a * u[1:]                                                  # (B, m) shape segments
         split = np.minimum((np.floor(r0 / spacing) + 1.0) * spacing, r1)               # the radial knot inside
