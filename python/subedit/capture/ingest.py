@@ -199,13 +199,16 @@ class _ImageStore:
     """Stores one image's windows straight into the tensor, in the thread that decoded it (no repeats).
 
     When no pixel is a beam twice, each image's windows are whole rows of the tensor that no other
-    image writes, so the decoding threads store them concurrently and the accumulating thread only
-    sums the tallies. Each thread keeps its own padded images and window buffers (allocated once).
-    The image goes, dark-subtracted, into a border of NaN: an exit outside the sample reads NaN,
-    which every comparison below rejects, so its entry stays 0, invalid and not ``zero`` without an
-    inside mask. The classification is :func:`classify_samples`'s, written out for finite values;
-    an image with a non-finite value (rare) is encoded (:func:`encode_samples`) and stored by
-    :func:`_store` instead. The entries are bit for bit those of the encoded path.
+    image writes, so the decoding threads store them concurrently. Each thread keeps its own padded
+    image and window buffers (allocated once). The image goes, dark-subtracted and with -0 made +0,
+    into a border of NaN: an exit outside the sample reads NaN, which every comparison below
+    rejects, so its entry is 0, invalid and not ``zero`` without an inside mask; a saturated sample
+    (judged on the raw value, before the dark frame) is made NaN too. The classification is
+    :func:`classify_samples`'s, written out for finite values; an image with a non-finite value
+    (rare) is encoded (:func:`encode_samples`) and stored by :func:`_store` instead. The entries
+    are bit for bit those of the encoded path. The valid and ``zero`` entries are counted once, on
+    the finished masks (:func:`_count_written`); an image reports only its saturated and
+    non-finite entries.
     """
 
     def __init__(self, tensor: tuple[np.ndarray, np.ndarray, np.ndarray], manifest: CaptureManifest,
@@ -213,6 +216,7 @@ class _ImageStore:
         self.rd, self.valid, self.zero = tensor
         self.dark, self.saturation = dark, manifest.saturation
         self.width, self.height = manifest.width, manifest.height
+        self.offsets = offsets
         self.pad = int(np.abs(offsets).max(initial=0))
         self.padded_width = self.width + 2 * self.pad
         # Each beam's window is one np.take of fixed indices from the flat padded image, starting at the
@@ -222,71 +226,94 @@ class _ImageStore:
         self.steps = steps - self.lowest
         self.most = max(len(image.beams) for image in manifest.images)
         # Every beam's tensor row and window start, once for the capture; image j's are a slice.
-        beams = manifest.all_beams().astype(np.intp)
-        self.rows = beams[:, 1] * self.width + beams[:, 0]
-        flat = (beams[:, 1] + self.pad) * self.padded_width + beams[:, 0] + self.pad
-        self.starts = flat * len(CHANNELS) + self.lowest
+        self.beams = manifest.all_beams().astype(np.intp)
+        self.rows = self.beams[:, 1] * self.width + self.beams[:, 0]
+        flat = (self.beams[:, 1] + self.pad) * self.padded_width + self.beams[:, 0] + self.pad
+        self.starts = (flat * len(CHANNELS) + self.lowest).tolist()
         self.first = np.cumsum([0] + [len(image.beams) for image in manifest.images]).tolist()
         self.encode = padded_encoder(self.width, self.height, self.pad, dark, self.saturation)
+        # fmax against an array of zeros: against a scalar numpy 2.4 runs several times slower.
+        self.zeros = np.zeros((self.most, self.num_offsets, len(CHANNELS)), np.float32)
         self.local = threading.local()
 
     def _buffers(self) -> SimpleNamespace:
-        """This thread's padded images and window buffers."""
+        """This thread's padded image and window buffers."""
         buffers = getattr(self.local, "buffers", None)
         if buffers is None:
             shape = (self.most, self.num_offsets, len(CHANNELS))
-            raw_too = self.dark is not None and self.saturation is not None  # saturation is judged before the dark
             buffers = self.local.buffers = SimpleNamespace(
-                values=padded_planes(self.width, self.height, self.pad, np.nan),
-                raw=padded_planes(self.width, self.height, self.pad, np.nan) if raw_too else None,
-                coded=None, windows=np.empty(shape, np.float32), raw_windows=np.empty(shape, np.float32) if raw_too
-                else None, good=np.empty(shape, bool), no_signal=np.empty(shape, bool), saturated=np.empty(shape, bool))
+                values=padded_planes(self.width, self.height, self.pad, np.nan), coded=None,
+                clipped=np.empty((self.height, self.width, len(CHANNELS)), bool) if self.saturation is not None
+                else None, windows=np.empty(shape, np.float32), good=np.empty(shape, bool),
+                no_signal=np.empty(shape, bool))
         return buffers
 
     def _take(self, planes: np.ndarray, starts: list[int], out: np.ndarray) -> np.ndarray:
         """The windows ``(B, K, 3)`` of beams whose lowest exits lie at ``starts`` in ``planes``, into ``out``."""
-        flat, windows = planes.reshape(-1), out.reshape(len(starts), -1)
+        flat, windows, steps = planes.reshape(-1), out.reshape(len(starts), -1), self.steps
         for b, start in enumerate(starts):
-            np.take(flat[start:], self.steps, out=windows[b], mode="clip")  # in range by construction
+            flat[start:].take(steps, out=windows[b], mode="clip")  # in range by construction
         return out
 
+    def _outside(self, j: int) -> int:
+        """Entries of image ``j``'s windows whose exits lie outside the sample."""
+        beams = self.beams[self.first[j]:self.first[j + 1]]
+        _, _, inside = exit_pixels(beams, self.offsets, self.width, self.height)
+        return (inside.size - int(np.count_nonzero(inside))) * len(CHANNELS)
+
     def __call__(self, j: int, raw: np.ndarray) -> np.ndarray:
-        """Store image ``j``'s windows; the entries written by reason (:func:`_store`'s tallies)."""
+        """Store image ``j``'s windows; its saturated and non-finite entries, ``(4,)`` indexed by code."""
         b, pad, h, w = self._buffers(), self.pad, self.height, self.width
-        rows, starts = self.rows[self.first[j]:self.first[j + 1]], self.starts[self.first[j]:self.first[j + 1]].tolist()
+        rows, starts = self.rows[self.first[j]:self.first[j + 1]], self.starts[self.first[j]:self.first[j + 1]]
         n = len(rows)
         inside = b.values[pad:pad + h, pad:pad + w]
+        # + 0 turns -0 into +0 (round to nearest) and changes nothing else, so fmax below never meets -0.
         if self.dark is None:
-            np.copyto(inside, raw)
+            np.add(raw, np.float32(0), out=inside)
             finite = np.isfinite(raw).all()  # contiguous: faster than the padded copy's
         else:
             np.subtract(raw, self.dark, out=inside)
+            np.add(inside, np.float32(0), out=inside)
             finite = np.isfinite(inside).all()
+        written = np.zeros(NON_FINITE + 1, dtype=np.int64)
         g = b.windows[:n]
         if not finite:
-            if b.coded is None:
-                b.coded = padded_planes(w, h, pad, 0.0)
-            return _store(self.rd, self.valid, self.zero, rows, self._take(self.encode(raw, out=b.coded), starts, g))
+            written[[SATURATED, NON_FINITE]] = _store(self.rd, self.valid, self.zero, rows, self._take(
+                self.encode(raw, out=self._coded(b)), starts, g))[[SATURATED, NON_FINITE]]
+            return written
+        clipped = False
+        if self.saturation is not None:
+            np.greater_equal(raw, self.saturation, out=b.clipped)
+            clipped = b.clipped.any()
+            if clipped:  # saturation wins over <= 0: NaN, rejected by both comparisons
+                inside[b.clipped] = np.nan
         self._take(b.values, starts, g)
         good, no_signal = np.greater(g, 0.0, out=b.good[:n]), np.less_equal(g, 0.0, out=b.no_signal[:n])
-        saturated = 0
-        if self.saturation is not None:
-            if self.dark is None:
-                r = g
-            else:
-                np.copyto(b.raw[pad:pad + h, pad:pad + w], raw)
-                r = self._take(b.raw, starts, b.raw_windows[:n])
-            clipped = np.greater_equal(r, self.saturation, out=b.saturated[:n])
-            saturated = np.count_nonzero(clipped)
-            if saturated:  # saturation wins over <= 0
-                good &= ~clipped
-                no_signal &= ~clipped
-                g[clipped] = 0.0
-        np.fmax(g, 0.0, out=g)  # NaN (outside) and v <= 0 (numpy's fmax gives +0 for -0, as the encoded path) to 0
+        if clipped:
+            written[SATURATED] = g.size - self._outside(j) - np.count_nonzero(good) - np.count_nonzero(no_signal)
+        np.fmax(g, self.zeros[:n], out=g)  # NaN (outside, saturated) and v <= 0 to +0
         self.rd[rows] = g
         self.valid.view(np.bool_)[rows] = good
         self.zero[rows] = no_signal
-        return np.array([np.count_nonzero(good), np.count_nonzero(no_signal), saturated, 0], dtype=np.int64)
+        return written
+
+    def _coded(self, b: SimpleNamespace) -> np.ndarray:
+        """This thread's zero-bordered plane for :func:`encode_samples`."""
+        if b.coded is None:
+            b.coded = padded_planes(self.width, self.height, self.pad, 0.0)
+        return b.coded
+
+
+def _count_written(written: np.ndarray, valid: np.ndarray, zero: np.ndarray) -> np.ndarray:
+    """Reason tallies of a directly stored tensor from ``written``'s saturated and non-finite entries and the masks.
+
+    An entry is valid, ``zero``, saturated, non-finite, or else never written (outside the sample or
+    not captured; counted under :data:`VALID`, as :func:`_finish` does).
+    """
+    tallies = written.copy()
+    tallies[NON_POSITIVE] = np.count_nonzero(zero)
+    tallies[VALID] = valid.size - np.count_nonzero(valid) - tallies[NON_POSITIVE:].sum()
+    return tallies
 
 
 def _accumulate(rd: np.ndarray, counts: np.ndarray, seen: np.ndarray, rows: np.ndarray, g: np.ndarray) -> None:
@@ -341,12 +368,15 @@ def read_images(manifest: CaptureManifest, threads: int | None = None,
                           threads)
 
 
-def map_images(manifest: CaptureManifest, work: Callable[[int, np.ndarray], T], threads: int | None = None
-               ) -> Iterator[T]:
-    """``work(j, image j)`` for every image of the capture, in decoding threads a few images ahead; results in order.
+def map_images(manifest: CaptureManifest, work: Callable[[int, np.ndarray], T], threads: int | None = None,
+               ahead: int | None = READ_AHEAD) -> Iterator[T]:
+    """``work(j, image j)`` for every image of the capture, in decoding threads; results in manifest order.
 
-    See :func:`read_images`; ``work`` runs in the thread that decoded the image, at most
-    ``READ_AHEAD x threads`` images ahead of the caller.
+    See :func:`read_images`; ``work`` runs in the thread that decoded the image, at most ``ahead x
+    threads`` images ahead of the caller, which bounds the results held. ``ahead=None`` submits
+    every image at once, for work whose results are small (the direct store's tallies): no thread
+    then waits for the caller to take the oldest result before it may start the next image. A
+    failure is raised for its image, in manifest order, and the images not yet started are dropped.
     """
     folder, width, height = capture_folder(manifest), manifest.width, manifest.height
     paths = [folder / image.file for image in manifest.images]
@@ -358,13 +388,14 @@ def map_images(manifest: CaptureManifest, work: Callable[[int, np.ndarray], T], 
     if threads == 1:
         yield from (load(j) for j in range(len(paths)))
         return
+    in_flight = len(paths) if ahead is None else threads * max(1, int(ahead))
     with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="subedit-ingest") as pool:
         pending: deque = deque()
         upcoming = iter(range(len(paths)))
         try:
             for j in upcoming:
                 pending.append(pool.submit(load, j))
-                if len(pending) >= threads * READ_AHEAD:
+                if len(pending) >= in_flight:
                     break
             while pending:
                 result = pending.popleft().result()
@@ -483,12 +514,11 @@ def ingest(capture: str | os.PathLike | CaptureManifest, progress: Progress | No
         # Each pixel a beam in one image (the usual capture): the decoding threads store the rows.
         written = np.zeros(NON_FINITE + 1, dtype=np.int64)
         store = _ImageStore((rd, counts, zero), manifest, offsets, dark)
-        for j, counted in enumerate(map_images(manifest, store, threads)):
+        for j, counted in enumerate(map_images(manifest, store, threads, ahead=None)):
             written += counted
             if progress is not None:
                 progress(j + 1, len(manifest.images))
-        tallies = written.copy()
-        tallies[VALID] = rd.size - written.sum()  # never written: outside the sample or not captured
+        tallies = _count_written(written, counts.view(np.bool_), zero)
         valid = counts.view(np.bool_)  # the counts are 0 or 1 here: already the mask
     return StencilTensor(width=width, height=height, pixel_pitch_mm=pitch, max_radius_mm=rs, offsets=offsets,
                          radii_mm=stencil_radii(offsets, rs, pitch), rd=rd, valid=valid,
