@@ -252,7 +252,7 @@ class _ImageStore:
         """The windows ``(B, K, 3)`` of beams whose lowest exits lie at ``starts`` in ``planes``, into ``out``."""
         flat, windows, steps = planes.reshape(-1), out.reshape(len(starts), -1), self.steps
         for b, start in enumerate(starts):
-            flat[start:].take(steps, out=windows[b], mode="clip")  # in range by construction
+            flat[start:].take(steps, out=windows[b], mode="wrap")  # in range by construction; "wrap" checks least
         return out
 
     def _outside(self, j: int) -> int:
