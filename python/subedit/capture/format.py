@@ -244,10 +244,26 @@ def _plain_files(folder: Path) -> set[str]:
 
 def read_capture_image(path: Path, width: int, height: int) -> np.ndarray:
     """An image's R, G, B channels as float32 ``(H, W, 3)``; wrong size, channels or bytes name the file."""
+    pixels, names = _decoded(path, width, height)
+    return textures.select_channels(path, pixels, names, list(CHANNELS))
+
+
+def read_capture_channels(path: Path, width: int, height: int) -> np.ndarray:
+    """:func:`read_capture_image` as a view of the decoded pixels where their channels allow (no copy).
+
+    For a reader that copies the samples on at once (ingest copies each image into a padded one):
+    an image whose channels are R, G, B in that order is returned as decoded, not copied again.
+    """
+    pixels, names = _decoded(path, width, height)
+    return textures.channel_view(path, pixels, names, list(CHANNELS))
+
+
+def _decoded(path: Path, width: int, height: int) -> tuple[np.ndarray, list[str]]:
+    """An image's pixels ``(H, W, C)`` and channel names; a size other than the manifest's names the file."""
     pixels, names, spec = textures.read_exr(path)
     if (spec.width, spec.height) != (width, height):
         raise InputError(f"{path}: image is {spec.width} x {spec.height} pixels, the manifest says {width} x {height}")
-    return textures.select_channels(path, pixels, names, list(CHANNELS))
+    return pixels, names
 
 
 def read_dark_frame(manifest: CaptureManifest) -> np.ndarray | None:

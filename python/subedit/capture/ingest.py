@@ -25,7 +25,14 @@ from ..errors import InputError
 from ..io import limits
 from ..model.material import CHANNELS
 from ..model.stencil import StencilTensor, stencil_offsets, stencil_radii
-from .format import MANIFEST_FILE, CaptureManifest, capture_folder, read_capture_image, read_dark_frame, read_manifest
+from .format import (
+    MANIFEST_FILE,
+    CaptureManifest,
+    capture_folder,
+    read_capture_channels,
+    read_dark_frame,
+    read_manifest,
+)
 
 #: Ingest counts repeats per entry in one byte: no pixel may be a beam in more images than this.
 MAX_REPEATS = 255
@@ -364,15 +371,16 @@ def read_images(manifest: CaptureManifest, threads: int | None = None,
     GIL) and its results are yielded instead. A read error is raised here, for the image it names,
     in manifest order.
     """
-    yield from map_images(manifest, (lambda j, raw: raw) if transform is None else (lambda j, raw: transform(raw)),
-                          threads)
+    yield from map_images(manifest, (lambda j, raw: np.ascontiguousarray(raw)) if transform is None
+                          else (lambda j, raw: transform(raw)), threads)
 
 
 def map_images(manifest: CaptureManifest, work: Callable[[int, np.ndarray], T], threads: int | None = None,
                ahead: int | None = READ_AHEAD) -> Iterator[T]:
     """``work(j, image j)`` for every image of the capture, in decoding threads; results in manifest order.
 
-    See :func:`read_images`; ``work`` runs in the thread that decoded the image, at most ``ahead x
+    See :func:`read_images`; image ``j`` is :func:`~subedit.capture.format.read_capture_channels`'
+    (a view of the decoded pixels where it can be), and ``work`` runs in the thread that decoded it, at most ``ahead x
     threads`` images ahead of the caller, which bounds the results held. ``ahead=None`` submits
     every image at once, for work whose results are small (the direct store's tallies): no thread
     then waits for the caller to take the oldest result before it may start the next image. A
@@ -383,7 +391,7 @@ def map_images(manifest: CaptureManifest, work: Callable[[int, np.ndarray], T], 
     threads = max(1, os.cpu_count() or 1) if threads is None else max(1, int(threads))
 
     def load(j: int) -> T:
-        return work(j, read_capture_image(paths[j], width, height))
+        return work(j, read_capture_channels(paths[j], width, height))
 
     if threads == 1:
         yield from (load(j) for j in range(len(paths)))

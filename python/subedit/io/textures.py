@@ -132,21 +132,28 @@ def channel_indices(path: Path, names: list[str], wanted: list[str]) -> list[int
     return [index[name] for name in wanted]
 
 
-def _take_channels(pixels: np.ndarray, indices: list[int]) -> np.ndarray:
+def _take_channels(pixels: np.ndarray, indices: list[int], copy: bool = True) -> np.ndarray:
     """``pixels[..., indices]`` (a new array). Indices evenly spaced, as EXR's sorted channel order makes
-    them (``B, G, R``; a shape's ``sNN.R`` every third channel), are a strided slice copied at memory speed;
-    others a gather, several times slower on the last axis."""
+    them (``B, G, R``; a shape's ``sNN.R`` every third channel), are a strided slice copied at memory speed,
+    or with ``copy=False`` returned as that view; others a gather, several times slower on the last axis."""
     steps = set(np.diff(indices).tolist())
     if len(indices) > 1 and len(steps) == 1 and 0 not in steps:
         step = steps.pop()
         stop = indices[-1] + step
-        return pixels[..., indices[0]:stop if stop >= 0 else None:step].copy()
+        view = pixels[..., indices[0]:stop if stop >= 0 else None:step]
+        return view.copy() if copy else view
     return pixels[..., indices]
 
 
 def select_channels(path: Path, pixels: np.ndarray, names: list[str], wanted: list[str]) -> np.ndarray:
     """Columns of ``pixels`` for the ``wanted`` channel names, in that order (a new array)."""
     return _take_channels(pixels, channel_indices(path, names, wanted))
+
+
+def channel_view(path: Path, pixels: np.ndarray, names: list[str], wanted: list[str]) -> np.ndarray:
+    """:func:`select_channels` without its copy where the channels are evenly spaced: a view of ``pixels``
+    (all of it when they are ``wanted`` in the file's order), for a reader that copies them on anyway."""
+    return _take_channels(pixels, channel_indices(path, names, wanted), copy=False)
 
 
 def write_rgb(path: str | os.PathLike, rgb: np.ndarray, half: bool = False) -> Path:
