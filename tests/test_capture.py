@@ -836,3 +836,28 @@ def test_direct_store_names_a_damaged_or_missing_image_in_order(tmp_path, thread
     with pytest.raises(InputError, match=message) as info:
         capture.ingest(manifest, progress=lambda done, total: calls.append(done), threads=threads)
     assert str(info.value).startswith(str(bad)) and calls == [1, 2, 3, 4, 5]
+
+
+def test_ingest_reads_views_of_the_decoded_pixels_bit_for_bit(tmp_path):
+    # The direct store gets each image as a view of its decoded pixels (read_capture_channels): R, G, B
+    # as decoded, and with an alpha channel a strided view. Both ingest exactly as the RGB copies do.
+    capture.generate_capture(wax(12, 10), tmp_path / "rgb", noise=capture.NoiseModel(photons=40), seed=2)
+    manifest = capture.read_manifest(tmp_path / "rgb")
+    (tmp_path / "rgba").mkdir()
+    (tmp_path / "rgba" / capture.MANIFEST_FILE).write_bytes((tmp_path / "rgb" / capture.MANIFEST_FILE).read_bytes())
+    rng = np.random.default_rng(0)
+    for image in manifest.images:
+        rgb = capture.read_capture_image(tmp_path / "rgb" / image.file, 12, 10)
+        view = capture.format.read_capture_channels(tmp_path / "rgb" / image.file, 12, 10)
+        assert np.array_equal(view.view(np.uint32), rgb.view(np.uint32)) and view.flags.c_contiguous
+        alpha = rng.uniform(-1.0, 1.0, (10, 12, 1))
+        write_oiio(tmp_path / "rgba" / image.file, np.concatenate([rgb, alpha], axis=2), ["R", "G", "B", "A"])
+    strided = capture.format.read_capture_channels(tmp_path / "rgba" / manifest.images[0].file, 12, 10)
+    assert not strided.flags.c_contiguous and strided.shape == (10, 12, 3)
+    reference = capture.ingest(tmp_path / "rgb", threads=1)
+    assert reference.invalid_counts["non_positive"] > 0
+    for threads in (1, 3):
+        tensor = capture.ingest(tmp_path / "rgba", threads=threads)
+        assert np.array_equal(tensor.rd.view(np.uint32), reference.rd.view(np.uint32))
+        assert np.array_equal(tensor.valid, reference.valid) and np.array_equal(tensor.zero, reference.zero)
+        assert tensor.invalid_counts == reference.invalid_counts
