@@ -379,12 +379,13 @@ def map_images(manifest: CaptureManifest, work: Callable[[int, np.ndarray], T], 
                ahead: int | None = READ_AHEAD) -> Iterator[T]:
     """``work(j, image j)`` for every image of the capture, in decoding threads; results in manifest order.
 
-    See :func:`read_images`; image ``j`` is :func:`~subedit.capture.format.read_capture_channels`'
-    (a view of the decoded pixels where it can be), and ``work`` runs in the thread that decoded it, at most ``ahead x
-    threads`` images ahead of the caller, which bounds the results held. ``ahead=None`` submits
-    every image at once, for work whose results are small (the direct store's tallies): no thread
-    then waits for the caller to take the oldest result before it may start the next image. A
-    failure is raised for its image, in manifest order, and the images not yet started are dropped.
+    See :func:`read_images`. Image ``j`` comes from :func:`~subedit.capture.format.read_capture_channels`
+    (a view of its decoded pixels where it can be); ``work`` runs in the thread that decoded it, at
+    most ``ahead x threads`` images ahead of the caller, which bounds the results held.
+    ``ahead=None`` submits every image at once, for work whose results are small (the direct
+    store's tallies): no thread then waits for the caller to take the oldest result before it may
+    start the next image. A failure is raised for its image, in manifest order, and the images not
+    yet started are dropped.
     """
     folder, width, height = capture_folder(manifest), manifest.width, manifest.height
     paths = [folder / image.file for image in manifest.images]
