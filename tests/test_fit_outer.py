@@ -64,8 +64,10 @@ def test_fewer_steps_reach_the_fixed_point_of_many(tensor, monkeypatch):
     assert fast.error[1] <= 1.01 * before.error[1] and fast.model_error[1] <= 1.01 * before.model_error[1]
 
 
-def test_window_start_means_and_gaps():
-    """ln of the hat-weighted window mean; a knot of zeros at half a count over its pairs; unseen knots copied."""
+def test_window_start_means_and_gaps(monkeypatch):
+    """ln of the hat-weighted window mean; a knot of zeros at half a count over its pairs; unseen knots copied
+    (each knot's own window: no pooling)."""
+    monkeypatch.setattr(fitting, "WINDOW_COUNTS", 0.0)
     total = np.array([[[4.0], [1.0], [0.0], [0.0], [0.0]]])
     count = np.array([[[2.0], [4.0], [8.0], [0.5], [0.0]]])
     floor = np.array([0.1])
@@ -73,6 +75,20 @@ def test_window_start_means_and_gaps():
     np.testing.assert_allclose(x, np.log([2.0, 0.25, 0.05 / 8.0, 0.05, 0.05]), rtol=1e-6)
     first_unseen = fitting.window_start(np.array([[[0.0], [3.0]]]), np.array([[[0.0], [1.0]]]), floor)[0, :, 0]
     np.testing.assert_allclose(first_unseen, np.log([3.0, 3.0]), rtol=1e-6)
+
+
+def test_window_start_pools_sparse_windows():
+    """A knot whose window holds fewer than WINDOW_COUNTS counts takes the mean of the smallest symmetric pool of
+    knots that holds them (clipped at the profile's ends); with no such pool it keeps its own window."""
+    assert fitting.WINDOW_COUNTS == 4.0
+    floor = np.array([0.1])  # four counts: a pooled total of 0.4
+    total = np.array([[[4.0], [1.0], [0.0], [0.2], [0.0], [0.0]]])
+    count = np.array([[[2.0], [4.0], [8.0], [8.0], [8.0], [0.5]]])
+    x = fitting.window_start(total, count, floor)[0, :, 0]
+    wide = 1.2 / 28.5  # knots 1-5: the first pool of four counts for knots 3 (h = 2), 4 (h = 3) and 5 (h = 4)
+    np.testing.assert_allclose(x, np.log([2.0, 0.25, 1.2 / 20.0, wide, wide, wide]), rtol=1e-6)
+    sparse = fitting.window_start(np.array([[[0.1], [0.0], [0.0]]]), np.array([[[1.0], [2.0], [3.0]]]), floor)
+    np.testing.assert_allclose(sparse[0, :, 0], np.log([0.1, 0.05 / 2.0, 0.05 / 3.0]), rtol=1e-6)
 
 
 def test_outer_tolerance_is_never_below_outer_tol():

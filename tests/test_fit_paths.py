@@ -254,8 +254,10 @@ def test_tridiagonal_solves_equal_a_dense_solve():
             np.testing.assert_allclose(x[i], np.linalg.solve(dense, rhs[i]), rtol=1e-13, atol=1e-13)
 
 
-def test_window_start_without_gaps_is_the_log_mean():
-    """Where every knot has observations the start is ln(total / count) per knot, as the gap-filling path gives."""
+def test_window_start_without_gaps_is_the_log_mean(monkeypatch):
+    """Where every knot has observations the start is ln(total / count) per knot, as the gap-filling path gives
+    (each knot's own window: no pooling, tests/test_fit_outer.py)."""
+    monkeypatch.setattr(fitting, "WINDOW_COUNTS", 0.0)
     rng = np.random.default_rng(3)
     count = rng.integers(1, 9, size=(4, 6, 3)).astype(np.float32)
     total = (rng.uniform(0.0, 2.0, size=count.shape) * (rng.uniform(size=count.shape) > 0.2)).astype(np.float32)

@@ -65,6 +65,13 @@ MAX_STEP = 1.0
 #: The noise-aware steps start from each point's window means (:func:`window_start`); off, from the log-domain
 #: least squares on the positive pairs, as before (the tests compare the two; docs/design.md section 2.8).
 WINDOW_START = True
+#: Counts (in units of the one-count level f) a knot's window must hold for its own mean to start the steps;
+#: a knot with fewer pools its window with the knots around it, one more on each side at a time, until the
+#: pooled windows hold them (:func:`window_start`). A mean of N counts has a relative Poisson noise of
+#: 1 / sqrt(N): from 4 counts (50 %) the start lies within one trust-region step (a factor e, MAX_STEP) of
+#: what its data say, where a lone zero among sparse counts started many factors of e too low and was then
+#: walked up a factor e a step, the stored tail's running minimum with it (docs/design.md section 2.8).
+WINDOW_COUNTS = 4.0
 #: Outer iterations stop once no measured point's albedo changes by more than this (relative), or by more
 #: than OUTER_NOISE times the relative Poisson noise of its window's energy, ``1 / sqrt(counts)``, where that
 #: is larger (:func:`outer_tolerance`), but for at most a fraction OUTER_STRAGGLERS of the measured albedos,
@@ -467,11 +474,14 @@ def window_start(total: np.ndarray, count: np.ndarray, floor: np.ndarray) -> np.
     ``total`` and ``count`` are the hat-weighted sums of the measured Rd (zeros included) and of the
     observations over a point's entry and exit pairs (:meth:`~subedit.fit.solver.ForwardModel.window_sums`):
     their ratio estimates ``P(r_q)`` of a locally homogeneous sample without bias, where a log-domain fit
-    of the positive pairs flattens at the one-count level. A knot whose pairs are all zero starts at half a
-    count spread over them (``0.5 f / max(count, 1)``); knots without observations copy the nearest knot
-    inside that has some (outward first). docs/design.md section 2.8.
+    of the positive pairs flattens at the one-count level. Where a knot's window holds fewer than
+    :data:`WINDOW_COUNTS` counts, the windows of ``q - h .. q + h`` are pooled for the smallest ``h`` whose
+    pool holds them (:func:`pooled_windows`). A knot whose pairs are all zero and whose pool never holds
+    them starts at half a count spread over its pairs (``0.5 f / max(count, 1)``); knots without
+    observations copy the nearest knot inside that has some (outward first). docs/design.md section 2.8.
     """
-    total, count = np.asarray(total, np.float64), np.asarray(count, np.float64)
+    total, count = pooled_windows(np.asarray(total, np.float64), np.asarray(count, np.float64),
+                                  WINDOW_COUNTS * np.asarray(floor, np.float64))
     floor = np.asarray(floor, np.float64)
     seen = count > 0
     mean = np.where(total > 0, total / np.where(seen, count, 1.0), 0.5 * floor / np.maximum(count, 1.0))
@@ -484,6 +494,31 @@ def window_start(total: np.ndarray, count: np.ndarray, floor: np.ndarray) -> np.
     outer = np.minimum.accumulate(np.where(seen, q, n1)[:, ::-1], axis=1)[:, ::-1]  # first seen at or beyond q
     source = np.where(inner >= 0, inner, np.minimum(outer, n1 - 1))
     return np.take_along_axis(x, source, axis=1).astype(np.float32)
+
+
+def pooled_windows(total: np.ndarray, count: np.ndarray, enough: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Window sums ``(m, n + 1, 3)`` where each knot whose ``total`` is below ``enough`` (per channel) takes the
+    sums over knots ``q - h .. q + h`` (clipped to the profile) for the smallest ``h`` that reaches it; a knot
+    that no ``h`` brings there keeps its own."""
+    n1 = total.shape[1]
+    short = total < enough
+    if not short.any():
+        return total, count
+    zero = np.zeros_like(total[:, :1])
+    cum_total = np.concatenate([zero, np.cumsum(total, axis=1)], axis=1)
+    cum_count = np.concatenate([zero, np.cumsum(count, axis=1)], axis=1)
+    q = np.arange(n1)
+    total, count = total.copy(), count.copy()
+    for h in range(1, n1):
+        lo, hi = np.maximum(q - h, 0), np.minimum(q + h + 1, n1)
+        pool = cum_total[:, hi] - cum_total[:, lo]
+        take = short & (pool >= enough)
+        total[take] = pool[take]
+        count[take] = (cum_count[:, hi] - cum_count[:, lo])[take]
+        short &= ~take
+        if not short.any():
+            break
+    return total, count
 
 
 def window_support(count: np.ndarray, self_observed: np.ndarray) -> np.ndarray:
