@@ -158,7 +158,7 @@ def reference_log_profile(table: np.ndarray, scale: np.ndarray, offset: np.ndarr
     return np.where(cut & (pos > n * 1.000001), -np.inf, value)
 
 
-def reference_errors(tensor, system, forward, table, scale, offset, cut) -> np.ndarray:
+def reference_errors(tensor, table, scale, offset, cut) -> np.ndarray:
     """Per-point relative error of the pixel-area model over every observed pair, from its definition:
     mu_ik = sum_q w_kq sqrt(P_i(rho_kq) P_j(rho_kq)) (docs/design.md section 2.8), 0 where j leaves the sample."""
     node_r, node_w = fitting.pixel_nodes(tensor, "pixel")
@@ -195,8 +195,8 @@ def test_ring_tables_and_errors_equal_their_definitions(tensor):
     want = np.exp(0.5 * reference_log_profile(x.astype(np.float64), scale, np.zeros_like(scale),
                                               stencil.ring_radii.astype(np.float64), cut=False))
     np.testing.assert_allclose(forward.halves.numpy(), want.transpose(1, 0, 2), rtol=1e-5)
-    np.testing.assert_allclose(forward.errors(table), reference_errors(tensor, system, forward, x, scale,
-                                                                        np.zeros_like(scale), False), rtol=1e-5)
+    np.testing.assert_allclose(forward.errors(table), reference_errors(tensor, x, scale, np.zeros_like(scale), False),
+                               rtol=1e-5)
     # A stored material: ln S on its own knots, scale m / alpha, offset ln(C / alpha^2), P = 0 beyond alpha.
     phat = x.reshape(tensor.height, tensor.width, stencil.segments + 1, 3).transpose(0, 1, 3, 2)
     stored = fitting.stored_material(phat, tensor.max_radius_mm, tensor.pixel_pitch_mm)
@@ -207,7 +207,7 @@ def test_ring_tables_and_errors_equal_their_definitions(tensor):
     offset = np.log(stored.albedo.reshape(-1, 3).astype(np.float64)) - 2 * np.log(alpha)
     scale = stored.shape_segments / alpha
     np.testing.assert_allclose(fitting.stored_errors(forward, stored),
-                               reference_errors(tensor, system, forward, log_shape, scale, offset, True),
+                               reference_errors(tensor, log_shape, scale, offset, True),
                                rtol=1e-5, atol=1e-7)
 
 
