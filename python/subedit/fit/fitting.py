@@ -501,22 +501,25 @@ def pooled_windows(total: np.ndarray, count: np.ndarray, enough: np.ndarray) -> 
     sums over knots ``q - h .. q + h`` (clipped to the profile) for the smallest ``h`` that reaches it; a knot
     that no ``h`` brings there keeps its own."""
     n1 = total.shape[1]
-    short = total < enough
-    if not short.any():
+    point, knot, channel = np.nonzero(total < enough)
+    if not len(point):
         return total, count
     zero = np.zeros_like(total[:, :1])
     cum_total = np.concatenate([zero, np.cumsum(total, axis=1)], axis=1)
     cum_count = np.concatenate([zero, np.cumsum(count, axis=1)], axis=1)
-    q = np.arange(n1)
     total, count = total.copy(), count.copy()
+    enough = np.broadcast_to(np.asarray(enough, np.float64), (3,))[channel]
+    # Only the knots still short are carried from one h to the next (most settle at h = 1 or 2).
     for h in range(1, n1):
-        lo, hi = np.maximum(q - h, 0), np.minimum(q + h + 1, n1)
-        pool = cum_total[:, hi] - cum_total[:, lo]
-        take = short & (pool >= enough)
-        total[take] = pool[take]
-        count[take] = (cum_count[:, hi] - cum_count[:, lo])[take]
-        short &= ~take
-        if not short.any():
+        lo, hi = np.maximum(knot - h, 0), np.minimum(knot + h + 1, n1)
+        pool = cum_total[point, hi, channel] - cum_total[point, lo, channel]
+        take = pool >= enough
+        at = point[take], knot[take], channel[take]
+        total[at] = pool[take]
+        count[at] = cum_count[point[take], hi[take], channel[take]] - cum_count[point[take], lo[take], channel[take]]
+        short = ~take & ((lo > 0) | (hi < n1))  # a pool of the whole profile can grow no more
+        point, knot, channel, enough = point[short], knot[short], channel[short], enough[short]
+        if not len(point):
             break
     return total, count
 

@@ -77,6 +77,10 @@ class Stencil:
     seg_start: np.ndarray | None = None  # (n + 2,) int32 segment q's entries are seg_order[seg_start[q]:...]
     ring: np.ndarray | None = None       # (K,) int32 entry k's ring: its index among the distinct radii
     ring_radii: np.ndarray | None = None  # (D,) float32 the distinct radii, mm
+    # The per-point kernels' tables in segment order (entry e = seg_order[e]): each read once and in order.
+    seg_offsets: np.ndarray | None = None  # (K, 2) int32 offsets[seg_order]
+    seg_coef: np.ndarray | None = None     # (K, 2) float32 the entry's coefficients on its segment's two knots
+    seg_zero: int = -1                     # e of the zero offset
 
 
 def hat_coefficients(radii_mm: np.ndarray, max_radius: float, segments: int) -> np.ndarray:
@@ -116,12 +120,16 @@ def build_stencil(offsets: np.ndarray, radii_mm: np.ndarray, max_radius: float, 
     seg_start = np.searchsorted(seg[seg_order], np.arange(segments + 2)).astype(np.int32)
     # Entries of one radius share their profiles' values: the rings the profile tables are taken on.
     ring_radii, ring = np.unique(np.asarray(radii_mm, np.float64), return_inverse=True)
+    seg_coef = np.stack([coef[seg_order, seg[seg_order]], coef[seg_order, seg[seg_order] + 1]], axis=1)
     return Stencil(offsets=np.ascontiguousarray(offsets, np.int32), segment=seg, weight=w, zero=int(zero[0]),
                    knot_start=start, knot_entry=np.array([k for k, _ in flat], np.int32),
                    knot_coef=np.array([c for _, c in flat], np.float32), segments=segments,
                    max_radius=float(max_radius), coef=coef, first=first, count=count, mirror=mirror,
                    radii=np.asarray(radii_mm, np.float64), seg_order=seg_order, seg_start=seg_start,
-                   ring=ring.astype(np.int32), ring_radii=ring_radii.astype(np.float32))
+                   ring=ring.astype(np.int32), ring_radii=ring_radii.astype(np.float32),
+                   seg_offsets=np.ascontiguousarray(offsets[seg_order], np.int32),
+                   seg_coef=np.ascontiguousarray(seg_coef, np.float32),
+                   seg_zero=int(np.flatnonzero(seg_order == zero[0])[0]))
 
 
 # --------------------------------------------------------------------------- kernels
@@ -308,7 +316,7 @@ def point_blocks(omega: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.
     join the same two points with the same coefficients a_k (equal radii), so the normal matrix's
     block (i, j) is c_ik a_k a_k^T and the data part of block (i, i) is sum_k c_ik a_k a_k^T plus the
     self pair's ``self_factor`` w_i0 (section 2.5); then lambda^2 L^T L and the ridge. Segment by
-    segment, as normal_product.
+    segment, as normal_product, which reads the couplings in that order (``coupling[i, e]``).
     """
     i = wp.tid() + first_item
     n1 = band0.shape[1]
@@ -334,7 +342,7 @@ def point_blocks(omega: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.
                     diag = diag + (a0 * a0) * c
                     high = high + (a1 * a1) * c
                     off = off + (a0 * a1) * c
-            coupling[i, k] = c
+            coupling[i, e] = c
         # lambda^2 L^T L and the ridge, as in assemble_bands.
         counts = smoothness_counts(q, n)
         band0[i, q] = diag + wp.vec3(reg * counts[0] + ridge)
@@ -362,18 +370,18 @@ def block_row(band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.vec3)
 @wp.kernel
 def normal_product(x: wp.array2d(dtype=wp.vec3), coupling: wp.array2d(dtype=wp.vec3),
                    band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.vec3),
-                   band2: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int32),
-                   seg_order: wp.array(dtype=wp.int32), seg_start: wp.array(dtype=wp.int32),
-                   coef: wp.array2d(dtype=float), width: int, height: int, scale: wp.vec3, first_item: int,
-                   out: wp.array2d(dtype=wp.vec3)):
+                   band2: wp.array2d(dtype=wp.vec3), seg_offsets: wp.array(dtype=wp.vec2i),
+                   seg_coef: wp.array(dtype=wp.vec2), seg_start: wp.array(dtype=wp.int32), width: int, height: int,
+                   scale: wp.vec3, first_item: int, out: wp.array2d(dtype=wp.vec3)):
     """out_i = B_i x_i + scale sum_k c_ik a_k (a_k . x_{i + d_k}): the normal product of point i in one pass.
 
     B_i is point i's pentadiagonal diagonal block (data, lambda^2 L^T L and ridge) and c the coupling
     weights, times ``scale`` (1, or the weights' normalisation when poisson_step left them unscaled), both
     from point_blocks or poisson_step. One thread per point visits its stencil segment by segment: an entry
     of segment q touches knots q and q + 1, so both sums stay in registers and knot q is written once
-    (section 2.5). The order is fixed, so the result does not depend on how the points are split into
-    tiles (sections 2.5, 5.11).
+    (section 2.5). The couplings and the entries' tables are in that order (``Stencil.seg_order``), so
+    every read but x_j's is sequential. The order is fixed, so the result does not depend on how the
+    points are split into tiles (sections 2.5, 5.11).
     """
     i = wp.tid() + first_item
     n1 = x.shape[1]
@@ -384,15 +392,14 @@ def normal_product(x: wp.array2d(dtype=wp.vec3), coupling: wp.array2d(dtype=wp.v
         low = carry
         high = wp.vec3(0.0)
         for e in range(seg_start[q], seg_start[q + 1]):
-            k = seg_order[e]
-            c = coupling[i, k]
+            c = coupling[i, e]
             if c[0] != 0.0 or c[1] != 0.0 or c[2] != 0.0:  # 0: the self pair (in B_i), outside, or no data
-                j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
-                a0 = coef[k, q]
-                a1 = coef[k, q + 1]
-                v = wp.cw_mul(c, a0 * x[j, q] + a1 * x[j, q + 1])
-                low = low + a0 * v
-                high = high + a1 * v
+                d = seg_offsets[e]
+                j = neighbour(px, py, d[0], d[1], width, height)
+                a = seg_coef[e]
+                v = wp.cw_mul(c, a[0] * x[j, q] + a[1] * x[j, q + 1])
+                low = low + a[0] * v
+                high = high + a[1] * v
         out[i, q] = block_row(band0, band1, band2, x, i, q, n1) + wp.cw_mul(scale, low)
         carry = high
 
@@ -626,6 +633,7 @@ class NormalSystem:
         self.knot_entry = arr(stencil.knot_entry, wp.int32)
         self.knot_coef = arr(stencil.knot_coef, float)
         self.seg_order, self.seg_start = arr(stencil.seg_order, wp.int32), arr(stencil.seg_start, wp.int32)
+        self.seg_offsets, self.seg_coef = arr(stencil.seg_offsets, wp.vec2i), arr(stencil.seg_coef, wp.vec2)
         # The ridge is relative to the data's typical diagonal, so it only pins unreached directions.
         if mean_weight is None:
             if omega is None:
@@ -723,7 +731,7 @@ class NormalSystem:
         """``out = (A^T W A + lambda^2 L^T L + mu I) x``."""
         if self.one_pass:
             self.launch(normal_product, self.shape[0], [
-                x, self.coupling, *self.bands, self.offsets, self.seg_order, self.seg_start, self.coef, self.width,
+                x, self.coupling, *self.bands, self.seg_offsets, self.seg_coef, self.seg_start, self.width,
                 self.height, self.coupling_scale], [out], min_items=TILE_POINTS)
             return
         self.forward(x, self.pairs)
@@ -1009,25 +1017,58 @@ def poisson_targets(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.i
 
 @wp.kernel
 def pair_records(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3),
-                 offsets: wp.array2d(dtype=wp.int32), mirror: wp.array(dtype=wp.int32), width: int, height: int,
-                 first_item: int, own: wp.array2d(dtype=wp.vec3), mirrored: wp.array2d(dtype=wp.vec3)):
-    """own_ik = Rd_ik where observed, else -1; mirrored_ik = own of the mirrored pair (j, k'), j = i + d_k,
-    d_k' = -d_k (-1 outside the sample): made once per fit, so poisson_step reads both in point i's row."""
+                 seg_order: wp.array(dtype=wp.int32), seg_offsets: wp.array(dtype=wp.vec2i),
+                 seg_coef: wp.array(dtype=wp.vec2), seg_start: wp.array(dtype=wp.int32),
+                 mirror: wp.array(dtype=wp.int32), width: int, height: int, first_item: int,
+                 own: wp.array2d(dtype=wp.vec3), mirrored: wp.array2d(dtype=wp.vec3),
+                 total: wp.array2d(dtype=wp.vec3), count: wp.array2d(dtype=wp.vec3)):
+    """Point i's pair records in segment order (entry e = seg_order[e] = k) and its window sums, in one pass.
+
+    own_ie = Rd_ik where observed, else -1; mirrored_ie = Rd of the mirrored pair (j, k'), j = i + d_k,
+    d_k' = -d_k, where observed, else -1 (both -1 where j leaves the sample): made once per fit, so
+    poisson_step reads both in point i's row in its own order. The mirrored pairs are the pairs whose exit
+    is i, so the same pass gives window_sums' total_iq = (A^T Rd)_iq and count_iq = (A^T O)_iq over i's
+    entry and exit pairs (the window start, docs/design.md section 2.8), with the same terms.
+    """
     i = wp.tid() + first_item
     px = i % width
     py = i // width
-    for k in range(offsets.shape[0]):
-        a = wp.vec3(-1.0)
-        b = wp.vec3(-1.0)
-        j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
-        if j >= 0:
-            for c in range(3):
-                if observed[i, k][c] > 0.0:
-                    a[c] = rd[i, k][c]
-                if observed[j, mirror[k]][c] > 0.0:
-                    b[c] = rd[j, mirror[k]][c]
-        own[i, k] = a
-        mirrored[i, k] = b
+    total_carry = wp.vec3(0.0)
+    count_carry = wp.vec3(0.0)
+    for q in range(total.shape[1]):
+        total_low = total_carry
+        count_low = count_carry
+        total_high = wp.vec3(0.0)
+        count_high = wp.vec3(0.0)
+        for e in range(seg_start[q], seg_start[q + 1]):
+            k = seg_order[e]
+            d = seg_offsets[e]
+            t = rd[i, k]
+            o = observed[i, k]
+            a = wp.vec3(-1.0)
+            b = wp.vec3(-1.0)
+            j = neighbour(px, py, d[0], d[1], width, height)
+            if j >= 0:
+                t_exit = rd[j, mirror[k]]
+                o_exit = observed[j, mirror[k]]
+                for c in range(3):
+                    if o[c] > 0.0:
+                        a[c] = t[c]
+                    if o_exit[c] > 0.0:
+                        b[c] = t_exit[c]
+                t = t + t_exit
+                o = o + o_exit
+            own[i, e] = a
+            mirrored[i, e] = b
+            h = seg_coef[e]
+            total_low = total_low + h[0] * t
+            total_high = total_high + h[1] * t
+            count_low = count_low + h[0] * o
+            count_high = count_high + h[1] * o
+        total[i, q] = total_low
+        count[i, q] = count_low
+        total_carry = total_high
+        count_carry = count_high
 
 
 @wp.kernel
@@ -1051,18 +1092,18 @@ def ring_profiles(table: wp.array2d(dtype=wp.vec3), scale: wp.array(dtype=wp.vec
 
 
 @wp.func
-def pair_mean(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32), halves: wp.array2d(dtype=wp.vec3),
-              ring: wp.array(dtype=wp.int32), i: int, j: int, k: int) -> wp.vec3:
-    """mu_ik, the pair's modelled Rd: the pixel-area model where entry k has one (pixel_pairs, ``2 ln mu`` in
-    its slot ``pixel[k] - 1``), else the centre sample halves[d, i] halves[d, j] (ring_profiles)."""
-    if pixel[k] != 0:
-        m = model[i, pixel[k] - 1]
+def pair_mean(model: wp.array2d(dtype=wp.vec3), halves: wp.array2d(dtype=wp.vec3), d: int, slot: int, i: int,
+              j: int) -> wp.vec3:
+    """mu_ik, the pair's modelled Rd, for an entry k of ring ``d`` and ``slot = pixel[k]``: the pixel-area model
+    where the entry has one (pixel_pairs, ``2 ln mu`` in its slot ``slot - 1``), else the centre sample
+    halves[d, i] halves[d, j] (ring_profiles)."""
+    if slot != 0:
+        m = model[i, slot - 1]
         mu = wp.vec3(0.0)
         for c in range(3):
             if m[c] > 0.25 * LOG_ZERO:
                 mu[c] = wp.exp(0.5 * m[c])
         return mu
-    d = ring[k]
     return wp.cw_mul(halves[d, i], halves[d, j])
 
 
@@ -1070,29 +1111,25 @@ def pair_mean(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32),
 def scoring_terms(a: float, b: float, mu: float, f: float) -> wp.vec3:
     """(w_a, w_b, w_a r_a + w_b r_b) of one channel of a pair and its mirror: the Fisher weight
     w = mu^2 / (f (mu + f)) and working residual r = min(2 (Rd - mu) / mu, MAX) of each measurement Rd >= 0
-    (a or b; -1: none), with one division: w r = min(2 (Rd - mu) g, MAX w), g = mu / (f (mu + f))."""
+    (a or b; -1: none), with one division: w r = min(2 (Rd - mu) g, MAX w), g = mu / (f (mu + f)); all 0
+    where mu <= MIN_PREDICTED. Selects, not branches: whether a pair is measured follows no pattern the
+    CPU could predict."""
     g = mu / (f * (mu + f))
     w = mu * g
     cap = MAX_WORKING_RESIDUAL * w
-    wa = float(0.0)
-    wb = float(0.0)
-    t = float(0.0)
-    if a >= 0.0:
-        wa = w
-        t = wp.min(2.0 * (a - mu) * g, cap)
-    if b >= 0.0:
-        wb = w
-        t = t + wp.min(2.0 * (b - mu) * g, cap)
-    return wp.vec3(wa, wb, t)
+    live = mu > MIN_PREDICTED
+    has_a = live and a >= 0.0
+    has_b = live and b >= 0.0
+    t = wp.where(has_a, wp.min(2.0 * (a - mu) * g, cap), 0.0) + wp.where(has_b, wp.min(2.0 * (b - mu) * g, cap), 0.0)
+    return wp.vec3(wp.where(has_a, w, 0.0), wp.where(has_b, w, 0.0), t)
 
 
 @wp.kernel
-def poisson_step(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32), halves: wp.array2d(dtype=wp.vec3),
-                 ring: wp.array(dtype=wp.int32), x: wp.array2d(dtype=wp.vec3), own: wp.array2d(dtype=wp.vec3),
-                 mirrored: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int32),
-                 seg_order: wp.array(dtype=wp.int32), seg_start: wp.array(dtype=wp.int32),
-                 coef: wp.array2d(dtype=float), zero: int, floor: wp.vec3, width: int, height: int, first_item: int,
-                 coupling: wp.array2d(dtype=wp.vec3), band0: wp.array2d(dtype=wp.vec3),
+def poisson_step(model: wp.array2d(dtype=wp.vec3), halves: wp.array2d(dtype=wp.vec3), entry: wp.array(dtype=wp.vec2i),
+                 x: wp.array2d(dtype=wp.vec3), own: wp.array2d(dtype=wp.vec3), mirrored: wp.array2d(dtype=wp.vec3),
+                 seg_offsets: wp.array(dtype=wp.vec2i), seg_coef: wp.array(dtype=wp.vec2),
+                 seg_start: wp.array(dtype=wp.int32), zero: int, floor: wp.vec3, width: int, height: int,
+                 first_item: int, coupling: wp.array2d(dtype=wp.vec3), band0: wp.array2d(dtype=wp.vec3),
                  band1: wp.array2d(dtype=wp.vec3), gradient: wp.array2d(dtype=wp.vec3),
                  product: wp.array2d(dtype=wp.vec3), weight_sum: wp.array(dtype=wp.vec3)):
     """One Fisher-scoring step's system for point i in one sequential pass over its row (the CPU's).
@@ -1105,7 +1142,8 @@ def poisson_step(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int3
     the weights' normalisation, which ``scale_blocks`` applies. The step's right-hand side is then
     A^T W (A x + r) = (N x)_i - (lambda^2 L^T L + mu I) x_i + (A^T W r)_i (docs/design.md sections 2.5, 2.8,
     2.10), and its PCG starts from N x. ``weight_sum``: sum_k w_ik, for the normalisation. The entries are
-    visited segment by segment (normal_product), so each knot's sums stay in registers.
+    visited segment by segment (normal_product), so each knot's sums stay in registers, and the records,
+    the couplings and the tables (``entry``: each entry's ring and pixel slot) are in that order.
     """
     i = wp.tid() + first_item
     n1 = band0.shape[1]
@@ -1124,28 +1162,29 @@ def poisson_step(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int3
         prod_high = wp.vec3(0.0)
         off = wp.vec3(0.0)
         for e in range(seg_start[q], seg_start[q + 1]):
-            k = seg_order[e]
             c = wp.vec3(0.0)
-            j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
-            a = own[i, k]
-            b = mirrored[i, k]
+            d = seg_offsets[e]
+            j = neighbour(px, py, d[0], d[1], width, height)
+            a = own[i, e]
+            b = mirrored[i, e]
             if j >= 0 and wp.max(wp.max(a), wp.max(b)) >= 0.0:
-                mu = pair_mean(model, pixel, halves, ring, i, j, k)
+                ring_slot = entry[e]
+                mu = pair_mean(model, halves, ring_slot[0], ring_slot[1], i, j)
                 wa = wp.vec3(0.0)
                 wb = wp.vec3(0.0)
                 t = wp.vec3(0.0)
                 for ch in range(3):
-                    if mu[ch] > MIN_PREDICTED:
-                        terms = scoring_terms(a[ch], b[ch], mu[ch], floor[ch])
-                        wa[ch] = terms[0]
-                        wb[ch] = terms[1]
-                        t[ch] = terms[2]
+                    terms = scoring_terms(a[ch], b[ch], mu[ch], floor[ch])
+                    wa[ch] = terms[0]
+                    wb[ch] = terms[1]
+                    t[ch] = terms[2]
                 total = total + wa
-                a0 = coef[k, q]
-                a1 = coef[k, q + 1]
+                h = seg_coef[e]
+                a0 = h[0]
+                a1 = h[1]
                 grad_low = grad_low + a0 * t
                 grad_high = grad_high + a1 * t
-                if k == zero:
+                if e == zero:
                     diag_low = diag_low + (4.0 * a0 * a0) * wa  # the self pair's factor 4 (assemble_bands)
                 else:
                     c = wa + wb
@@ -1155,7 +1194,7 @@ def poisson_step(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int3
                     v = wp.cw_mul(c, a0 * x[j, q] + a1 * x[j, q + 1])
                     prod_low = prod_low + a0 * v
                     prod_high = prod_high + a1 * v
-            coupling[i, k] = c
+            coupling[i, e] = c
         band0[i, q] = diag_low
         band1[i, q] = off
         gradient[i, q] = grad_low
@@ -1229,7 +1268,7 @@ def model_error(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32
             j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
             mu = wp.vec3(0.0)
             if j >= 0:
-                mu = pair_mean(model, pixel, halves, ring, i, j, k)
+                mu = pair_mean(model, halves, ring[k], pixel[k], i, j)
             for c in range(3):
                 if seen[c] > 0.0:
                     meas = rd[i, k][c]
@@ -1285,6 +1324,10 @@ class ForwardModel:
         slot = np.zeros(len(count), np.int32)
         slot[entries] = np.arange(1, len(entries) + 1, dtype=np.int32)
         self.pixel = wp.array(slot, dtype=wp.int32, device=dev)
+        order = system.stencil.seg_order
+        # Each entry's (ring, pixel slot) in segment order, for poisson_step.
+        self.entry = wp.array(np.stack([system.stencil.ring[order], slot[order]], axis=1).astype(np.int32),
+                              dtype=wp.vec2i, device=dev)
         self._pixel_entries = wp.array(entries.astype(np.int32), dtype=wp.int32, device=dev)
         # The two largest arrays of the fit: the CPU reads the caller's float32 arrays in place (each copy
         # would write 12 bytes per pair and fault in fresh pages); CUDA uploads them.
@@ -1320,9 +1363,17 @@ class ForwardModel:
             min_items=TILE_POINTS)
         return np.rint(out.numpy()).astype(np.int64)
 
+    @property
+    def fused(self) -> bool:
+        """Whether a ``poisson`` step is the CPU's one pass (kernel ``poisson_step``, :data:`CPU_FUSED_STEP`)."""
+        return self.system.one_pass and CPU_FUSED_STEP
+
     def window_sums(self) -> tuple[np.ndarray, np.ndarray]:
         """``(A^T Rd, A^T O)`` per knot ``(m, n + 1, 3)`` each: every point's measured Rd (zeros included) and
-        observation count around each knot, from its entry and exit pairs (kernel ``window_sums``)."""
+        observation count around each knot, from its entry and exit pairs (kernel ``window_sums``; where the
+        steps are :attr:`fused`, ``pair_records``, which makes their records in the same pass)."""
+        if self.fused:
+            return self._make_records()
         s = self.system
         total, count = s.zeros(), s.zeros()
         s.launch(window_sums, s.shape[0], [self.rd, self.observed, s.offsets, s.seg_order, s.seg_start, s.coef,
@@ -1361,7 +1412,7 @@ class ForwardModel:
         """
         s = self.system
         self.predict(x, local=local)
-        if scheme == "poisson" and s.one_pass and CPU_FUSED_STEP and not local:
+        if scheme == "poisson" and self.fused and not local:
             return self._poisson_step(x, floor)
         if scheme == "poisson":
             s.launch(poisson_targets, s.shape[0], [
@@ -1379,20 +1430,30 @@ class ForwardModel:
                 self.model, self.pixel, x, self._y_meas, s.offsets, s.coef, s.first, s.count, int(local), s.width,
                 s.height], [s.y], min_items=TILE_POINTS)
 
+    def _make_records(self) -> tuple[np.ndarray, np.ndarray]:
+        """Make the pair records :meth:`_poisson_step` reads (kernel ``pair_records``, once per fit) and return the
+        window sums the same pass gives (:meth:`window_sums`)."""
+        s = self.system
+        # Each pair's measurement and its mirror's, in point i's row (every one written).
+        self._records = (wp.empty(s.pair_shape, dtype=wp.vec3, device=self.device),
+                         wp.empty(s.pair_shape, dtype=wp.vec3, device=self.device))
+        total, count = s.zeros(), s.zeros()
+        s.launch(pair_records, s.shape[0], [self.rd, self.observed, s.seg_order, s.seg_offsets, s.seg_coef,
+                                            s.seg_start, s.mirror, s.width, s.height],
+                 [*self._records, total, count], min_items=TILE_POINTS)
+        return total.numpy(), count.numpy()
+
     def _poisson_step(self, x: wp.array, floor: np.ndarray) -> tuple[wp.array, wp.array]:
         """The one-pass Fisher-scoring system: kernels ``pair_records`` (once), ``poisson_step``, ``scale_blocks``."""
         s = self.system
         m = s.shape[0]
-        if self._records is None:  # each pair's measurement and its mirror's, in point i's row (every one written)
-            self._records = (wp.empty(s.pair_shape, dtype=wp.vec3, device=self.device),
-                             wp.empty(s.pair_shape, dtype=wp.vec3, device=self.device))
-            s.launch(pair_records, m, [self.rd, self.observed, s.offsets, s.mirror, s.width, s.height],
-                     list(self._records), min_items=TILE_POINTS)
+        if self._records is None:
+            self._make_records()
         bands = [s.zeros() for _ in range(3)]
         rhs, product, weight_sum = s.zeros(), s.zeros(), wp.zeros(m, dtype=wp.vec3, device=self.device)
         s.launch(poisson_step, m, [
-            self.model, self.pixel, self.halves, self.ring, x, *self._records, s.offsets, s.seg_order, s.seg_start,
-            s.coef, s.stencil.zero, wp.vec3(*np.asarray(floor, np.float32)), s.width, s.height],
+            self.model, self.halves, self.entry, x, *self._records, s.seg_offsets, s.seg_coef, s.seg_start,
+            s.stencil.seg_zero, wp.vec3(*np.asarray(floor, np.float32)), s.width, s.height],
             [s.coupling, bands[0], bands[1], rhs, product, weight_sum], min_items=TILE_POINTS)
         # Weights normalised to mean 1 over the observed pairs, as in retarget's other path.
         mean = weight_sum.numpy().sum(axis=0, dtype=np.float64) / self._count
