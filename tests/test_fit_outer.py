@@ -109,26 +109,29 @@ def _forward(tensor, segments=8):
 
 def test_one_pass_step_equals_the_three_passes(tensor, monkeypatch):
     """poisson_step (one pass over each point's row, from the mirrored measurements) assembles the blocks, the
-    couplings, the right-hand side and the normal product at x that poisson_targets, point_blocks and
-    point_gather assemble: the same terms summed in another order, so equal to float32 rounding (2e-5 of the
-    largest entry: sums of up to 2 K = 98 terms at float32's 6e-8, and one normalisation)."""
+    couplings and the right-hand side of the step from x that poisson_targets, point_blocks and point_gather
+    assemble (their A^T W y less the normal product at x): the same terms summed in another order, so equal to
+    float32 rounding (2e-5 of the largest entry: sums of up to 2 K = 98 terms at float32's 6e-8, and one
+    normalisation; for the step's right-hand side, of the two terms the three passes subtract)."""
     system, forward = _forward(tensor)
     assert system.one_pass
     floor = fitting.noise_floor(tensor)
     x = solver.wp.array(fitting.window_start(*forward.window_sums(), floor), dtype=solver.wp.vec3, device="cpu")
-    rhs, product = forward.retarget(x, "poisson", floor)
+    delta_rhs = forward.retarget(x, "poisson", floor)
     one = {f"band{b}": system.bands[b].numpy() for b in range(3)}
-    one.update(coupling=system.coupling.numpy() * np.asarray(system.coupling_scale), rhs=rhs.numpy(),
-               product=product.numpy(), factor=system.factor[0].numpy())
+    one.update(coupling=system.coupling.numpy() * np.asarray(system.coupling_scale), step=delta_rhs.numpy(),
+               factor=system.factor[0].numpy())
     monkeypatch.setattr(solver, "CPU_FUSED_STEP", False)
     assert forward.retarget(x, "poisson", floor) is None
     b, nx = system.zeros(), system.zeros()
     system.rhs(b)
     system.apply(x, nx)
     three = {f"band{b}": system.bands[b].numpy() for b in range(3)}
-    three.update(coupling=system.coupling.numpy(), rhs=b.numpy(), product=nx.numpy(), factor=system.factor[0].numpy())
+    three.update(coupling=system.coupling.numpy(), step=b.numpy() - nx.numpy(), factor=system.factor[0].numpy())
+    scale = {"step": np.abs(b.numpy()).max() + np.abs(nx.numpy()).max()}
     for name, value in three.items():
-        np.testing.assert_allclose(one[name], value, rtol=0, atol=2e-5 * np.abs(value).max(), err_msg=name)
+        atol = 2e-5 * scale.get(name, np.abs(value).max())
+        np.testing.assert_allclose(one[name], value, rtol=0, atol=atol, err_msg=name)
 
 
 def test_one_pass_step_fits_the_same_material(tensor, monkeypatch):

@@ -619,11 +619,15 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     while refine and outer < options.outer_iters:
         begin = time.perf_counter()
         x_device = _device(x, system)  # one upload: the targets' linearisation point and the solve's start
-        # The CPU's one pass also returns the step's right-hand side and the normal product at x_device.
-        rhs, start_product = forward.retarget(x_device, options.weights, floor, local=local) or (None, None)
+        # The CPU's one pass returns the right-hand side of the step from x_device instead.
+        delta_rhs = forward.retarget(x_device, options.weights, floor, local=local)
         solver.wp.synchronize_device(system.device)
         retarget += time.perf_counter() - begin
-        step, result = solve_step(x_device, forcing, relative_to_start=True, rhs=rhs, start_product=start_product)
+        if delta_rhs is None:
+            step, result = solve_step(x_device, forcing, relative_to_start=True)
+        else:
+            delta, result = solve_step(None, forcing, relative_to_start=True, rhs=delta_rhs)
+            step = x + delta
         forcing = gradient(result)
         # A trust region: no knot moves by more than a factor e per step (the fixed point is unchanged).
         x, outer = x + np.clip(step - x, -MAX_STEP, MAX_STEP), outer + 1

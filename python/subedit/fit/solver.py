@@ -795,15 +795,14 @@ class _Dots:
 
 def solve(system: NormalSystem, x0: wp.array | None = None, tol: float = 1e-4, max_iters: int = 200,
           precondition: bool = True, progress: Callable[[int, float], None] | None = None,
-          relative_to_start: bool = False, rhs: wp.array | None = None,
-          start_product: wp.array | None = None) -> SolveResult:
+          relative_to_start: bool = False, rhs: wp.array | None = None) -> SolveResult:
     """Preconditioned CG on the normal equations, three channels at once.
 
     Stops when ``||r|| / ||b|| <= tol`` in every channel or after ``max_iters`` iterations; with
     ``relative_to_start`` the test is against the starting residual instead (a warm-started step
     of an outer iteration, whose change is small against ``b``). ``precondition=False`` runs plain
-    CG (for comparison). ``rhs`` and ``start_product``: ``A^T W y`` and the normal product at ``x0`` when the
-    caller has them already (ForwardModel.retarget's one pass).
+    CG (for comparison). ``rhs``: the right-hand side when the caller has it (ForwardModel.retarget's one
+    pass), else ``A^T W y``. Without ``x0`` the start is 0, whose residual is ``b`` itself.
     """
     dev = system.device
     start = time.perf_counter()
@@ -816,10 +815,8 @@ def solve(system: NormalSystem, x0: wp.array | None = None, tol: float = 1e-4, m
     if x0 is not None:
         wp.copy(x, x0)
     r, z, p, q = system.zeros(), system.zeros(), system.zeros(), system.zeros()
-    if start_product is None:
+    if x0 is not None:  # else N x0 = 0, as q is
         system.apply(x, q)
-    else:
-        wp.copy(q, start_product)
     system.launch(subtract, b.size, [b.flatten(), q.flatten()], [r.flatten()])
     dots = _Dots(b.size, dev)
     dots(b, b, 3)
@@ -1126,24 +1123,24 @@ def scoring_terms(a: float, b: float, mu: float, f: float) -> wp.vec3:
 
 @wp.kernel
 def poisson_step(model: wp.array2d(dtype=wp.vec3), halves: wp.array2d(dtype=wp.vec3), entry: wp.array(dtype=wp.vec2i),
-                 x: wp.array2d(dtype=wp.vec3), own: wp.array2d(dtype=wp.vec3), mirrored: wp.array2d(dtype=wp.vec3),
+                 own: wp.array2d(dtype=wp.vec3), mirrored: wp.array2d(dtype=wp.vec3),
                  seg_offsets: wp.array(dtype=wp.vec2i), seg_coef: wp.array(dtype=wp.vec2),
                  seg_start: wp.array(dtype=wp.int32), zero: int, floor: wp.vec3, width: int, height: int,
                  first_item: int, coupling: wp.array2d(dtype=wp.vec3), band0: wp.array2d(dtype=wp.vec3),
                  band1: wp.array2d(dtype=wp.vec3), gradient: wp.array2d(dtype=wp.vec3),
-                 product: wp.array2d(dtype=wp.vec3), weight_sum: wp.array(dtype=wp.vec3)):
+                 weight_sum: wp.array(dtype=wp.vec3)):
     """One Fisher-scoring step's system for point i in one sequential pass over its row (the CPU's).
 
     Pair (i, k) and its mirror (j, k') share the model mu (equal radii, the same two profiles; pair_mean),
     so each entry k gives both weights w = mu^2 / (f (mu + f)) and working residuals r = 2 (Rd - mu) / mu
     (poisson_targets) from ``own`` and ``mirrored`` (pair_records): the coupling c_ik = w_ik + w_jk', the
-    data part of point i's block, its data gradient sum_k a_k (w_ik r_ik + w_jk' r_jk') = (A^T W r)_i and the
-    couplings' part of the normal product at x, sum_k c_ik a_k (a_k . x_j) (normal_product's), all before
-    the weights' normalisation, which ``scale_blocks`` applies. The step's right-hand side is then
-    A^T W (A x + r) = (N x)_i - (lambda^2 L^T L + mu I) x_i + (A^T W r)_i (docs/design.md sections 2.5, 2.8,
-    2.10), and its PCG starts from N x. ``weight_sum``: sum_k w_ik, for the normalisation. The entries are
-    visited segment by segment (normal_product), so each knot's sums stay in registers, and the records,
-    the couplings and the tables (``entry``: each entry's ring and pixel slot) are in that order.
+    data part of point i's block and its data gradient sum_k a_k (w_ik r_ik + w_jk' r_jk') = (A^T W r)_i,
+    all before the weights' normalisation, which ``scale_blocks`` applies. The step from x solves
+    N dx = A^T W r - (lambda^2 L^T L + mu I) x (the Gauss-Newton system N x' = A^T W (A x + r) less N x,
+    docs/design.md sections 2.5, 2.8, 2.10), so no product with x is needed here. ``weight_sum``:
+    sum_k w_ik, for the normalisation. The entries are visited segment by segment (normal_product), so
+    each knot's sums stay in registers, and the records, the couplings and the tables (``entry``: each
+    entry's ring and pixel slot) are in that order.
     """
     i = wp.tid() + first_item
     n1 = band0.shape[1]
@@ -1152,14 +1149,11 @@ def poisson_step(model: wp.array2d(dtype=wp.vec3), halves: wp.array2d(dtype=wp.v
     total = wp.vec3(0.0)
     grad_carry = wp.vec3(0.0)  # segment q - 1's parts of knot q
     diag_carry = wp.vec3(0.0)
-    prod_carry = wp.vec3(0.0)
     for q in range(n1):
         grad_low = grad_carry
         diag_low = diag_carry
-        prod_low = prod_carry
         grad_high = wp.vec3(0.0)
         diag_high = wp.vec3(0.0)
-        prod_high = wp.vec3(0.0)
         off = wp.vec3(0.0)
         for e in range(seg_start[q], seg_start[q + 1]):
             c = wp.vec3(0.0)
@@ -1180,28 +1174,21 @@ def poisson_step(model: wp.array2d(dtype=wp.vec3), halves: wp.array2d(dtype=wp.v
                     t[ch] = terms[2]
                 total = total + wa
                 h = seg_coef[e]
-                a0 = h[0]
-                a1 = h[1]
-                grad_low = grad_low + a0 * t
-                grad_high = grad_high + a1 * t
+                grad_low = grad_low + h[0] * t
+                grad_high = grad_high + h[1] * t
                 if e == zero:
-                    diag_low = diag_low + (4.0 * a0 * a0) * wa  # the self pair's factor 4 (assemble_bands)
+                    diag_low = diag_low + (4.0 * h[0] * h[0]) * wa  # the self pair's factor 4 (assemble_bands)
                 else:
                     c = wa + wb
-                    diag_low = diag_low + (a0 * a0) * c
-                    diag_high = diag_high + (a1 * a1) * c
-                    off = off + (a0 * a1) * c
-                    v = wp.cw_mul(c, a0 * x[j, q] + a1 * x[j, q + 1])
-                    prod_low = prod_low + a0 * v
-                    prod_high = prod_high + a1 * v
+                    diag_low = diag_low + (h[0] * h[0]) * c
+                    diag_high = diag_high + (h[1] * h[1]) * c
+                    off = off + (h[0] * h[1]) * c
             coupling[i, e] = c
         band0[i, q] = diag_low
         band1[i, q] = off
         gradient[i, q] = grad_low
-        product[i, q] = prod_low
         grad_carry = grad_high
         diag_carry = diag_high
-        prod_carry = prod_high
     weight_sum[i] = total
 
 
@@ -1225,11 +1212,10 @@ def regulariser_row(reg: float, ridge: float, x: wp.array2d(dtype=wp.vec3), i: i
 @wp.kernel
 def scale_blocks(scale: wp.vec3, reg: float, ridge: float, x: wp.array2d(dtype=wp.vec3), first_item: int,
                  band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.vec3), band2: wp.array2d(dtype=wp.vec3),
-                 rhs: wp.array2d(dtype=wp.vec3), product: wp.array2d(dtype=wp.vec3)):
-    """Point i's block, right-hand side and normal product at x from poisson_step's: data parts times the
-    weights' normalisation, then lambda^2 L^T L and the ridge (as point_blocks adds them); product becomes
-    (N x)_i = B_i x_i + scale sum_k c_ik a_k (a_k . x_j), normal_product's, and rhs (the data gradient on
-    entry) A^T W y = (N x)_i - (lambda^2 L^T L + mu I) x_i + scale (A^T W r)_i (poisson_step)."""
+                 rhs: wp.array2d(dtype=wp.vec3)):
+    """Point i's block and the step's right-hand side from poisson_step's: data parts times the weights'
+    normalisation, then lambda^2 L^T L and the ridge (as point_blocks adds them); rhs (the data gradient on
+    entry) becomes scale (A^T W r)_i - (lambda^2 L^T L + mu I) x_i, the right-hand side of the step dx."""
     i = wp.tid() + first_item
     n1 = band0.shape[1]
     n = n1 - 1
@@ -1238,10 +1224,7 @@ def scale_blocks(scale: wp.vec3, reg: float, ridge: float, x: wp.array2d(dtype=w
         band0[i, q] = wp.cw_mul(band0[i, q], scale) + wp.vec3(reg * counts[0] + ridge)
         band1[i, q] = wp.cw_mul(band1[i, q], scale) + wp.vec3(reg * counts[1])
         band2[i, q] = wp.vec3(wp.where(q <= n - 2, reg, 0.0))
-    for q in range(n1):
-        v = block_row(band0, band1, band2, x, i, q, n1) + wp.cw_mul(scale, product[i, q])
-        product[i, q] = v
-        rhs[i, q] = v - regulariser_row(reg, ridge, x, i, q, n1) + wp.cw_mul(scale, rhs[i, q])
+        rhs[i, q] = wp.cw_mul(scale, rhs[i, q]) - regulariser_row(reg, ridge, x, i, q, n1)
 
 
 @wp.kernel
@@ -1400,15 +1383,14 @@ class ForwardModel:
                  min_items=TILE_POINTS)
         return self.model
 
-    def retarget(self, x: wp.array, scheme: str, floor: np.ndarray, local: bool = False
-                 ) -> tuple[wp.array, wp.array] | None:
+    def retarget(self, x: wp.array, scheme: str, floor: np.ndarray, local: bool = False) -> wp.array | None:
         """Set the system's targets (for ``poisson`` also its weights and preconditioner) for a solve from ``x``.
 
-        ``local``: for :meth:`NormalSystem.local_estimate`, every exit sharing its entry's profile. On the CPU
-        (:attr:`NormalSystem.one_pass`, :data:`CPU_FUSED_STEP`) a ``poisson`` step assembles the blocks,
-        couplings and right-hand side in one pass (kernel ``poisson_step``) and returns the right-hand side
-        and the normal product at ``x`` for :func:`solve` (the system's ``y`` and ``omega`` are then not set);
-        otherwise None.
+        ``local``: for :meth:`NormalSystem.local_estimate`, every exit sharing its entry's profile. Where the
+        steps are :attr:`fused` (the CPU's), a ``poisson`` step assembles the blocks, couplings and
+        right-hand side in one pass (kernel ``poisson_step``) and returns the right-hand side of the step
+        ``dx`` from ``x``, to solve from 0 (the system's ``y`` and ``omega`` are then not set); otherwise None
+        and the solve is for the new ``x`` itself.
         """
         s = self.system
         self.predict(x, local=local)
@@ -1443,25 +1425,26 @@ class ForwardModel:
                  [*self._records, total, count], min_items=TILE_POINTS)
         return total.numpy(), count.numpy()
 
-    def _poisson_step(self, x: wp.array, floor: np.ndarray) -> tuple[wp.array, wp.array]:
-        """The one-pass Fisher-scoring system: kernels ``pair_records`` (once), ``poisson_step``, ``scale_blocks``."""
+    def _poisson_step(self, x: wp.array, floor: np.ndarray) -> wp.array:
+        """The one-pass Fisher-scoring system (kernels ``pair_records`` once, ``poisson_step``, ``scale_blocks``):
+        sets the system's blocks and couplings and returns the right-hand side of the step ``dx`` from ``x``."""
         s = self.system
         m = s.shape[0]
         if self._records is None:
             self._make_records()
         bands = [s.zeros() for _ in range(3)]
-        rhs, product, weight_sum = s.zeros(), s.zeros(), wp.zeros(m, dtype=wp.vec3, device=self.device)
+        rhs, weight_sum = s.zeros(), wp.zeros(m, dtype=wp.vec3, device=self.device)
         s.launch(poisson_step, m, [
-            self.model, self.halves, self.entry, x, *self._records, s.seg_offsets, s.seg_coef, s.seg_start,
+            self.model, self.halves, self.entry, *self._records, s.seg_offsets, s.seg_coef, s.seg_start,
             s.stencil.seg_zero, wp.vec3(*np.asarray(floor, np.float32)), s.width, s.height],
-            [s.coupling, bands[0], bands[1], rhs, product, weight_sum], min_items=TILE_POINTS)
+            [s.coupling, bands[0], bands[1], rhs, weight_sum], min_items=TILE_POINTS)
         # Weights normalised to mean 1 over the observed pairs, as in retarget's other path.
         mean = weight_sum.numpy().sum(axis=0, dtype=np.float64) / self._count
         factor = wp.vec3(*np.where(mean > 0, 1.0 / np.maximum(mean, 1e-300), 1.0).astype(np.float32))
-        s.launch(scale_blocks, m, [factor, s.reg, s.ridge, x], [*bands, rhs, product], min_items=TILE_KNOTS)
+        s.launch(scale_blocks, m, [factor, s.reg, s.ridge, x], [*bands, rhs], min_items=TILE_KNOTS)
         s.bands, s.coupling_scale = bands, factor
         s.factor = s._factor(4.0, bands)
-        return rhs, product
+        return rhs
 
     def errors(self, table: wp.array, scale: wp.array | None = None, offset: wp.array | None = None,
                cut: bool = False) -> np.ndarray:
