@@ -181,12 +181,16 @@ def reference_errors(tensor, table, scale, offset, cut) -> np.ndarray:
     return np.where(den > 0, np.sqrt(num / np.maximum(den, 1e-30)), -1.0)
 
 
-def test_ring_tables_and_errors_equal_their_definitions(tensor):
-    """The ring tables hold sqrt P_i at the stencil's distinct radii, and the error evaluation from them (plus
-    the near pixels' node sums) is the pixel-area model's error pair by pair, for fitted knots and for a
-    stored material (cut beyond its range): float32 tables and sums against float64, so 1e-5 relative
-    (the error sums about 2 K = 394 terms per point at float32's 6e-8)."""
+@pytest.mark.parametrize("fused", [True, False], ids=["node-rings", "pixel-model"])
+def test_ring_tables_and_errors_equal_their_definitions(tensor, fused, monkeypatch):
+    """The ring tables hold sqrt P_i at the stencil's distinct radii (and, where the steps are fused, at the near
+    pixels' quadrature nodes), and the error evaluation from them (node sums from the rings, or pixel_pairs'
+    log-domain model) is the pixel-area model's error pair by pair, for fitted knots and for a stored material
+    (cut beyond its range): float32 tables and sums against float64, so 1e-5 relative (the error sums about
+    2 K = 394 terms per point at float32's 6e-8)."""
+    monkeypatch.setattr(solver, "CPU_FUSED_STEP", fused)
     system, forward = _forward(tensor)
+    assert forward.fused == fused and (forward.near_ring.shape[0] > 0) == fused
     stencil = system.stencil
     np.testing.assert_array_equal(stencil.ring_radii[stencil.ring], stencil.radii.astype(np.float32))
     assert len(stencil.ring_radii) == len(np.unique(stencil.radii)) < len(stencil.radii)
@@ -195,8 +199,10 @@ def test_ring_tables_and_errors_equal_their_definitions(tensor):
     table = solver.wp.array(x, dtype=solver.wp.vec3, device="cpu")
     scale = np.full((tensor.num_points, 3), stencil.segments / system.max_radius)
     forward.predict(table)
+    radii = forward.ring_radii.numpy()
+    np.testing.assert_array_equal(radii[:len(stencil.ring_radii)], stencil.ring_radii)
     want = np.exp(0.5 * reference_log_profile(x.astype(np.float64), scale, np.zeros_like(scale),
-                                              stencil.ring_radii.astype(np.float64), cut=False))
+                                              radii.astype(np.float64), cut=False))
     np.testing.assert_allclose(forward.halves.numpy(), want.transpose(1, 0, 2), rtol=1e-5)
     np.testing.assert_allclose(forward.errors(table), reference_errors(tensor, x, scale, np.zeros_like(scale), False),
                                rtol=1e-5)

@@ -1089,19 +1089,31 @@ def ring_profiles(table: wp.array2d(dtype=wp.vec3), scale: wp.array(dtype=wp.vec
 
 
 @wp.func
-def pair_mean(model: wp.array2d(dtype=wp.vec3), halves: wp.array2d(dtype=wp.vec3), d: int, slot: int, i: int,
+def pair_mean(model: wp.array2d(dtype=wp.vec3), halves: wp.array2d(dtype=wp.vec3),
+              near_ring: wp.array2d(dtype=wp.int32), near_weight: wp.array2d(dtype=float), d: int, slot: int, i: int,
               j: int) -> wp.vec3:
-    """mu_ik, the pair's modelled Rd, for an entry k of ring ``d`` and ``slot = pixel[k]``: the pixel-area model
-    where the entry has one (pixel_pairs, ``2 ln mu`` in its slot ``slot - 1``), else the centre sample
-    halves[d, i] halves[d, j] (ring_profiles)."""
-    if slot != 0:
-        m = model[i, slot - 1]
-        mu = wp.vec3(0.0)
-        for c in range(3):
-            if m[c] > 0.25 * LOG_ZERO:
-                mu[c] = wp.exp(0.5 * m[c])
+    """mu_ik, the pair's modelled Rd, for an entry k of ring ``d`` and ``slot = pixel[k]``.
+
+    slot 0: the centre sample halves[d, i] halves[d, j] (ring_profiles). Else the pixel-area mean over the
+    entry's quadrature nodes (section 2.8): sum_q w_q halves[r_q, i] halves[r_q, j] where the nodes are rings
+    of their own (``near_ring``/``near_weight``, row ``slot - 1``), or pixel_pairs' ``2 ln mu`` in
+    ``model[i, slot - 1]`` where they are not (``near_ring`` empty).
+    """
+    if slot == 0:
+        return wp.cw_mul(halves[d, i], halves[d, j])
+    mu = wp.vec3(0.0)
+    if near_ring.shape[0] > 0:
+        for q in range(near_ring.shape[1]):
+            w = near_weight[slot - 1, q]
+            if w > 0.0:
+                r = near_ring[slot - 1, q]
+                mu = mu + w * wp.cw_mul(halves[r, i], halves[r, j])
         return mu
-    return wp.cw_mul(halves[d, i], halves[d, j])
+    m = model[i, slot - 1]
+    for c in range(3):
+        if m[c] > 0.25 * LOG_ZERO:
+            mu[c] = wp.exp(0.5 * m[c])
+    return mu
 
 
 @wp.func
@@ -1122,8 +1134,9 @@ def scoring_terms(a: float, b: float, mu: float, f: float) -> wp.vec3:
 
 
 @wp.kernel
-def poisson_step(model: wp.array2d(dtype=wp.vec3), halves: wp.array2d(dtype=wp.vec3), entry: wp.array(dtype=wp.vec2i),
-                 own: wp.array2d(dtype=wp.vec3), mirrored: wp.array2d(dtype=wp.vec3),
+def poisson_step(model: wp.array2d(dtype=wp.vec3), halves: wp.array2d(dtype=wp.vec3),
+                 near_ring: wp.array2d(dtype=wp.int32), near_weight: wp.array2d(dtype=float),
+                 entry: wp.array(dtype=wp.vec2i), own: wp.array2d(dtype=wp.vec3), mirrored: wp.array2d(dtype=wp.vec3),
                  seg_offsets: wp.array(dtype=wp.vec2i), seg_coef: wp.array(dtype=wp.vec2),
                  seg_start: wp.array(dtype=wp.int32), zero: int, floor: wp.vec3, width: int, height: int,
                  first_item: int, coupling: wp.array2d(dtype=wp.vec3), band0: wp.array2d(dtype=wp.vec3),
@@ -1163,7 +1176,7 @@ def poisson_step(model: wp.array2d(dtype=wp.vec3), halves: wp.array2d(dtype=wp.v
             b = mirrored[i, e]
             if j >= 0 and wp.max(wp.max(a), wp.max(b)) >= 0.0:
                 ring_slot = entry[e]
-                mu = pair_mean(model, halves, ring_slot[0], ring_slot[1], i, j)
+                mu = pair_mean(model, halves, near_ring, near_weight, ring_slot[0], ring_slot[1], i, j)
                 wa = wp.vec3(0.0)
                 wb = wp.vec3(0.0)
                 t = wp.vec3(0.0)
@@ -1235,6 +1248,7 @@ def scale_channels(a: wp.array(dtype=wp.vec3), factor: wp.vec3, first_item: int)
 
 @wp.kernel
 def model_error(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32), halves: wp.array2d(dtype=wp.vec3),
+                near_ring: wp.array2d(dtype=wp.int32), near_weight: wp.array2d(dtype=float),
                 ring: wp.array(dtype=wp.int32), rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3),
                 offsets: wp.array2d(dtype=wp.int32), width: int, height: int, first_item: int,
                 err: wp.array(dtype=float)):
@@ -1251,7 +1265,7 @@ def model_error(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32
             j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
             mu = wp.vec3(0.0)
             if j >= 0:
-                mu = pair_mean(model, halves, ring[k], pixel[k], i, j)
+                mu = pair_mean(model, halves, near_ring, near_weight, ring[k], pixel[k], i, j)
             for c in range(3):
                 if seen[c] > 0.0:
                     meas = rd[i, k][c]
@@ -1322,8 +1336,25 @@ class ForwardModel:
         self.model = wp.zeros((m, max(len(entries), 1)), dtype=wp.vec3, device=dev)
         stencil = system.stencil
         self.ring = wp.array(stencil.ring, dtype=wp.int32, device=dev)
-        self.ring_radii = wp.array(stencil.ring_radii, dtype=float, device=dev)
-        self.halves = wp.empty((len(stencil.ring_radii), m), dtype=wp.vec3, device=dev)  # ring_profiles' table
+        # Where the steps are fused, the pixel-area entries' quadrature nodes become rings of their own after the
+        # stencil's, so one table serves every pair (pair_mean) and pixel_pairs runs only for the other paths'
+        # log-domain model: fewer exponentials (a node radius is shared by up to 8 entries, and by both points),
+        # unless they outnumber the stencil's entries (far_nodes of many nodes), when the table would outgrow
+        # one pair-sized array.
+        ring_radii, near_ring, near_weight = stencil.ring_radii, np.zeros((0, 1), np.int32), np.zeros((0, 1))
+        if self.fused and len(entries):
+            node_r, node_w = node_r[entries].astype(np.float32), node_w[entries]
+            live = node_w > 0
+            radii = np.unique(node_r[live])
+            if len(radii) <= len(stencil.offsets):
+                index = np.where(live, np.searchsorted(radii, node_r).clip(0, len(radii) - 1), 0)
+                ring_radii = np.concatenate([stencil.ring_radii, radii]).astype(np.float32)
+                near_ring = (len(stencil.ring_radii) + index).astype(np.int32)
+                near_weight = np.where(live, node_w, 0.0)
+        self.near_ring = wp.array(near_ring, dtype=wp.int32, device=dev)
+        self.near_weight = wp.array(near_weight.astype(np.float32), dtype=float, device=dev)
+        self.ring_radii = wp.array(ring_radii, dtype=float, device=dev)
+        self.halves = wp.empty((len(ring_radii), m), dtype=wp.vec3, device=dev)  # ring_profiles' table
         self._radial = (wp.array(np.full((m, 3), (n1 - 1) / system.max_radius, np.float32), dtype=wp.vec3,
                                  device=dev), wp.zeros(m, dtype=wp.vec3, device=dev))
         self._dots = _Dots(m * stencil.offsets.shape[0], dev)
@@ -1368,14 +1399,15 @@ class ForwardModel:
         return self._dots.slots.numpy()[3]
 
     def predict(self, table: wp.array, scale: wp.array | None = None, offset: wp.array | None = None,
-                cut: bool = False, local: bool = False) -> wp.array:
-        """``2 ln mu`` of the pairs modelled over their pixel's area into :attr:`model` (slot ``pixel[k] - 1``),
-        and every point's ``sqrt P`` at the rings into :attr:`halves`, which give the other pairs' ``mu``
-        (kernels ``pixel_pairs``, ``ring_profiles``), from fitted knots (default) or stored parameters."""
+                cut: bool = False, local: bool = False, model: bool = True) -> wp.array:
+        """Every point's ``sqrt P`` at the rings into :attr:`halves`, which give the pairs' ``mu`` (kernel
+        ``ring_profiles``), and ``2 ln mu`` of the pairs modelled over their pixel's area into :attr:`model`
+        (slot ``pixel[k] - 1``; kernel ``pixel_pairs``) where ``model`` asks for it or their nodes are no
+        rings, from fitted knots (default) or stored parameters."""
         s = self.system
         scale, offset = (scale, offset) if scale is not None else self._radial
         entries = self._pixel_entries
-        if entries.shape[0]:
+        if entries.shape[0] and (model or self.near_ring.shape[0] == 0):
             s.launch(pixel_pairs, s.shape[0] * entries.shape[0], [
                 table, scale, offset, int(cut), s.offsets, self.node_r, self.node_w, self.nodes, entries, int(local),
                 s.width, s.height], [self.model])
@@ -1393,8 +1425,9 @@ class ForwardModel:
         and the solve is for the new ``x`` itself.
         """
         s = self.system
-        self.predict(x, local=local)
-        if scheme == "poisson" and self.fused and not local:
+        fused = scheme == "poisson" and self.fused and not local
+        self.predict(x, local=local, model=not fused)
+        if fused:
             return self._poisson_step(x, floor)
         if scheme == "poisson":
             s.launch(poisson_targets, s.shape[0], [
@@ -1435,8 +1468,8 @@ class ForwardModel:
         bands = [s.zeros() for _ in range(3)]
         rhs, weight_sum = s.zeros(), wp.zeros(m, dtype=wp.vec3, device=self.device)
         s.launch(poisson_step, m, [
-            self.model, self.halves, self.entry, *self._records, s.seg_offsets, s.seg_coef, s.seg_start,
-            s.stencil.seg_zero, wp.vec3(*np.asarray(floor, np.float32)), s.width, s.height],
+            self.model, self.halves, self.near_ring, self.near_weight, self.entry, *self._records, s.seg_offsets,
+            s.seg_coef, s.seg_start, s.stencil.seg_zero, wp.vec3(*np.asarray(floor, np.float32)), s.width, s.height],
             [s.coupling, bands[0], bands[1], rhs, weight_sum], min_items=TILE_POINTS)
         # Weights normalised to mean 1 over the observed pairs, as in retarget's other path.
         mean = weight_sum.numpy().sum(axis=0, dtype=np.float64) / self._count
@@ -1449,10 +1482,11 @@ class ForwardModel:
     def errors(self, table: wp.array, scale: wp.array | None = None, offset: wp.array | None = None,
                cut: bool = False) -> np.ndarray:
         """Per-point relative error of the predicted pixels against the observed ones (-1 where none)."""
-        self.predict(table, scale, offset, cut)
+        self.predict(table, scale, offset, cut, model=False)
         s = self.system
         err = wp.zeros(s.shape[0], dtype=float, device=self.device)
-        s.launch(model_error, s.shape[0], [self.model, self.pixel, self.halves, self.ring, self.rd, self.observed,
+        s.launch(model_error, s.shape[0], [self.model, self.pixel, self.halves, self.near_ring, self.near_weight,
+                                           self.ring, self.rd, self.observed,
                                            s.offsets, s.width, s.height], [err], min_items=TILE_POINTS)
         return err.numpy()
 
