@@ -379,7 +379,7 @@ class PairNoise:
 def pair_noise(rd: np.ndarray, observed: np.ndarray, floor: np.ndarray) -> PairNoise:
     """The observed pairs, those at the noise ``floor`` and the sum of their shot-noise weights, in one pass.
 
-    ``rd`` float32 ``(m, K, 3)`` (0 where not measured), ``observed`` its mask. Each block of
+    ``rd`` float32 ``(m, K, 3)``, read only where ``observed`` (its mask) holds. Each block of
     :data:`PAIR_BLOCK` points is read once as rows of ``3 K`` entries against the per-channel constants
     repeated along the row (a ``(3,)`` constant broadcast over the channel axis would make every
     elementwise loop three long). The weights are the float32 terms ``v (v / (f (v + f)))`` of
@@ -399,6 +399,7 @@ def pair_noise(rd: np.ndarray, observed: np.ndarray, floor: np.ndarray) -> PairN
         w *= f
         np.divide(v, w, out=w)
         w *= v
+        np.copyto(w, 0.0, where=~o)  # whatever rd holds outside the mask
         total += np.add.reduce(w, axis=0, dtype=np.float64)
     return PairNoise(observed=count, at_floor=at, shot_weight=float(total.reshape(k, 3).sum(axis=0).sum()))
 
@@ -549,7 +550,7 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     # Zeros are measurements: the errors count them whatever the objective; only poisson fits them.
     measurements = tensor.observed()
     observed = measurements if options.weights == "poisson" else valid
-    rd = np.where(measurements, tensor.rd, np.float32(0.0)).astype(np.float32, copy=False)
+    rd = np.ascontiguousarray(tensor.rd, np.float32)  # read only where measured: no copy with zeros elsewhere
     refine = (options.forward == "pixel" or options.weights == "poisson") and options.outer_iters > 0
     # A capture whose beams leave texels out (e.g. --beams stride:4) cannot split each pair's Rd
     # between a beam's profile and its beam-less neighbour's: every beam is fitted to its own window
@@ -612,7 +613,10 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     # Each step's albedos are the next step's "before" (computed once), over the measured points only.
     before = _albedo(x, measured, rs) if refine else None
     if refine:
-        energy = window[0].sum(axis=1)[measured] / 2.0 if windowed else rd[measured].sum(axis=1, dtype=np.float64)
+        if windowed:
+            energy = window[0].sum(axis=1)[measured] / 2.0
+        else:
+            energy = np.where(measurements[measured], rd[measured], 0.0).sum(axis=1, dtype=np.float64)
         tolerance = outer_tolerance(energy, floor if options.weights == "poisson" else np.zeros(3))
     retarget, changes = 0.0, []
     forcing, gradient = inexact_steps(options.tol)
@@ -646,7 +650,7 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     if windowed:
         support = window[1]
     else:
-        support = knot_support(system, forward.observed if options.weights == "poisson" else None)
+        support = knot_support(system, forward.observed_weights() if options.weights == "poisson" else None)
     x = extrapolate_tails(x, support)
     x = interpolate_unmeasured(x, measured, unmeasured, tensor.width, tensor.height)
     filled = tensor.captured & ~supported

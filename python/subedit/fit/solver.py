@@ -156,6 +156,22 @@ def pair_exit(i: int, px: int, py: int, dx: int, dy: int, width: int, height: in
 
 
 @wp.func
+def seen(observed: wp.vec3ub) -> wp.vec3:
+    """1 in each channel of an ``observed`` mask entry that is a measurement, else 0."""
+    return wp.vec3(float(observed[0]), float(observed[1]), float(observed[2]))
+
+
+@wp.func
+def measured(rd: wp.vec3, observed: wp.vec3ub) -> wp.vec3:
+    """The measured Rd of a pair in each channel it is observed in, -1 in the others (whatever ``rd`` holds there)."""
+    out = wp.vec3(-1.0)
+    for c in range(3):
+        if observed[c] != wp.uint8(0):
+            out[c] = rd[c]
+    return out
+
+
+@wp.func
 def pair_value(x: wp.array2d(dtype=wp.vec3), coef: wp.array2d(dtype=float), first: wp.array(dtype=wp.int32),
                count: wp.array(dtype=wp.int32), i: int, j: int, k: int) -> wp.vec3:
     """(A x)_ik = sum_q a_kq (x_i[q] + x_j[q]): eq. 8 with the entry's coefficients (section 2.8)."""
@@ -247,11 +263,12 @@ def point_gather(z: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int3
 
 
 @wp.kernel
-def window_sums(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3),
+def window_sums(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3ub),
                 offsets: wp.array2d(dtype=wp.int32), seg_order: wp.array(dtype=wp.int32),
                 seg_start: wp.array(dtype=wp.int32), coef: wp.array2d(dtype=float), width: int, height: int,
                 first_item: int, total: wp.array2d(dtype=wp.vec3), count: wp.array2d(dtype=wp.vec3)):
-    """total_iq = (A^T Rd)_iq and count_iq = (A^T O)_iq over point i's entry and exit pairs in one pass: their
+    """total_iq = (A^T Rd)_iq and count_iq = (A^T O)_iq over point i's entry and exit pairs in one pass (Rd of the
+    observed pairs O only, whatever ``rd`` holds at the others): their
     ratio is the hat-weighted mean of the measured Rd, zeros included, around radius r_q of point i (the
     window start of the outer steps, docs/design.md section 2.8). Segment by segment, as normal_product."""
     i = wp.tid() + first_item
@@ -266,12 +283,13 @@ def window_sums(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec
         count_high = wp.vec3(0.0)
         for e in range(seg_start[q], seg_start[q + 1]):
             k = seg_order[e]
-            t = rd[i, k]
-            o = observed[i, k]
+            o = seen(observed[i, k])
+            t = wp.cw_mul(o, rd[i, k])
             p = neighbour(px, py, -offsets[k, 0], -offsets[k, 1], width, height)
             if p >= 0:
-                t = t + rd[p, k]
-                o = o + observed[p, k]
+                o_exit = seen(observed[p, k])
+                t = t + wp.cw_mul(o_exit, rd[p, k])
+                o = o + o_exit
             a0 = coef[k, q]
             a1 = coef[k, q + 1]
             total_low = total_low + a0 * t
@@ -980,52 +998,56 @@ def log_targets(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32
 
 @wp.kernel
 def poisson_targets(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32), x: wp.array2d(dtype=wp.vec3),
-                    rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3),
+                    rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3ub),
                     offsets: wp.array2d(dtype=wp.int32),
                     coef: wp.array2d(dtype=float), first: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32),
                     floor: wp.vec3, local: int, width: int, height: int, first_item: int,
-                    y: wp.array2d(dtype=wp.vec3), omega: wp.array2d(dtype=wp.vec3)):
+                    y: wp.array2d(dtype=wp.vec3), omega: wp.array2d(dtype=wp.vec3),
+                    weight_sum: wp.array(dtype=wp.vec3)):
     """One Fisher-scoring step of the noise-aware objective (docs/design.md section 2.8), per pair and channel:
 
     y = (A x) + 2 (Rd - mu) / mu (the working response, zeros included), omega = mu^2 / (f (mu + f)),
     the inverse variance of 2 ln Rd under shot noise of one-count level f plus a floor f^2. One
-    thread per point i, over its stencil.
+    thread per point i, over its stencil; ``weight_sum``: sum_k omega_ik, for the weights' normalisation.
     """
     i = wp.tid() + first_item
     px = i % width
     py = i // width
+    total = wp.vec3(0.0)
     for k in range(y.shape[1]):
         j = pair_exit(i, px, py, offsets[k, 0], offsets[k, 1], width, height, local)
         yv = wp.vec3(0.0)
         om = wp.vec3(0.0)
-        seen = observed[i, k]
-        if j >= 0 and (seen[0] > 0.0 or seen[1] > 0.0 or seen[2] > 0.0):
+        meas = measured(rd[i, k], observed[i, k])
+        if j >= 0 and wp.max(meas) >= 0.0:
             centre = pair_value(x, coef, first, count, i, j, k)
             m = pair_model(model, pixel, centre, i, k)
             for c in range(3):
-                if seen[c] > 0.0 and m[c] > 0.25 * LOG_ZERO:
+                if meas[c] >= 0.0 and m[c] > 0.25 * LOG_ZERO:
                     mu = wp.exp(0.5 * m[c])
                     if mu > MIN_PREDICTED:
-                        yv[c] = centre[c] + wp.min(2.0 * (rd[i, k][c] - mu) / mu, MAX_WORKING_RESIDUAL)
+                        yv[c] = centre[c] + wp.min(2.0 * (meas[c] - mu) / mu, MAX_WORKING_RESIDUAL)
                         om[c] = mu * mu / (floor[c] * (mu + floor[c]))
         y[i, k] = yv
         omega[i, k] = om
+        total = total + om
+    weight_sum[i] = total
 
 
 @wp.kernel
-def pair_records(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3),
+def pair_records(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3ub),
                  seg_order: wp.array(dtype=wp.int32), seg_offsets: wp.array(dtype=wp.vec2i),
                  seg_coef: wp.array(dtype=wp.vec2), seg_start: wp.array(dtype=wp.int32),
                  mirror: wp.array(dtype=wp.int32), width: int, height: int, first_item: int,
-                 own: wp.array2d(dtype=wp.vec3), mirrored: wp.array2d(dtype=wp.vec3),
-                 total: wp.array2d(dtype=wp.vec3), count: wp.array2d(dtype=wp.vec3)):
-    """Point i's pair records in segment order (entry e = seg_order[e] = k) and its window sums, in one pass.
+                 mirrored: wp.array2d(dtype=wp.vec3), total: wp.array2d(dtype=wp.vec3),
+                 count: wp.array2d(dtype=wp.vec3)):
+    """Point i's mirrored records in segment order (entry e = seg_order[e] = k) and its window sums, in one pass.
 
-    own_ie = Rd_ik where observed, else -1; mirrored_ie = Rd of the mirrored pair (j, k'), j = i + d_k,
-    d_k' = -d_k, where observed, else -1 (both -1 where j leaves the sample): made once per fit, so
-    poisson_step reads both in point i's row in its own order. The mirrored pairs are the pairs whose exit
-    is i, so the same pass gives window_sums' total_iq = (A^T Rd)_iq and count_iq = (A^T O)_iq over i's
-    entry and exit pairs (the window start, docs/design.md section 2.8), with the same terms.
+    mirrored_ie = the measured Rd of the mirrored pair (j, k'), j = i + d_k, d_k' = -d_k, where observed, else
+    -1 (-1 where j leaves the sample): made once per fit, so poisson_step reads each pair's mirror in point i's
+    row, in its own order. The mirrored pairs are the pairs whose exit is i, so the same pass gives
+    window_sums' total_iq = (A^T Rd)_iq and count_iq = (A^T O)_iq over i's entry and exit pairs (the window
+    start, docs/design.md section 2.8), with the same terms.
     """
     i = wp.tid() + first_item
     px = i % width
@@ -1040,22 +1062,17 @@ def pair_records(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.ve
         for e in range(seg_start[q], seg_start[q + 1]):
             k = seg_order[e]
             d = seg_offsets[e]
-            t = rd[i, k]
-            o = observed[i, k]
-            a = wp.vec3(-1.0)
+            o = seen(observed[i, k])
+            t = wp.cw_mul(o, rd[i, k])
             b = wp.vec3(-1.0)
             j = neighbour(px, py, d[0], d[1], width, height)
             if j >= 0:
-                t_exit = rd[j, mirror[k]]
-                o_exit = observed[j, mirror[k]]
-                for c in range(3):
-                    if o[c] > 0.0:
-                        a[c] = t[c]
-                    if o_exit[c] > 0.0:
-                        b[c] = t_exit[c]
-                t = t + t_exit
+                exit_rd = rd[j, mirror[k]]
+                exit_observed = observed[j, mirror[k]]
+                b = measured(exit_rd, exit_observed)
+                o_exit = seen(exit_observed)
+                t = t + wp.cw_mul(o_exit, exit_rd)
                 o = o + o_exit
-            own[i, e] = a
             mirrored[i, e] = b
             h = seg_coef[e]
             total_low = total_low + h[0] * t
@@ -1136,24 +1153,25 @@ def scoring_terms(a: float, b: float, mu: float, f: float) -> wp.vec3:
 @wp.kernel
 def poisson_step(model: wp.array2d(dtype=wp.vec3), halves: wp.array2d(dtype=wp.vec3),
                  near_ring: wp.array2d(dtype=wp.int32), near_weight: wp.array2d(dtype=float),
-                 entry: wp.array(dtype=wp.vec2i), own: wp.array2d(dtype=wp.vec3), mirrored: wp.array2d(dtype=wp.vec3),
-                 seg_offsets: wp.array(dtype=wp.vec2i), seg_coef: wp.array(dtype=wp.vec2),
-                 seg_start: wp.array(dtype=wp.int32), zero: int, floor: wp.vec3, width: int, height: int,
-                 first_item: int, coupling: wp.array2d(dtype=wp.vec3), band0: wp.array2d(dtype=wp.vec3),
-                 band1: wp.array2d(dtype=wp.vec3), gradient: wp.array2d(dtype=wp.vec3),
-                 weight_sum: wp.array(dtype=wp.vec3)):
+                 entry: wp.array(dtype=wp.vec2i), rd: wp.array2d(dtype=wp.vec3),
+                 observed: wp.array2d(dtype=wp.vec3ub), mirrored: wp.array2d(dtype=wp.vec3),
+                 seg_order: wp.array(dtype=wp.int32), seg_offsets: wp.array(dtype=wp.vec2i),
+                 seg_coef: wp.array(dtype=wp.vec2), seg_start: wp.array(dtype=wp.int32), zero: int, floor: wp.vec3,
+                 width: int, height: int, first_item: int, coupling: wp.array2d(dtype=wp.vec3),
+                 band0: wp.array2d(dtype=wp.vec3), band1: wp.array2d(dtype=wp.vec3),
+                 gradient: wp.array2d(dtype=wp.vec3), weight_sum: wp.array(dtype=wp.vec3)):
     """One Fisher-scoring step's system for point i in one sequential pass over its row (the CPU's).
 
     Pair (i, k) and its mirror (j, k') share the model mu (equal radii, the same two profiles; pair_mean),
     so each entry k gives both weights w = mu^2 / (f (mu + f)) and working residuals r = 2 (Rd - mu) / mu
-    (poisson_targets) from ``own`` and ``mirrored`` (pair_records): the coupling c_ik = w_ik + w_jk', the
-    data part of point i's block and its data gradient sum_k a_k (w_ik r_ik + w_jk' r_jk') = (A^T W r)_i,
-    all before the weights' normalisation, which ``scale_blocks`` applies. The step from x solves
-    N dx = A^T W r - (lambda^2 L^T L + mu I) x (the Gauss-Newton system N x' = A^T W (A x + r) less N x,
-    docs/design.md sections 2.5, 2.8, 2.10), so no product with x is needed here. ``weight_sum``:
-    sum_k w_ik, for the normalisation. The entries are visited segment by segment (normal_product), so
-    each knot's sums stay in registers, and the records, the couplings and the tables (``entry``: each
-    entry's ring and pixel slot) are in that order.
+    (poisson_targets) from the pair's measurement and its mirror's (``mirrored``, pair_records): the coupling
+    c_ik = w_ik + w_jk', the data part of point i's block and its data gradient
+    sum_k a_k (w_ik r_ik + w_jk' r_jk') = (A^T W r)_i, all before the weights' normalisation, which
+    ``scale_blocks`` applies. The step from x solves N dx = A^T W r - (lambda^2 L^T L + mu I) x, the
+    Gauss-Newton system N x' = A^T W (A x + r) less N x (docs/design.md sections 2.5, 2.8, 2.10), so no
+    product with x is needed here. ``weight_sum``: sum_k w_ik, for the normalisation. The entries are
+    visited segment by segment (normal_product), so each knot's sums stay in registers, and the mirrored
+    records, the couplings and the tables (``entry``: each entry's ring and pixel slot) are in that order.
     """
     i = wp.tid() + first_item
     n1 = band0.shape[1]
@@ -1172,7 +1190,8 @@ def poisson_step(model: wp.array2d(dtype=wp.vec3), halves: wp.array2d(dtype=wp.v
             c = wp.vec3(0.0)
             d = seg_offsets[e]
             j = neighbour(px, py, d[0], d[1], width, height)
-            a = own[i, e]
+            k = seg_order[e]
+            a = measured(rd[i, k], observed[i, k])
             b = mirrored[i, e]
             if j >= 0 and wp.max(wp.max(a), wp.max(b)) >= 0.0:
                 ring_slot = entry[e]
@@ -1249,7 +1268,7 @@ def scale_channels(a: wp.array(dtype=wp.vec3), factor: wp.vec3, first_item: int)
 @wp.kernel
 def model_error(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32), halves: wp.array2d(dtype=wp.vec3),
                 near_ring: wp.array2d(dtype=wp.int32), near_weight: wp.array2d(dtype=float),
-                ring: wp.array(dtype=wp.int32), rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3),
+                ring: wp.array(dtype=wp.int32), rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3ub),
                 offsets: wp.array2d(dtype=wp.int32), width: int, height: int, first_item: int,
                 err: wp.array(dtype=float)):
     """e_i = ||Rd_meas(i, .) - mu(i, .)|| / ||Rd_meas(i, .)|| over i's observed pairs, channels summed (section 2.7);
@@ -1260,22 +1279,21 @@ def model_error(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.int32
     num = float(0.0)
     den = float(0.0)
     for k in range(offsets.shape[0]):
-        seen = observed[i, k]
-        if seen[0] > 0.0 or seen[1] > 0.0 or seen[2] > 0.0:
+        meas = measured(rd[i, k], observed[i, k])
+        if wp.max(meas) >= 0.0:
             j = neighbour(px, py, offsets[k, 0], offsets[k, 1], width, height)
             mu = wp.vec3(0.0)
             if j >= 0:
                 mu = pair_mean(model, halves, near_ring, near_weight, ring[k], pixel[k], i, j)
             for c in range(3):
-                if seen[c] > 0.0:
-                    meas = rd[i, k][c]
-                    num += (meas - mu[c]) * (meas - mu[c])
-                    den += meas * meas
+                if meas[c] >= 0.0:
+                    num += (meas[c] - mu[c]) * (meas[c] - mu[c])
+                    den += meas[c] * meas[c]
     err[i] = wp.where(den > 0.0, wp.sqrt(num / wp.max(den, 1.0e-30)), -1.0)
 
 
 @wp.kernel
-def point_support(observed: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype=wp.int32), zero: int, width: int,
+def point_support(observed: wp.array2d(dtype=wp.vec3ub), offsets: wp.array2d(dtype=wp.int32), zero: int, width: int,
                   height: int, first_item: int, out: wp.array(dtype=wp.vec3)):
     """Pairs each point takes part in, as entry (i, k) or as exit (i - d_k, k), per channel; the self pair once."""
     i = wp.tid() + first_item
@@ -1283,20 +1301,29 @@ def point_support(observed: wp.array2d(dtype=wp.vec3), offsets: wp.array2d(dtype
     py = i // width
     acc = wp.vec3(0.0)
     for k in range(offsets.shape[0]):
-        acc = acc + observed[i, k]
+        acc = acc + seen(observed[i, k])
         if k != zero:
             p = neighbour(px, py, -offsets[k, 0], -offsets[k, 1], width, height)
             if p >= 0:
-                acc = acc + observed[p, k]
+                acc = acc + seen(observed[p, k])
     out[i] = acc
+
+
+@wp.kernel
+def mask_weights(observed: wp.array2d(dtype=wp.vec3ub), first_item: int, out: wp.array2d(dtype=wp.vec3)):
+    """out_ik = 1 in each channel where pair (i, k) is observed, else 0."""
+    i = wp.tid() + first_item
+    for k in range(observed.shape[1]):
+        out[i, k] = seen(observed[i, k])
 
 
 class ForwardModel:
     """What a capture pixel measures, on the system's device: the pixel-area mean of ``Rd`` (section 2.8).
 
     ``nodes`` are the radii and weights of :func:`subedit.model.stencil.pixel_quadrature` (or one
-    node at the pixel centre, weight 1, for the centre-sample model); ``rd`` the measured values
-    (0 at zeros) and ``observed`` which pairs are measurements.
+    node at the pixel centre, weight 1, for the centre-sample model); ``rd`` float32 ``(m, K, 3)`` the measured
+    values (0 at zeros; what it holds at the other entries is never read) and ``observed`` the boolean mask of
+    the pairs that are measurements.
     """
 
     def __init__(self, system: NormalSystem, rd: np.ndarray, observed: np.ndarray, node_r: np.ndarray,
@@ -1326,12 +1353,12 @@ class ForwardModel:
         self.entry = wp.array(np.stack([system.stencil.ring[order], slot[order]], axis=1).astype(np.int32),
                               dtype=wp.vec2i, device=dev)
         self._pixel_entries = wp.array(entries.astype(np.int32), dtype=wp.int32, device=dev)
-        # The two largest arrays of the fit: the CPU reads the caller's float32 arrays in place (each copy
-        # would write 12 bytes per pair and fault in fresh pages); CUDA uploads them.
+        # The measurements: the CPU reads the caller's float32 values and boolean mask in place (each copy would
+        # write a pair-sized array and fault in fresh pages); CUDA uploads them.
         self.rd = _pair_array(rd, dev)
-        self.observed = _pair_array(observed, dev)
+        self.observed = self.upload_mask(observed)
         self._y_meas = None  # the measured targets, kept before the first log-domain retarget
-        self._records = None  # pair_records' (own, mirrored), made at the first one-pass poisson step
+        self._mirrored = None  # pair_records' mirrored measurements, made at the first one-pass poisson step
         m, n1 = system.shape
         self.model = wp.zeros((m, max(len(entries), 1)), dtype=wp.vec3, device=dev)
         stencil = system.stencil
@@ -1357,13 +1384,19 @@ class ForwardModel:
         self.halves = wp.empty((len(ring_radii), m), dtype=wp.vec3, device=dev)  # ring_profiles' table
         self._radial = (wp.array(np.full((m, 3), (n1 - 1) / system.max_radius, np.float32), dtype=wp.vec3,
                                  device=dev), wp.zeros(m, dtype=wp.vec3, device=dev))
-        self._dots = _Dots(m * stencil.offsets.shape[0], dev)
-        count = self._dots_host(self.observed, self.observed)
-        self._count = np.maximum(count, 1.0)
+        count = np.count_nonzero(np.asarray(observed).reshape(-1, 3), axis=0)  # the observed pairs per channel
+        self._count = np.maximum(count.astype(np.float64), 1.0)
 
     def upload_mask(self, mask: np.ndarray) -> wp.array:
-        """A boolean ``(m, K, 3)`` mask as a 0/1 device array over the pairs."""
-        return wp.array(np.ascontiguousarray(mask, np.float32), dtype=wp.vec3, device=self.device)
+        """A boolean ``(m, K, 3)`` mask as a ``vec3ub`` device array over the pairs (on the CPU, the same memory)."""
+        host = np.ascontiguousarray(mask, np.bool_).view(np.uint8)
+        return wp.array(host, dtype=wp.vec3ub, device=self.device, copy=self.device.is_cuda)
+
+    def observed_weights(self) -> wp.array:
+        """:attr:`observed` as 0/1 pair weights ``(m, K)`` of ``vec3`` (a new pair-sized array, for the gathers)."""
+        out = wp.empty(self.system.pair_shape, dtype=wp.vec3, device=self.device)
+        self.system.launch(mask_weights, out.shape[0], [self.observed], [out], min_items=TILE_POINTS)
+        return out
 
     def point_support(self, mask: wp.array | None = None) -> np.ndarray:
         """Pairs of ``mask`` (default :attr:`observed`) each point takes part in, as entry or exit: ``(m, 3)`` int64.
@@ -1393,10 +1426,6 @@ class ForwardModel:
         s.launch(window_sums, s.shape[0], [self.rd, self.observed, s.offsets, s.seg_order, s.seg_start, s.coef,
                                            s.width, s.height], [total, count], min_items=TILE_POINTS)
         return total.numpy(), count.numpy()
-
-    def _dots_host(self, a: wp.array, b: wp.array) -> np.ndarray:
-        self._dots(a, b, 3)
-        return self._dots.slots.numpy()[3]
 
     def predict(self, table: wp.array, scale: wp.array | None = None, offset: wp.array | None = None,
                 cut: bool = False, local: bool = False, model: bool = True) -> wp.array:
@@ -1430,11 +1459,12 @@ class ForwardModel:
         if fused:
             return self._poisson_step(x, floor)
         if scheme == "poisson":
+            weight_sum = wp.zeros(s.shape[0], dtype=wp.vec3, device=self.device)
             s.launch(poisson_targets, s.shape[0], [
                 self.model, self.pixel, x, self.rd, self.observed, s.offsets, s.coef, s.first, s.count,
-                wp.vec3(*np.asarray(floor, np.float32)), int(local), s.width, s.height], [s.y, s.omega],
+                wp.vec3(*np.asarray(floor, np.float32)), int(local), s.width, s.height], [s.y, s.omega, weight_sum],
                 min_items=TILE_POINTS)
-            mean = self._dots_host(s.omega, self.observed) / self._count
+            mean = weight_sum.numpy().sum(axis=0, dtype=np.float64) / self._count
             factor = np.where(mean > 0, 1.0 / np.maximum(mean, 1e-300), 1.0).astype(np.float32)
             s.launch(scale_channels, s.omega.size, [s.omega.flatten(), wp.vec3(*factor)])
             s.update_weights()
@@ -1446,16 +1476,14 @@ class ForwardModel:
                 s.height], [s.y], min_items=TILE_POINTS)
 
     def _make_records(self) -> tuple[np.ndarray, np.ndarray]:
-        """Make the pair records :meth:`_poisson_step` reads (kernel ``pair_records``, once per fit) and return the
-        window sums the same pass gives (:meth:`window_sums`)."""
+        """Make the mirrored records :meth:`_poisson_step` reads (kernel ``pair_records``, once per fit) and return
+        the window sums the same pass gives (:meth:`window_sums`)."""
         s = self.system
-        # Each pair's measurement and its mirror's, in point i's row (every one written).
-        self._records = (wp.empty(s.pair_shape, dtype=wp.vec3, device=self.device),
-                         wp.empty(s.pair_shape, dtype=wp.vec3, device=self.device))
+        self._mirrored = wp.empty(s.pair_shape, dtype=wp.vec3, device=self.device)  # every entry written
         total, count = s.zeros(), s.zeros()
         s.launch(pair_records, s.shape[0], [self.rd, self.observed, s.seg_order, s.seg_offsets, s.seg_coef,
                                             s.seg_start, s.mirror, s.width, s.height],
-                 [*self._records, total, count], min_items=TILE_POINTS)
+                 [self._mirrored, total, count], min_items=TILE_POINTS)
         return total.numpy(), count.numpy()
 
     def _poisson_step(self, x: wp.array, floor: np.ndarray) -> wp.array:
@@ -1463,13 +1491,14 @@ class ForwardModel:
         sets the system's blocks and couplings and returns the right-hand side of the step ``dx`` from ``x``."""
         s = self.system
         m = s.shape[0]
-        if self._records is None:
+        if self._mirrored is None:
             self._make_records()
         bands = [s.zeros() for _ in range(3)]
         rhs, weight_sum = s.zeros(), wp.zeros(m, dtype=wp.vec3, device=self.device)
         s.launch(poisson_step, m, [
-            self.model, self.halves, self.near_ring, self.near_weight, self.entry, *self._records, s.seg_offsets,
-            s.seg_coef, s.seg_start, s.stencil.seg_zero, wp.vec3(*np.asarray(floor, np.float32)), s.width, s.height],
+            self.model, self.halves, self.near_ring, self.near_weight, self.entry, self.rd, self.observed,
+            self._mirrored, s.seg_order, s.seg_offsets, s.seg_coef, s.seg_start, s.stencil.seg_zero,
+            wp.vec3(*np.asarray(floor, np.float32)), s.width, s.height],
             [s.coupling, bands[0], bands[1], rhs, weight_sum], min_items=TILE_POINTS)
         # Weights normalised to mean 1 over the observed pairs, as in retarget's other path.
         mean = weight_sum.numpy().sum(axis=0, dtype=np.float64) / self._count
