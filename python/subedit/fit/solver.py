@@ -1034,24 +1034,51 @@ def poisson_targets(model: wp.array2d(dtype=wp.vec3), pixel: wp.array(dtype=wp.i
     weight_sum[i] = total
 
 
-@wp.kernel
-def pair_records(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3ub),
-                 seg_order: wp.array(dtype=wp.int32), seg_offsets: wp.array(dtype=wp.vec2i),
-                 seg_coef: wp.array(dtype=wp.vec2), seg_start: wp.array(dtype=wp.int32),
-                 mirror: wp.array(dtype=wp.int32), width: int, height: int, first_item: int,
-                 mirrored: wp.array2d(dtype=wp.vec3), total: wp.array2d(dtype=wp.vec3),
-                 count: wp.array2d(dtype=wp.vec3)):
-    """Point i's mirrored records in segment order (entry e = seg_order[e] = k) and its window sums, in one pass.
+#: The blocks mirror_records copies: this many consecutive points times this many consecutive entries, so the
+#: rows it reads (the mirrored pairs') and writes stay in cache from one entry to the next (a few hundred KB).
+MIRROR_POINTS = 64
+MIRROR_ENTRIES = 32
 
-    mirrored_ie = the measured Rd of the mirrored pair (j, k'), j = i + d_k, d_k' = -d_k, where observed, else
-    -1 (-1 where j leaves the sample): made once per fit, so poisson_step reads each pair's mirror in point i's
-    row, in its own order. The mirrored pairs are the pairs whose exit is i, so the same pass gives
-    window_sums' total_iq = (A^T Rd)_iq and count_iq = (A^T O)_iq over i's entry and exit pairs (the window
-    start, docs/design.md section 2.8), with the same terms.
+
+@wp.kernel
+def mirror_records(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3ub),
+                   seg_order: wp.array(dtype=wp.int32), seg_offsets: wp.array(dtype=wp.vec2i),
+                   mirror: wp.array(dtype=wp.int32), width: int, height: int, first_item: int,
+                   mirrored: wp.array2d(dtype=wp.vec3)):
+    """mirrored_ie = the measured Rd of the mirrored pair (j, k'), k = seg_order[e], j = i + d_k, d_k' = -d_k,
+    where observed, else -1 (-1 where j leaves the sample): each pair's mirror in point i's row, in segment
+    order, made once per fit so that poisson_step reads it sequentially.
+
+    A transpose: pair (j, k') lies in another point's row for every entry, so one item copies a block of
+    MIRROR_POINTS points by MIRROR_ENTRIES entries, entry by entry, and the rows it touches are still in
+    cache for the next entry (whose mirror is the neighbouring column of nearly the same rows).
     """
+    t = wp.tid() + first_item
+    m = rd.shape[0]
+    blocks = (m + MIRROR_POINTS - 1) // MIRROR_POINTS
+    e0 = (t // blocks) * MIRROR_ENTRIES
+    i0 = (t % blocks) * MIRROR_POINTS
+    for e in range(e0, wp.min(e0 + MIRROR_ENTRIES, rd.shape[1])):
+        k = seg_order[e]
+        d = seg_offsets[e]
+        mk = mirror[k]
+        for i in range(i0, wp.min(i0 + MIRROR_POINTS, m)):
+            b = wp.vec3(-1.0)
+            j = neighbour(i % width, i // width, d[0], d[1], width, height)
+            if j >= 0:
+                b = measured(rd[j, mk], observed[j, mk])
+            mirrored[i, e] = b
+
+
+@wp.kernel
+def record_window_sums(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3ub),
+                       mirrored: wp.array2d(dtype=wp.vec3), seg_order: wp.array(dtype=wp.int32),
+                       seg_coef: wp.array(dtype=wp.vec2), seg_start: wp.array(dtype=wp.int32), first_item: int,
+                       total: wp.array2d(dtype=wp.vec3), count: wp.array2d(dtype=wp.vec3)):
+    """window_sums from point i's own row: total_iq = (A^T Rd)_iq and count_iq = (A^T O)_iq over its entry
+    pairs (i, k) and its exit pairs, which are the mirrored pairs of its row (mirror_records; measured Rd is
+    never negative, so -1 marks the unobserved), segment by segment, as normal_product."""
     i = wp.tid() + first_item
-    px = i % width
-    py = i // width
     total_carry = wp.vec3(0.0)
     count_carry = wp.vec3(0.0)
     for q in range(total.shape[1]):
@@ -1061,19 +1088,13 @@ def pair_records(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.ve
         count_high = wp.vec3(0.0)
         for e in range(seg_start[q], seg_start[q + 1]):
             k = seg_order[e]
-            d = seg_offsets[e]
             o = seen(observed[i, k])
             t = wp.cw_mul(o, rd[i, k])
-            b = wp.vec3(-1.0)
-            j = neighbour(px, py, d[0], d[1], width, height)
-            if j >= 0:
-                exit_rd = rd[j, mirror[k]]
-                exit_observed = observed[j, mirror[k]]
-                b = measured(exit_rd, exit_observed)
-                o_exit = seen(exit_observed)
-                t = t + wp.cw_mul(o_exit, exit_rd)
-                o = o + o_exit
-            mirrored[i, e] = b
+            b = mirrored[i, e]
+            for c in range(3):
+                if b[c] >= 0.0:
+                    o[c] = o[c] + 1.0
+                    t[c] = t[c] + b[c]
             h = seg_coef[e]
             total_low = total_low + h[0] * t
             total_high = total_high + h[1] * t
@@ -1164,7 +1185,7 @@ def poisson_step(model: wp.array2d(dtype=wp.vec3), halves: wp.array2d(dtype=wp.v
 
     Pair (i, k) and its mirror (j, k') share the model mu (equal radii, the same two profiles; pair_mean),
     so each entry k gives both weights w = mu^2 / (f (mu + f)) and working residuals r = 2 (Rd - mu) / mu
-    (poisson_targets) from the pair's measurement and its mirror's (``mirrored``, pair_records): the coupling
+    (poisson_targets) from the pair's measurement and its mirror's (``mirrored``, mirror_records): the coupling
     c_ik = w_ik + w_jk', the data part of point i's block and its data gradient
     sum_k a_k (w_ik r_ik + w_jk' r_jk') = (A^T W r)_i, all before the weights' normalisation, which
     ``scale_blocks`` applies. The step from x solves N dx = A^T W r - (lambda^2 L^T L + mu I) x, the
@@ -1358,7 +1379,7 @@ class ForwardModel:
         self.rd = _pair_array(rd, dev)
         self.observed = self.upload_mask(observed)
         self._y_meas = None  # the measured targets, kept before the first log-domain retarget
-        self._mirrored = None  # pair_records' mirrored measurements, made at the first one-pass poisson step
+        self._mirrored = None  # mirror_records' mirrored measurements, made at the first one-pass poisson step
         m, n1 = system.shape
         self.model = wp.zeros((m, max(len(entries), 1)), dtype=wp.vec3, device=dev)
         stencil = system.stencil
@@ -1418,7 +1439,7 @@ class ForwardModel:
     def window_sums(self) -> tuple[np.ndarray, np.ndarray]:
         """``(A^T Rd, A^T O)`` per knot ``(m, n + 1, 3)`` each: every point's measured Rd (zeros included) and
         observation count around each knot, from its entry and exit pairs (kernel ``window_sums``; where the
-        steps are :attr:`fused`, ``pair_records``, which makes their records in the same pass)."""
+        steps are :attr:`fused`, from the records they read, ``record_window_sums``)."""
         if self.fused:
             return self._make_records()
         s = self.system
@@ -1476,18 +1497,21 @@ class ForwardModel:
                 s.height], [s.y], min_items=TILE_POINTS)
 
     def _make_records(self) -> tuple[np.ndarray, np.ndarray]:
-        """Make the mirrored records :meth:`_poisson_step` reads (kernel ``pair_records``, once per fit) and return
-        the window sums the same pass gives (:meth:`window_sums`)."""
+        """Make the mirrored records :meth:`_poisson_step` reads (kernel ``mirror_records``, once per fit) and return
+        the window sums they give (:meth:`window_sums`; kernel ``record_window_sums``)."""
         s = self.system
+        m, k = s.pair_shape
         self._mirrored = wp.empty(s.pair_shape, dtype=wp.vec3, device=self.device)  # every entry written
+        blocks = (-(-m // MIRROR_POINTS)) * (-(-k // MIRROR_ENTRIES))
+        s.launch(mirror_records, blocks, [self.rd, self.observed, s.seg_order, s.seg_offsets, s.mirror, s.width,
+                                          s.height], [self._mirrored], min_items=8)
         total, count = s.zeros(), s.zeros()
-        s.launch(pair_records, s.shape[0], [self.rd, self.observed, s.seg_order, s.seg_offsets, s.seg_coef,
-                                            s.seg_start, s.mirror, s.width, s.height],
-                 [self._mirrored, total, count], min_items=TILE_POINTS)
+        s.launch(record_window_sums, m, [self.rd, self.observed, self._mirrored, s.seg_order, s.seg_coef,
+                                         s.seg_start], [total, count], min_items=TILE_POINTS)
         return total.numpy(), count.numpy()
 
     def _poisson_step(self, x: wp.array, floor: np.ndarray) -> wp.array:
-        """The one-pass Fisher-scoring system (kernels ``pair_records`` once, ``poisson_step``, ``scale_blocks``):
+        """The one-pass Fisher-scoring system (kernels ``mirror_records`` once, ``poisson_step``, ``scale_blocks``):
         sets the system's blocks and couplings and returns the right-hand side of the step ``dx`` from ``x``."""
         s = self.system
         m = s.shape[0]
