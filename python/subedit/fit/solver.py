@@ -1405,8 +1405,9 @@ class ForwardModel:
         self.halves = wp.empty((len(ring_radii), m), dtype=wp.vec3, device=dev)  # ring_profiles' table
         self._radial = (wp.array(np.full((m, 3), (n1 - 1) / system.max_radius, np.float32), dtype=wp.vec3,
                                  device=dev), wp.zeros(m, dtype=wp.vec3, device=dev))
-        count = np.count_nonzero(np.asarray(observed).reshape(-1, 3), axis=0)  # the observed pairs per channel
-        self._count = np.maximum(count.astype(np.float64), 1.0)
+        # The observed pairs per channel (three strided counts take a tenth of count_nonzero(axis=0)'s time).
+        count = np.array([np.count_nonzero(np.asarray(observed)[..., c]) for c in range(3)], np.float64)
+        self._count = np.maximum(count, 1.0)
 
     def upload_mask(self, mask: np.ndarray) -> wp.array:
         """A boolean ``(m, K, 3)`` mask as a ``vec3ub`` device array over the pairs (on the CPU, the same memory)."""
