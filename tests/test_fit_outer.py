@@ -220,6 +220,54 @@ def test_ring_tables_and_errors_equal_their_definitions(tensor, fused, monkeypat
                                rtol=1e-5, atol=1e-7)
 
 
+def test_records_and_window_sums_equal_their_definitions(tensor, monkeypatch):
+    """The fused steps' mirrored records (a blocked transpose) hold each pair's mirror, Rd of (i + d_k, -d_k) where
+    observed and -1 elsewhere, in segment order; the window sums they give equal the per-pair kernel's to float32
+    rounding of the same terms summed in another order (1e-5 of the largest: about 2 K = 394 terms at float32's
+    6e-8), and the counts still give each point's support exactly (window_support rounds)."""
+    system, forward = _forward(tensor)
+    assert forward.fused
+    total, count = forward.window_sums()
+    stencil, observed = system.stencil, tensor.observed()
+    order = stencil.seg_order
+    i = np.arange(tensor.num_points)[:, None]
+    px, py = i % tensor.width + stencil.offsets[order, 0], i // tensor.width + stencil.offsets[order, 1]
+    inside = (px >= 0) & (px < tensor.width) & (py >= 0) & (py < tensor.height)
+    j, k_mirror = np.where(inside, py * tensor.width + px, 0), stencil.mirror[order][None, :]
+    want = np.where(inside[..., None] & observed[j, k_mirror], tensor.rd[j, k_mirror], -1.0)
+    np.testing.assert_array_equal(forward.mirrored.numpy(), want)
+    monkeypatch.setattr(solver, "CPU_FUSED_STEP", False)
+    total_pairs, count_pairs = forward.window_sums()
+    for mine, theirs in ((total, total_pairs), (count, count_pairs)):
+        np.testing.assert_allclose(mine, theirs, rtol=0, atol=1e-5 * np.abs(theirs).max())
+    zero = observed[:, stencil.zero]
+    np.testing.assert_array_equal(fitting.window_support(count, zero), fitting.window_support(count_pairs, zero))
+
+
+def test_measurements_are_read_only_where_observed(tensor):
+    """ForwardModel reads the tensor's rd in place and only where its mask says it is a measurement: NaN in every
+    other entry changes neither the window sums, nor a fused step's system, nor the error evaluation, nor the
+    noise sums (bit for bit)."""
+    observed = tensor.observed()
+    assert not observed.all()
+    poisoned = np.where(observed, tensor.rd, np.float32(np.nan)).astype(np.float32)
+    results = []
+    clean_rd = np.where(observed, tensor.rd, np.float32(0.0)).astype(np.float32)
+    for rd in (clean_rd, poisoned):
+        system, forward = _forward(tensor)
+        forward = solver.ForwardModel(system, rd, observed, *fitting.pixel_nodes(tensor, "pixel"))
+        assert forward.rd.ptr == rd.ctypes.data and forward.observed.ptr == observed.ctypes.data  # in place
+        floor = fitting.noise_floor(tensor)
+        window = forward.window_sums()
+        x = solver.wp.array(fitting.window_start(*window, floor), dtype=solver.wp.vec3, device="cpu")
+        step = forward.retarget(x, "poisson", floor)
+        results.append([*window, step.numpy(), system.coupling.numpy(), system.bands[0].numpy(), forward.errors(x)])
+    for clean, dirty in zip(*results, strict=True):
+        np.testing.assert_array_equal(clean, dirty)
+    floor = fitting.noise_floor(tensor)  # and the host's noise sums (fitting.pair_noise) read the same entries
+    assert fitting.pair_noise(poisoned, observed, floor) == fitting.pair_noise(clean_rd, observed, floor)
+
+
 def test_window_counts_give_the_point_support(tensor):
     """The window start's counts sum to each point's pairs (fitting.window_support), exactly the support kernel's."""
     system, forward = _forward(tensor)

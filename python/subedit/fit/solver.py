@@ -162,6 +162,16 @@ def seen(observed: wp.vec3ub) -> wp.vec3:
 
 
 @wp.func
+def observed_value(rd: wp.vec3, observed: wp.vec3ub) -> wp.vec3:
+    """The measured Rd of a pair in each channel it is observed in, 0 in the others (a select: rd may be NaN)."""
+    out = wp.vec3(0.0)
+    for c in range(3):
+        if observed[c] != wp.uint8(0):
+            out[c] = rd[c]
+    return out
+
+
+@wp.func
 def measured(rd: wp.vec3, observed: wp.vec3ub) -> wp.vec3:
     """The measured Rd of a pair in each channel it is observed in, -1 in the others (whatever ``rd`` holds there)."""
     out = wp.vec3(-1.0)
@@ -284,11 +294,11 @@ def window_sums(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec
         for e in range(seg_start[q], seg_start[q + 1]):
             k = seg_order[e]
             o = seen(observed[i, k])
-            t = wp.cw_mul(o, rd[i, k])
+            t = observed_value(rd[i, k], observed[i, k])
             p = neighbour(px, py, -offsets[k, 0], -offsets[k, 1], width, height)
             if p >= 0:
                 o_exit = seen(observed[p, k])
-                t = t + wp.cw_mul(o_exit, rd[p, k])
+                t = t + observed_value(rd[p, k], observed[p, k])
                 o = o + o_exit
             a0 = coef[k, q]
             a1 = coef[k, q + 1]
@@ -1089,7 +1099,7 @@ def record_window_sums(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype
         for e in range(seg_start[q], seg_start[q + 1]):
             k = seg_order[e]
             o = seen(observed[i, k])
-            t = wp.cw_mul(o, rd[i, k])
+            t = observed_value(rd[i, k], observed[i, k])
             b = mirrored[i, e]
             for c in range(3):
                 if b[c] >= 0.0:
@@ -1431,6 +1441,11 @@ class ForwardModel:
             self.observed if mask is None else mask, s.offsets, s.stencil.zero, s.width, s.height], [out],
             min_items=TILE_POINTS)
         return np.rint(out.numpy()).astype(np.int64)
+
+    @property
+    def mirrored(self) -> wp.array | None:
+        """The mirrored records ``(m, K)`` the fused steps read (kernel ``mirror_records``; None until made)."""
+        return self._mirrored
 
     @property
     def fused(self) -> bool:
