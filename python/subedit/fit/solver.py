@@ -278,9 +278,10 @@ def window_sums(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec
                 seg_start: wp.array(dtype=wp.int32), coef: wp.array2d(dtype=float), width: int, height: int,
                 first_item: int, total: wp.array2d(dtype=wp.vec3), count: wp.array2d(dtype=wp.vec3)):
     """total_iq = (A^T Rd)_iq and count_iq = (A^T O)_iq over point i's entry and exit pairs in one pass (Rd of the
-    observed pairs O only, whatever ``rd`` holds at the others): their
-    ratio is the hat-weighted mean of the measured Rd, zeros included, around radius r_q of point i (the
-    window start of the outer steps, docs/design.md section 2.8). Segment by segment, as normal_product."""
+    observed pairs O only, whatever ``rd`` holds at the others): their ratio is the hat-weighted mean of the
+    measured Rd, zeros included, around radius r_q of point i (the window start of the outer steps,
+    docs/design.md section 2.8). Segment by segment, as normal_product. The CPU's fused steps take the same
+    sums from their records instead (record_window_sums), where the exit pairs are read in order."""
     i = wp.tid() + first_item
     px = i % width
     py = i // width
