@@ -18,9 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.interpolate import griddata
 from scipy.ndimage import distance_transform_edt
-from scipy.spatial import QhullError
 
 from .. import capture
 from ..errors import InputError, OptionError
@@ -291,6 +289,11 @@ def interpolate_unmeasured(x: np.ndarray, measured: np.ndarray, targets: np.ndar
     """
     if not targets.any() or measured.sum() < 1:
         return x
+    # Imported here, for the sparse captures that need it: scipy.interpolate is about a second of every
+    # command's start otherwise.
+    from scipy.interpolate import griddata
+    from scipy.spatial import QhullError
+
     xy = np.stack([np.arange(width * height) % width, np.arange(width * height) // width], axis=1)
     out = np.array(x, copy=True)
     values = x[measured].reshape(int(measured.sum()), -1)
