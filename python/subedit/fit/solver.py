@@ -841,10 +841,9 @@ def solve(system: NormalSystem, x0: wp.array | None = None, tol: float = 1e-4, m
         system.rhs(b)
     else:
         b = rhs
-    if x0 is not None:
-        wp.copy(x, x0)
     r, z, p, q = system.zeros(), system.zeros(), system.zeros(), system.zeros()
-    if x0 is not None:  # else N x0 = 0, as q is
+    if x0 is not None:  # else x0 = 0 and N x0 = 0, as q already is
+        wp.copy(x, x0)
         system.apply(x, q)
     system.launch(subtract, b.size, [b.flatten(), q.flatten()], [r.flatten()])
     dots = _Dots(b.size, dev)
