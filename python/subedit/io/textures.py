@@ -133,9 +133,10 @@ def channel_indices(path: Path, names: list[str], wanted: list[str]) -> list[int
 
 
 def _take_channels(pixels: np.ndarray, indices: list[int], copy: bool = True) -> np.ndarray:
-    """``pixels[..., indices]`` (a new array). Indices evenly spaced, as EXR's sorted channel order makes
-    them (``B, G, R``; a shape's ``sNN.R`` every third channel), are a strided slice copied at memory speed,
-    or with ``copy=False`` returned as that view; others a gather, several times slower on the last axis."""
+    """``pixels[..., indices]``, a new array unless ``copy=False`` allows a view. Indices evenly spaced, as
+    EXR's sorted channel order makes them (``B, G, R``; a shape's ``sNN.R`` every third channel), are a
+    strided slice copied at memory speed, or with ``copy=False`` returned as that view; others a gather,
+    several times slower on the last axis."""
     steps = set(np.diff(indices).tolist())
     if len(indices) > 1 and len(steps) == 1 and 0 not in steps:
         step = steps.pop()
