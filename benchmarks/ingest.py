@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 
 from fitbench.stages import read_only  # noqa: E402
 from subedit import capture  # noqa: E402
+from subedit.io import textures  # noqa: E402
 from subedit.model import analytic  # noqa: E402
 
 MIB = 1 << 20
@@ -65,11 +66,11 @@ def build(folder: Path, size: int, pitch: float, radius: float, photons: float |
 
 
 def pooled_read(folder: Path) -> float:
-    """Seconds to decode every image with a pool of the machine's cores, as ``read_only`` does."""
+    """Seconds to decode every image with a pool of the machine's cores, one thread an image, as ingest reads."""
     manifest = capture.read_manifest(folder)
     paths = [folder / image.file for image in manifest.images]
     start = time.perf_counter()
-    with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
+    with textures.one_thread_per_image(), ThreadPoolExecutor(os.cpu_count() or 1) as pool:
         for _ in pool.map(lambda path: capture.read_capture_image(path, manifest.width, manifest.height), paths):
             pass
     return time.perf_counter() - start

@@ -14,6 +14,7 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 from subedit import capture
+from subedit.capture.ingest import map_images
 from subedit.errors import InputError
 from subedit.io import textures
 from subedit.model import analytic, profile, stencil
@@ -836,6 +837,35 @@ def test_direct_store_names_a_damaged_or_missing_image_in_order(tmp_path, thread
     with pytest.raises(InputError, match=message) as info:
         capture.ingest(manifest, progress=lambda done, total: calls.append(done), threads=threads)
     assert str(info.value).startswith(str(bad)) and calls == [1, 2, 3, 4, 5]
+
+
+def test_the_decoding_pool_reads_each_image_on_one_thread_and_restores_openimageio(tmp_path):
+    # A pool of readers decodes each image on its own thread (OpenImageIO's and OpenEXR's threads off while
+    # it runs); the process-wide attributes come back afterwards: after a full pass, a failure, a reader
+    # left half-way, and nested holders (the last to leave restores). One reader (threads=1) keeps them.
+    capture.generate_capture(wax(12, 10), tmp_path / "cap")
+    manifest = capture.read_manifest(tmp_path / "cap")
+    attributes = lambda: (oiio.get_int_attribute("threads"), oiio.get_int_attribute("exr_threads"))  # noqa: E731
+    saved = attributes()
+    try:
+        oiio.attribute("threads", 5)
+        oiio.attribute("exr_threads", 3)
+        seen = list(map_images(manifest, lambda j, image: attributes(), threads=3))
+        assert seen == [(1, -1)] * len(manifest.images) and attributes() == (5, 3)
+        assert set(map_images(manifest, lambda j, image: attributes(), threads=1)) == {(5, 3)}
+        reader = map_images(manifest, lambda j, image: attributes(), threads=2)
+        assert next(reader) == (1, -1) and attributes() == (1, -1)
+        with textures.one_thread_per_image():
+            reader.close()  # leaves first: the attributes stay with the other holder
+            assert attributes() == (1, -1)
+        assert attributes() == (5, 3)
+        (tmp_path / "cap" / manifest.images[3].file).unlink()
+        with pytest.raises(InputError, match="not found"):
+            capture.ingest(manifest, threads=3)
+        assert attributes() == (5, 3)
+    finally:
+        oiio.attribute("threads", saved[0])
+        oiio.attribute("exr_threads", saved[1])
 
 
 def test_ingest_reads_views_of_the_decoded_pixels_bit_for_bit(tmp_path):

@@ -18,6 +18,7 @@ before the change (``SUBEDIT_BENCH_PYTHON=OLD/python``; the child command uses t
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -38,7 +39,14 @@ REPO = Path(__file__).resolve().parents[2]
 
 
 def read_only(folder: Path) -> dict:
-    """Seconds to decode every image of the capture: in this thread, and with a pool of the machine's cores."""
+    """Seconds to decode every image of the capture: in this thread, and with a pool of the machine's cores.
+
+    The pool runs twice: as ingest reads (one decoding thread per image, ``textures.one_thread_per_image``)
+    and with OpenImageIO's own threads splitting each image too; ``read_pool_seconds``, the ratio's
+    denominator, is the faster, so ingest is held to the fastest plain read.
+    """
+    from subedit.io import textures
+
     manifest = capture.read_manifest(folder)
     paths = [folder / image.file for image in manifest.images]
     read = lambda path: capture.read_capture_image(path, manifest.width, manifest.height)  # noqa: E731
@@ -46,11 +54,15 @@ def read_only(folder: Path) -> dict:
     for path in paths:
         read(path)
     serial = time.perf_counter() - start
-    start = time.perf_counter()
-    with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
-        for _ in pool.map(read, paths):
-            pass
-    return {"images": len(paths), "read_serial_seconds": serial, "read_pool_seconds": time.perf_counter() - start}
+    pools = {}
+    for name, decoding in (("one_thread", textures.one_thread_per_image), ("shared", contextlib.nullcontext)):
+        start = time.perf_counter()
+        with decoding(), ThreadPoolExecutor(os.cpu_count() or 1) as pool:
+            for _ in pool.map(read, paths):
+                pass
+        pools[name] = time.perf_counter() - start
+    return {"images": len(paths), "read_serial_seconds": serial, "read_pool_seconds": min(pools.values()),
+            "read_pool_one_thread_seconds": pools["one_thread"], "read_pool_shared_seconds": pools["shared"]}
 
 
 def staged_fit(folder: Path, layer: Path, device: str, segments: int) -> dict:

@@ -22,7 +22,7 @@ from typing import TypeVar
 import numpy as np
 
 from ..errors import InputError
-from ..io import limits
+from ..io import limits, textures
 from ..model.material import CHANNELS
 from ..model.stencil import StencilTensor, stencil_offsets, stencil_radii
 from .format import (
@@ -398,7 +398,9 @@ def map_images(manifest: CaptureManifest, work: Callable[[int, np.ndarray], T], 
         yield from (load(j) for j in range(len(paths)))
         return
     in_flight = len(paths) if ahead is None else threads * max(1, int(ahead))
-    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="subedit-ingest") as pool:
+    # The pool decodes images side by side, each on its own thread (one_thread_per_image).
+    with textures.one_thread_per_image(), \
+            ThreadPoolExecutor(max_workers=threads, thread_name_prefix="subedit-ingest") as pool:
         pending: deque = deque()
         upcoming = iter(range(len(paths)))
         try:

@@ -8,6 +8,9 @@ from __future__ import annotations
 
 import os
 import re
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +35,39 @@ COMPRESSION = "zip"
 SHAPE_COMPRESSION = "none"
 
 _SHAPE_CHANNEL = re.compile(r"^s(\d+)\.([RGB])$")
+
+
+#: OpenImageIO's process-wide decoding threads (its own pool, and OpenEXR's), while :func:`one_thread_per_image`
+#: holds them: one, the caller's, and the depth of those holding them.
+_DECODING_LOCK = threading.Lock()
+_DECODING = {"depth": 0, "saved": None}
+
+
+@contextmanager
+def one_thread_per_image() -> Iterator[None]:
+    """Decode each image on the thread that reads it, while the block runs (for readers with a pool of their own).
+
+    OpenImageIO splits one EXR's decoding over its thread pool and OpenEXR's. For the small images of
+    a capture (a 110x110 image is seven zip blocks) the hand-offs cost more than they save, and a pool
+    of readers on top oversubscribes the cores: one thread per image, the pool giving the parallelism,
+    decoded a capture 10-15 % faster on 2 cores (docs/benchmarks.md, "Ingest"). The attributes are
+    process-wide, so they are restored when the last holder leaves.
+    """
+    with _DECODING_LOCK:
+        if _DECODING["depth"] == 0:
+            _DECODING["saved"] = (oiio.get_int_attribute("threads"), oiio.get_int_attribute("exr_threads"))
+            oiio.attribute("threads", 1)        # 1: OpenImageIO's own work on the calling thread
+            oiio.attribute("exr_threads", -1)   # -1: no OpenEXR worker threads
+        _DECODING["depth"] += 1
+    try:
+        yield
+    finally:
+        with _DECODING_LOCK:
+            _DECODING["depth"] -= 1
+            if _DECODING["depth"] == 0:
+                threads, exr_threads = _DECODING["saved"]
+                oiio.attribute("threads", threads)
+                oiio.attribute("exr_threads", exr_threads)
 
 
 def shape_channel_names(segments: int) -> list[str]:
