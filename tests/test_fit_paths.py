@@ -3,6 +3,8 @@ give what the straightforward formulas they replace give, and the whole fit the 
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from subedit import capture, fit
@@ -43,6 +45,15 @@ def reference_pair_noise(rd, observed, floor) -> fitting.PairNoise:
         total += float(np.sum(v * (v / (f * (v + f))), dtype=np.float64))
     at = int((observed & (rd <= floor * (1 + 1e-6))).sum())
     return fitting.PairNoise(observed=int(observed.sum()), at_floor=at, shot_weight=total)
+
+
+def reference_noise_sums(tensor):
+    """ForwardModel.noise_sums by reference_pair_noise on the host, over the tensor's measurements."""
+    def noise_sums(self, floor, limit, zeros=True):
+        mask = tensor.observed() if zeros else tensor.valid
+        noise = reference_pair_noise(np.where(mask, tensor.rd, np.float32(0.0)), mask, floor)
+        return noise.observed, noise.at_floor, noise.shot_weight
+    return noise_sums
 
 
 def reference_albedo(x, points, max_radius) -> np.ndarray:
@@ -97,7 +108,8 @@ def test_the_fast_fit_gives_the_reference_material(tensor, monkeypatch):
     fast = fit.fit_tensor(tensor, options)
     with monkeypatch.context() as patch:
         patch.setattr(fitting, "log_targets", reference_targets)
-        patch.setattr(fitting, "pair_noise", reference_pair_noise)
+        patch.setattr(solver.ForwardModel, "noise_floor", lambda self: fitting.noise_floor(tensor))
+        patch.setattr(solver.ForwardModel, "noise_sums", reference_noise_sums(tensor))
         patch.setattr(fitting, "_albedo", reference_albedo)
         patch.setattr(fitting, "pixel_quadrature", reference_pixel_quadrature)
         patch.setattr(solver.ForwardModel, "point_support",
@@ -214,6 +226,34 @@ def test_noise_sums_equal_the_reference_formulas(tensor):
         slow.curvature_weight(0.5, 1.0), rel=rd.size * np.finfo(np.float64).eps)
     assert fitting.at_floor_fraction(rd, observed, floor) == slow.floor_fraction
     assert fitting.curvature_weight(rd, observed, floor, 0.5, None) == 0.0
+
+
+def test_device_noise_passes_equal_the_host_ones(tensor):
+    """The fit's floor and noise sums, taken on the device from the forward model's measurements (kernels
+    measured_range, noise_sums), equal the host's noise_floor and pair_noise: the floor exactly (a min and a
+    max), the counts exactly, the weight sum to float64 rounding of the same float32 terms in another order.
+    Only the measured entries are read (NaN elsewhere changes nothing), and a channel with no measurement
+    has the host's floor of 1."""
+    observed, valid = tensor.observed(), tensor.valid
+    rd = np.where(observed, tensor.rd, np.float32(np.nan))
+    stencil = solver.build_stencil(tensor.offsets, tensor.radii_mm, tensor.max_radius_mm, 8)
+    system = solver.NormalSystem(None, None, stencil, tensor.width, tensor.height, 0.01, "cpu", mean_weight=1.0,
+                                 assemble=False)
+    forward = solver.ForwardModel(system, rd, observed, *fitting.pixel_nodes(tensor, "pixel"))
+    floor = forward.noise_floor()
+    np.testing.assert_array_equal(floor, fitting.noise_floor(tensor))
+    clean = np.where(observed, tensor.rd, np.float32(0.0))
+    for zeros, mask in ((True, observed), (False, valid)):
+        count, at, weight = forward.noise_sums(floor, fitting._floor_limit(floor), zeros=zeros)
+        host = fitting.pair_noise(clean, mask, floor)
+        assert (count, at) == (host.observed, host.at_floor) and 0 < at < count
+        assert weight == pytest.approx(host.shot_weight, rel=clean.size * np.finfo(np.float64).eps)
+    blind = observed.copy()
+    blind[..., 2] = False
+    unseen = dataclasses.replace(tensor, valid=valid & blind, zero=tensor.zero & blind)
+    np.testing.assert_array_equal(solver.ForwardModel(system, rd, blind, *fitting.pixel_nodes(tensor, "pixel"))
+                                  .noise_floor(), fitting.noise_floor(unseen))
+    assert fitting.noise_floor(unseen)[2] == 1.0
 
 
 def test_pixel_quadrature_by_symmetry_equals_each_pixels_own():

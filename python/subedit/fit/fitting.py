@@ -552,7 +552,6 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     valid = tensor.valid
     # Zeros are measurements: the errors count them whatever the objective; only poisson fits them.
     measurements = tensor.observed()
-    observed = measurements if options.weights == "poisson" else valid
     rd = np.ascontiguousarray(tensor.rd, np.float32)  # read only where measured: no copy with zeros elsewhere
     refine = (options.forward == "pixel" or options.weights == "poisson") and options.outer_iters > 0
     # A capture whose beams leave texels out (e.g. --beams stride:4) cannot split each pair's Rd
@@ -570,19 +569,24 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
         omega = pair_weights(tensor, "uniform" if options.weights == "poisson" else options.weights)
     stencil = solver.build_stencil(tensor.offsets, tensor.radii_mm, rs, n)
     node_r, node_w = pixel_nodes(tensor, options.forward, options.far_nodes)
-    floor = noise_floor(tensor)
+    # Both weighting schemes have mean 1 over the valid pairs (see pair_weights). The regulariser and the
+    # weights wait for the noise sums, taken on the device from the forward model's measurements.
+    system = solver.NormalSystem(y, omega, stencil, tensor.width, tensor.height, options.lam, options.device,
+                                 mean_weight=1.0, assemble=False)
+    forward = solver.ForwardModel(system, rd, measurements, node_r, node_w)
+    floor = forward.noise_floor()  # noise_floor(tensor)
+    # One pass: the prior's mean weight and the floor fraction, over the pairs the objective fits (pair_noise(rd,
+    # measurements if poisson else valid, floor): the valid ones are the positive measurements).
+    noise = PairNoise(*forward.noise_sums(floor, _floor_limit(floor), zeros=options.weights == "poisson"))
     # The noise-aware objective adds its curvature prior to the paper's regulariser (both on L^T L).
-    noise = pair_noise(rd, observed, floor)  # one pass: the prior's mean weight and the floor fraction
     prior = 0.0
     if options.weights == "poisson":
         prior = noise.curvature_weight(tensor.pixel_pitch_mm * n / rs, options.curvature_prior)
-    lam = float(np.sqrt(options.lam**2 + prior))
+    system.set_regulariser(float(np.sqrt(options.lam**2 + prior)))
+    if not windowed:
+        system.update_weights()
     prep = time.perf_counter() - start
     start = time.perf_counter()
-    # Both weighting schemes have mean 1 over the valid pairs (see pair_weights).
-    system = solver.NormalSystem(y, omega, stencil, tensor.width, tensor.height, lam, options.device,
-                                 mean_weight=1.0, assemble=not windowed)
-    forward = solver.ForwardModel(system, rd, measurements, node_r, node_w)
     # The pairs the support counts (poisson: every measurement, else the valid ones), on the device once.
     observed_device = forward.observed if options.weights == "poisson" else forward.upload_mask(valid)
     window = forward.window_sums() if windowed else None

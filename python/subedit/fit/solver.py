@@ -688,6 +688,11 @@ class NormalSystem:
     def zeros(self) -> wp.array:
         return wp.zeros(self.shape, dtype=wp.vec3, device=self.device)
 
+    def set_regulariser(self, lam: float) -> None:
+        """Set ``lambda`` of ``lambda^2 L^T L`` (a system made with ``assemble=False``, before its weights are set:
+        the fit's regulariser waits for the noise sums taken on the device, :meth:`ForwardModel.noise_sums`)."""
+        self.reg = float(lam) ** 2
+
     @property
     def y(self) -> wp.array:
         """The targets ``2 ln Rd`` (or working responses) of every pair, ``(m, K)``."""
@@ -1348,6 +1353,53 @@ def mask_weights(observed: wp.array2d(dtype=wp.vec3ub), first_item: int, out: wp
         out[i, k] = seen(observed[i, k])
 
 
+#: No measured value yet (measured_range's low before the first): float32's largest finite value.
+NO_VALUE = 3.4028234e38
+
+
+@wp.kernel
+def measured_range(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3ub), first_item: int,
+                   low: wp.array(dtype=wp.vec3), high: wp.array(dtype=wp.vec3)):
+    """low_i, high_i: the smallest and largest positive measured Rd among point i's pairs, per channel
+    (:func:`subedit.fit.fitting.noise_floor`'s, reduced over the points on the host); NO_VALUE and 0 where none."""
+    i = wp.tid() + first_item
+    lo = wp.vec3(NO_VALUE)
+    hi = wp.vec3(0.0)
+    for k in range(rd.shape[1]):
+        v = measured(rd[i, k], observed[i, k])  # -1 where not observed
+        for c in range(3):
+            if v[c] > 0.0:
+                lo[c] = wp.min(lo[c], v[c])
+                hi[c] = wp.max(hi[c], v[c])
+    low[i] = lo
+    high[i] = hi
+
+
+@wp.kernel
+def noise_sums(rd: wp.array2d(dtype=wp.vec3), observed: wp.array2d(dtype=wp.vec3ub), floor: wp.vec3, limit: wp.vec3,
+               zeros: int, first_item: int, count: wp.array(dtype=wp.vec3), at_floor: wp.array(dtype=wp.vec3),
+               weight: wp.array(dtype=wp.vec3d)):
+    """Per point and channel, over its measured pairs (``zeros`` 0: the positive ones only): their count, those
+    at or below ``limit`` (the floor's, :func:`subedit.fit.fitting.pair_noise`) and the sum of the shot-noise
+    weights W = v (v / ((v + f) f)) (section 2.8), float32 terms summed in float64. Counts are exact in float32
+    (a point has K < 2^24 pairs)."""
+    i = wp.tid() + first_item
+    n = wp.vec3(0.0)
+    at = wp.vec3(0.0)
+    total = wp.vec3d(0.0)
+    for k in range(rd.shape[1]):
+        v = measured(rd[i, k], observed[i, k])  # -1 where not observed
+        for c in range(3):
+            if v[c] > 0.0 or (zeros != 0 and v[c] == 0.0):
+                n[c] = n[c] + 1.0
+                if v[c] <= limit[c]:
+                    at[c] = at[c] + 1.0
+                total[c] = total[c] + wp.float64(v[c] * (v[c] / ((v[c] + floor[c]) * floor[c])))
+    count[i] = n
+    at_floor[i] = at
+    weight[i] = total
+
+
 class ForwardModel:
     """What a capture pixel measures, on the system's device: the pixel-area mean of ``Rd`` (section 2.8).
 
@@ -1418,6 +1470,30 @@ class ForwardModel:
         # The observed pairs per channel (three strided counts take a tenth of count_nonzero(axis=0)'s time).
         count = np.array([np.count_nonzero(np.asarray(observed)[..., c]) for c in range(3)], np.float64)
         self._count = np.maximum(count, 1.0)
+
+    def noise_floor(self) -> np.ndarray:
+        """:func:`subedit.fit.fitting.noise_floor` of the measurements, one pass on the device (kernel
+        ``measured_range``): each channel's smallest positive value, at least 1e-7 of its largest; 1 where none."""
+        s = self.system
+        m = s.shape[0]
+        low, high = wp.empty(m, dtype=wp.vec3, device=self.device), wp.empty(m, dtype=wp.vec3, device=self.device)
+        s.launch(measured_range, m, [self.rd, self.observed], [low, high], min_items=TILE_POINTS)
+        low, high = low.numpy().min(axis=0).astype(np.float64), high.numpy().max(axis=0).astype(np.float64)
+        return np.where(low < NO_VALUE, np.maximum(low, 1e-7 * high), 1.0)
+
+    def noise_sums(self, floor: np.ndarray, limit: np.ndarray, zeros: bool = True) -> tuple[int, int, float]:
+        """The measured pairs' count, those at or below ``limit`` and their shot-noise weights' sum at ``floor``,
+        over every channel (:class:`subedit.fit.fitting.PairNoise`; kernel ``noise_sums``), one pass on the
+        device. ``zeros``: the measured zeros count (the noise-aware objective's pairs); else the positive only."""
+        s = self.system
+        m = s.shape[0]
+        count, at = wp.empty(m, dtype=wp.vec3, device=self.device), wp.empty(m, dtype=wp.vec3, device=self.device)
+        weight = wp.empty(m, dtype=wp.vec3d, device=self.device)
+        f, lim = (wp.vec3(*np.asarray(a, np.float32)) for a in (floor, limit))
+        s.launch(noise_sums, m, [self.rd, self.observed, f, lim, int(zeros)], [count, at, weight],
+                 min_items=TILE_POINTS)
+        total = lambda a: a.numpy().sum(dtype=np.float64)  # noqa: E731  (float32 counts: exact, and so are the sums)
+        return int(total(count)), int(total(at)), float(total(weight))
 
     def upload_mask(self, mask: np.ndarray) -> wp.array:
         """A boolean ``(m, K, 3)`` mask as a ``vec3ub`` device array over the pairs (on the CPU, the same memory)."""
