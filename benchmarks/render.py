@@ -55,6 +55,9 @@ from subedit.render.scatter import ScatterPass  # noqa: E402
 from subedit.testing import scenes  # noqa: E402
 from subedit.usd import scene  # noqa: E402
 
+# The legacy kernel below is never differentiated either (docs/design.md section 8).
+wp.set_module_options({"enable_backward": False})
+
 MPU = 0.001  # millimetre scene units
 OUT = Path(__file__).resolve().parents[1] / "docs" / "benchmarks"
 

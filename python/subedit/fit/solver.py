@@ -33,6 +33,10 @@ from ..kernels import tiling
 from ..kernels.device import resolve_device, wp
 from ..model import profile
 
+# Nothing differentiates the fit: no adjoint kernels, which would double what LLVM (CPU) and NVRTC (CUDA) compile
+# (docs/design.md section 8).
+wp.set_module_options({"enable_backward": False})
+
 #: Elements each thread of a dot-product reduction sums, sequentially, in float64.
 REDUCE_CHUNK = 256
 #: Smallest launches split into tiles on the CPU (kernels.tiling): items that run a point's whole

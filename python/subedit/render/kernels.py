@@ -39,6 +39,10 @@ from ..kernels.device import wp
 from ..kernels.optics import fresnel_outside, fresnel_ratio
 from .quadrature import DISC_RULE_RADIUS, NEAR_DISCS
 
+# Nothing differentiates the renderer: no adjoint kernels, which would double what LLVM (CPU) and NVRTC (CUDA) compile
+# (docs/design.md section 8).
+wp.set_module_options({"enable_backward": False})
+
 #: ln 0 for the profile kernels: exp(0.5 LOG_ZERO + anything finite) underflows to 0.
 LOG_ZERO = -1.0e30
 

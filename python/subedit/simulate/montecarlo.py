@@ -30,6 +30,10 @@ from ..kernels.device import resolve_device, wp
 from ..kernels.optics import fresnel_reflectance
 from .volumes import Volume
 
+# Nothing differentiates the simulator: no adjoint kernels, which would double what LLVM (CPU) and NVRTC (CUDA) compile
+# (docs/design.md section 8).
+wp.set_module_options({"enable_backward": False})
+
 # Per (beam, channel) outcome counters; they add up to the photons launched.
 SPECULAR = wp.constant(0)
 REFLECTED = wp.constant(1)

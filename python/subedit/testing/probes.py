@@ -17,6 +17,10 @@ from ..render.points import ShadingPoints
 from ..usd.geometry import matrix, normalise, transform_points
 from ..usd.scene import Camera
 
+# Nothing differentiates these probes: no adjoint kernels, which would double what LLVM (CPU) and NVRTC (CUDA) compile
+# (docs/design.md section 8).
+wp.set_module_options({"enable_backward": False})
+
 
 @wp.kernel
 def profile_kernel(prof: kernels.Profiles, r_mm: wp.array(dtype=float), out: wp.array(dtype=wp.vec3)):
