@@ -7,9 +7,11 @@ process, so that the process's peak resident set (ru_maxrss) reflects ingest alo
 generation time, the time only to decode the images (one thread, and a pool of the machine's
 cores: the floor of issue 16's goal, ingest at most 1.5 x that), ingest wall time, the process
 CPU of a pooled read and of ingest (fairer than walls where other work shares the cores),
-tracemalloc peak, ru_maxrss growth and their ratios to the tensor's bytes; ``--json`` writes them.
+tracemalloc peak, ru_maxrss growth and their ratios to the tensor's bytes; ``--threads 1 2 4 ...``
+adds the pooled read and ingest at each decoding thread count; ``--json`` writes them.
 
-Usage: python benchmarks/ingest.py [--size N] [--keep DIR] [--photons P] [--capture DIR] [--json FILE]
+Usage: python benchmarks/ingest.py [--size N] [--keep DIR] [--photons P] [--capture DIR] [--threads N ...]
+       [--json FILE]
 """
 
 from __future__ import annotations
@@ -103,6 +105,29 @@ def measure(folder: Path) -> dict:
     return figures
 
 
+def thread_sweep(folder: Path, counts: list[int], repeats: int = 2) -> list[dict]:
+    """Best-of-``repeats`` seconds of the pooled read (one thread an image) and of ingest with each thread count."""
+    manifest = capture.read_manifest(folder)
+    paths = [folder / image.file for image in manifest.images]
+    read = lambda path: capture.read_capture_image(path, manifest.width, manifest.height)  # noqa: E731
+    capture.ingest(manifest)  # warm imports and the file cache
+    rows = []
+    for threads in counts:
+        best = {"threads": threads, "read_s": float("inf"), "ingest_s": float("inf")}
+        for _ in range(repeats):
+            start = time.perf_counter()
+            with textures.one_thread_per_image(), ThreadPoolExecutor(threads) as pool:
+                for _ in pool.map(read, paths):
+                    pass
+            best["read_s"] = min(best["read_s"], time.perf_counter() - start)
+            start = time.perf_counter()
+            capture.ingest(manifest, threads=threads)
+            best["ingest_s"] = min(best["ingest_s"], time.perf_counter() - start)
+        print(f"threads {threads:3d}   read {best['read_s']:.3f} s   ingest {best['ingest_s']:.3f} s", flush=True)
+        rows.append(best)
+    return rows
+
+
 def report(size: int, pitch: float, radius: float, built: dict, figures: dict) -> None:
     """Print the figures, one per line."""
     tensor = figures["tensor_bytes"]
@@ -134,6 +159,8 @@ def main() -> int:
     parser.add_argument("--keep", type=Path, default=None, help="write the capture here and keep it")
     parser.add_argument("--capture", type=Path, default=None, help="ingest this existing capture instead")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
+    parser.add_argument("--threads", type=int, nargs="+", default=None,
+                        help="also time the read and ingest with each of these decoding thread counts")
     parser.add_argument("--measure", type=Path, default=None, help=argparse.SUPPRESS)  # the child's entry
     args = parser.parse_args()
     if args.measure is not None:
@@ -152,6 +179,8 @@ def main() -> int:
                                capture_output=True, text=True, check=True)
         figures = json.loads(child.stdout.splitlines()[-1])
         report(args.size, args.pitch, args.radius, built, figures)
+        if args.threads:
+            figures["threads"] = thread_sweep(folder, args.threads)
         if args.json is not None:
             args.json.write_text(json.dumps({**built, **figures, "size": args.size}, indent=2))
     return 0
