@@ -37,8 +37,8 @@ SHAPE_COMPRESSION = "none"
 _SHAPE_CHANNEL = re.compile(r"^s(\d+)\.([RGB])$")
 
 
-#: OpenImageIO's process-wide decoding threads (its own pool, and OpenEXR's), while :func:`one_thread_per_image`
-#: holds them: one, the caller's, and the depth of those holding them.
+#: :func:`one_thread_per_image`'s state, under its lock: how many blocks hold it, and OpenImageIO's process-wide
+#: thread attributes as they were before the first.
 _DECODING_LOCK = threading.Lock()
 _DECODING = {"depth": 0, "saved": None}
 
@@ -50,8 +50,9 @@ def one_thread_per_image() -> Iterator[None]:
     OpenImageIO splits one EXR's decoding over its thread pool and OpenEXR's. For the small images of
     a capture (a 110x110 image is seven zip blocks) the hand-offs cost more than they save, and a pool
     of readers on top oversubscribes the cores: one thread per image, the pool giving the parallelism,
-    decoded a capture 10-15 % faster on 2 cores (docs/benchmarks.md, "Ingest"). The attributes are
-    process-wide, so they are restored when the last holder leaves.
+    decoded a capture 10-15 % faster on 2 cores (docs/benchmarks.md, "One thread per image, the noise
+    passes on the device, no adjoints"). The attributes are process-wide, so they are restored when
+    the last holder leaves.
     """
     with _DECODING_LOCK:
         if _DECODING["depth"] == 0:
