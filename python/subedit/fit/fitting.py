@@ -820,7 +820,7 @@ def stored_material(phat: np.ndarray, max_radius: float, pixel_pitch: float, *,
 #: residual, and a profile the shape knots can carry is still reproduced exactly.
 _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(2)
 _GAUSS_X, _GAUSS_W = (_GAUSS_X + 1.0) / 2.0, _GAUSS_W / 2.0  # from [-1, 1] to [0, 1]
-#: Profiles per block of :func:`project_shapes`' assembly (4 m nodes each: 0.8 MB a float64 array at m = 24).
+#: Profiles per block of :func:`project_shapes`' assembly and solve (4 m nodes each: 0.8 MB a float64 array at m = 24).
 PROJECT_BLOCK = 1024
 
 
@@ -844,13 +844,15 @@ def project_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, pixel
     rows, alphas = phat.reshape(-1, n + 1), np.asarray(alpha, np.float64).reshape(-1)
     priors = np.asarray(sampled, np.float64).reshape(-1, m + 1)
     albedos = None if albedo is None else np.asarray(albedo, np.float64).reshape(-1)
-    diag, rhs, upper = np.zeros_like(priors), np.zeros_like(priors), np.empty((len(priors), m))
+    out = np.empty_like(priors)
     spacing = max_radius / n
     u = profile.shape_knots(m)
-    # Assembled in blocks of PROJECT_BLOCK profiles, node-major: each array is (node, profile, segment), so a
-    # block's temporaries (4 m nodes per profile) stay within the caches; solved all at once (25 row steps).
+    # Assembled and solved in blocks of PROJECT_BLOCK profiles, node-major: each array is (node, profile,
+    # segment), so a block's temporaries (4 m nodes per profile) and its systems stay within the caches.
     for start in range(0, len(rows), PROJECT_BLOCK):
         block = slice(start, start + PROJECT_BLOCK)
+        size = len(priors[block])
+        diag, rhs = np.zeros((size, m + 1)), np.zeros((size, m + 1))
         a = alphas[block, None]
         r0, r1 = a * u[:-1], a * u[1:]                                                  # (B, m) shape segments
         split = np.minimum((np.floor(r0 / spacing) + 1.0) * spacing, r1)               # the radial knot inside
@@ -875,12 +877,12 @@ def project_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, pixel
         target = log_p - (np.log(c) - 2.0 * np.log(alphas[block]))[:, None]           # ln(C / alpha^2) apart
         upper_w = weight * w
         lower = weight * (1.0 - w)
-        diag[block, :-1] += np.einsum("jbq,jbq->bq", lower, 1.0 - w)
-        diag[block, 1:] += np.einsum("jbq,jbq->bq", upper_w, w)
-        rhs[block, :-1] += np.einsum("jbq,jbq->bq", lower, target)
-        rhs[block, 1:] += np.einsum("jbq,jbq->bq", upper_w, target)
-        upper[block] = np.einsum("jbq,jbq->bq", lower, w)
-    return _solve_shapes(priors, diag, upper, rhs).reshape(phat.shape[:-1] + (m + 1,))
+        diag[:, :-1] += np.einsum("jbq,jbq->bq", lower, 1.0 - w)
+        diag[:, 1:] += np.einsum("jbq,jbq->bq", upper_w, w)
+        rhs[:, :-1] += np.einsum("jbq,jbq->bq", lower, target)
+        rhs[:, 1:] += np.einsum("jbq,jbq->bq", upper_w, target)
+        out[block] = _solve_shapes(priors[block], diag, np.einsum("jbq,jbq->bq", lower, w), rhs)
+    return out.reshape(phat.shape[:-1] + (m + 1,))
 
 
 def project_shapes_on_radii(phat: np.ndarray, alpha: np.ndarray, max_radius: float, sampled: np.ndarray,
