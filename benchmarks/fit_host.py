@@ -7,7 +7,9 @@ are shared, where the kernels' walls swing with the load. Stages (best of ``--re
 
 * ``prep``: the measurement mask and zeroed ``rd``, the pixel-area table, the noise floor, the
   curvature prior's shot-noise weight and the fraction of pairs at the floor (the last a pass of its
-  own at the end of the fit before issue 16, counted here);
+  own at the end of the fit before issue 16, counted here); where the library takes the floor and
+  the noise sums on the fit's device (``ForwardModel.noise_floor``), also making the system and the
+  forward model they run on, as ``fit_tensor`` does;
 * ``start``: the window start's knots from window sums (``fitting.window_start``);
 * ``outer``: the albedo check of ``--steps`` outer steps (``fitting._albedo`` over every point);
 * ``post``: the tails (``extrapolate_tails``) and the stored material (``stored_material``: the
@@ -55,11 +57,21 @@ def host_stages(folder: Path, segments: int, steps: int, repeats: int) -> dict:
     tensor = capture.ingest(capture.read_manifest(folder))
     rs, pitch = tensor.max_radius_mm, tensor.pixel_pitch_mm
     fast = hasattr(fitting, "pair_noise")  # the one-pass noise sums (issue 16)
+    on_device = hasattr(solver.ForwardModel, "noise_floor")  # the noise passes on the fit's device (issue 16)
+    stencil = solver.build_stencil(tensor.offsets, tensor.radii_mm, rs, segments)
 
     def prep():
         measurements = tensor.observed()
         rd = np.where(measurements, tensor.rd, np.float32(0.0)).astype(np.float32, copy=False)
-        fitting.pixel_nodes(tensor, "pixel")
+        node_r, node_w = fitting.pixel_nodes(tensor, "pixel")
+        if on_device:  # as fit_tensor now prepares: the system and forward model first, then the two passes
+            system = solver.NormalSystem(None, None, stencil, tensor.width, tensor.height, 0.01, "cpu",
+                                         mean_weight=1.0, assemble=False)
+            forward = solver.ForwardModel(system, rd, measurements, node_r, node_w)
+            floor = forward.noise_floor()
+            noise = fitting.PairNoise(*forward.noise_sums(floor, fitting._floor_limit(floor)))
+            noise.curvature_weight(pitch * segments / rs, fitting.CURVATURE_PRIOR)
+            return rd, measurements, floor, noise.floor_fraction
         floor = fitting.noise_floor(tensor)
         if fast:
             noise = fitting.pair_noise(rd, measurements, floor)
@@ -69,7 +81,6 @@ def host_stages(folder: Path, segments: int, steps: int, repeats: int) -> dict:
         return rd, measurements, floor, fitting.at_floor_fraction(rd, measurements, floor)
 
     prep_s, (rd, measurements, floor, _) = best_of(repeats, prep)
-    stencil = solver.build_stencil(tensor.offsets, tensor.radii_mm, rs, segments)
     node_r, node_w = fitting.pixel_nodes(tensor, "pixel")
     empty = np.zeros(tensor.rd.shape, np.float32)
     system = solver.NormalSystem(empty, empty, stencil, tensor.width, tensor.height, 0.01, "cpu",
