@@ -165,6 +165,7 @@ def test_fit_is_independent_of_the_thread_count(tensor, monkeypatch):
     monkeypatch.setattr(tiling, "MIN_TILED", 8)
     for name in ("TILE_POINTS", "TILE_KNOTS", "TILE_ITEMS"):
         monkeypatch.setattr(solver, name, 8)  # tile even this small capture
+    monkeypatch.setattr(fitting, "STORE_BLOCK", 48)  # and store it (and check its albedos) in many blocks
     options = fit.FitOptions(segments=8, outer_iters=3)
     results = []
     for threads in ("1", "2", "3"):
@@ -175,6 +176,27 @@ def test_fit_is_independent_of_the_thread_count(tensor, monkeypatch):
         for name in ("albedo", "range", "shape"):
             np.testing.assert_array_equal(getattr(other.material, name), getattr(results[0].material, name))
         np.testing.assert_array_equal(other.error_map, results[0].error_map)
+
+
+@pytest.mark.parametrize("shapes", fitting.SHAPES)
+def test_the_stored_material_is_the_same_in_blocks_on_any_number_of_threads(monkeypatch, shapes):
+    """stored_material stores blocks of profiles concurrently (kernels.tiling.map_blocks): every profile's
+    albedo, range and shape are its own, so blocks of 7 on 1 and 3 threads give the whole array's bits."""
+    rng = np.random.default_rng(3)
+    n, rs = 6, 2.0
+    r = np.linspace(0.0, rs, n + 1)
+    phat = np.log(0.4) - r / rng.uniform(0.2, 0.8, (5, 9, 3, 1)) + 0.05 * rng.standard_normal((5, 9, 3, n + 1))
+    monkeypatch.setattr(fitting, "STORE_BLOCK", phat.size)  # one block, on the caller's thread
+    whole = fitting.stored_material(phat, rs, 0.25, shapes=shapes, shape_segments=2 * n)
+    x, points = np.moveaxis(phat.reshape(-1, 3, n + 1), 2, 1), rng.random(45) < 0.7
+    albedo = fitting._albedo(x, points, rs)
+    monkeypatch.setattr(fitting, "STORE_BLOCK", 7)  # 20 blocks (and blocks of 2 points for the albedos)
+    for threads in ("1", "3"):
+        monkeypatch.setenv("SUBEDIT_CPU_THREADS", threads)
+        blocked = fitting.stored_material(phat, rs, 0.25, shapes=shapes, shape_segments=2 * n)
+        for name in ("albedo", "range", "shape"):
+            np.testing.assert_array_equal(getattr(blocked, name), getattr(whole, name))
+        np.testing.assert_array_equal(fitting._albedo(x, points, rs), albedo)
 
 
 def test_inexact_outer_steps(tensor, monkeypatch):

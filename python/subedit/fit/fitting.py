@@ -22,6 +22,7 @@ from scipy.ndimage import distance_transform_edt
 
 from .. import capture
 from ..errors import InputError, OptionError
+from ..kernels import tiling
 from ..model import profile
 from ..model.material import SubEditMaterial
 from ..model.stencil import PIXEL_NODES, StencilTensor, pixel_quadrature, stencil_offsets, stencil_radii
@@ -746,9 +747,16 @@ def inexact_steps(tol: float) -> tuple[float, Callable[[solver.SolveResult], flo
 def _albedo(x: np.ndarray, points: np.ndarray, max_radius: float) -> np.ndarray:
     """Albedos ``(p, 3)`` at the ``points`` mask of the knots ``x`` ``(m, n + 1, 3)`` made monotone, as they are
     stored (:func:`monotone_log_profiles`): a rising knot in a tail that no data reaches moves no stored albedo.
-    Knot-major throughout (the outer steps' check runs it once a step)."""
-    knots = monotone_log_profiles(np.moveaxis(x[points], 1, 0), axis=0)  # (n + 1, p, 3)
-    return profile.albedo(knots, max_radius, axis=0)
+    Knot-major throughout (the outer steps' check runs it once a step), in blocks of points on all cores."""
+    chosen = np.flatnonzero(points)
+    out = np.empty((len(chosen), 3))
+
+    def block(items: slice) -> None:
+        knots = monotone_log_profiles(np.moveaxis(x[chosen[items]], 1, 0), axis=0)  # (n + 1, p, 3)
+        out[items] = profile.albedo(knots, max_radius, axis=0)
+
+    tiling.map_blocks(block, len(chosen), STORE_BLOCK // 3)
+    return out
 
 
 def _device(x: np.ndarray, system: solver.NormalSystem):
@@ -795,21 +803,36 @@ def stored_material(phat: np.ndarray, max_radius: float, pixel_pitch: float, *,
     m = n if shape_segments is None else int(shape_segments)
     if m < n or m % n:
         raise OptionError("shape_segments", m, f"must be a multiple of the fit's {n} segments")
-    mono = monotone_log_profiles(phat)
+    if shapes == "lattice" and radii is None:
+        radii = stencil_radii(stencil_offsets(max_radius, pixel_pitch), max_radius, pixel_pitch)
+    rows = np.asarray(phat, np.float64).reshape(-1, n + 1)
+    albedo, alpha = np.empty(len(rows), np.float32), np.empty(len(rows), np.float32)
+    shape = np.empty((len(rows), m + 1), np.float32)
+
+    def store_rows(items: slice) -> None:
+        albedo[items], alpha[items], shape[items] = _stored_rows(rows[items], max_radius, pixel_pitch, m, shapes,
+                                                                 radii)
+
+    # Every profile is stored on its own, so blocks of them run on all cores (the same values on any number).
+    tiling.map_blocks(store_rows, len(rows), STORE_BLOCK)
+    lead = np.shape(phat)[:-1]
+    return SubEditMaterial(albedo=albedo.reshape(lead), range=alpha.reshape(lead), shape=shape.reshape(lead + (m + 1,)),
+                           max_radius=max_radius, pixel_pitch=pixel_pitch, segments=n)
+
+
+def _stored_rows(rows: np.ndarray, max_radius: float, pixel_pitch: float, m: int, shapes: str,
+                 radii: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`stored_material`'s albedo (float64), range (float32) and shape ``(B, m + 1)`` of log profiles
+    ``(B, n + 1)``; the range and the sampled shape are rounded to float32 as stored before the projection."""
+    mono = monotone_log_profiles(rows)
     # SubEditMaterial.from_log_profiles, keeping the float64 albedo for the projection's ln(C / alpha^2).
     albedo, alpha, sampled = profile.log_profile_to_params(mono, max_radius, shape_segments=m)
-    material = SubEditMaterial(albedo=albedo, range=alpha, shape=sampled, max_radius=max_radius,
-                               pixel_pitch=pixel_pitch, segments=n)
-    if shapes == "sampled":
-        return material.with_arrays(shape=profile.consistent_shape(material.shape))
-    alpha = material.range.astype(np.float64)
+    alpha, sampled = alpha.astype(np.float32), sampled.astype(np.float32)
     if shapes == "projected":
-        shape = project_shapes(mono, alpha, max_radius, pixel_pitch, material.shape, albedo=albedo)
-    else:
-        if radii is None:
-            radii = stencil_radii(stencil_offsets(max_radius, pixel_pitch), max_radius, pixel_pitch)
-        shape = project_shapes_on_radii(mono, alpha, max_radius, material.shape, radii)
-    return material.with_arrays(shape=profile.consistent_shape(shape))
+        sampled = project_shapes(mono, alpha.astype(np.float64), max_radius, pixel_pitch, sampled, albedo=albedo)
+    elif shapes == "lattice":
+        sampled = project_shapes_on_radii(mono, alpha.astype(np.float64), max_radius, sampled, radii)
+    return albedo, alpha, profile.consistent_shape(sampled)
 
 
 #: Gauss-Legendre nodes and weights on [0, 1] for :func:`project_shapes`' intervals. On each interval
@@ -820,6 +843,8 @@ def stored_material(phat: np.ndarray, max_radius: float, pixel_pitch: float, *,
 #: residual, and a profile the shape knots can carry is still reproduced exactly.
 _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(2)
 _GAUSS_X, _GAUSS_W = (_GAUSS_X + 1.0) / 2.0, _GAUSS_W / 2.0  # from [-1, 1] to [0, 1]
+#: Profiles (one channel's each) per block of :func:`stored_material`, run concurrently (:func:`tiling.map_blocks`).
+STORE_BLOCK = 2048
 #: Profiles per block of :func:`project_shapes`' assembly and solve (4 m nodes each: 0.8 MB a float64 array at m = 24).
 PROJECT_BLOCK = 1024
 

@@ -8,12 +8,16 @@ item it computes). Every item is computed by the same code from the same inputs 
 tiling, and each writes only its own outputs, so the result is bitwise the same as one launch and
 does not depend on the number of threads or on which thread ran which tile. On CUDA, and for
 launches too small to pay for the threads, it is one ordinary launch with ``first = 0``.
+
+:func:`map_blocks` runs host array work (numpy, which releases the GIL in its loops) over blocks
+of items on the same pool, with the same guarantee when each block writes only its own items.
 """
 
 from __future__ import annotations
 
 import os
 import threading
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
 from ..errors import InputError
@@ -88,3 +92,19 @@ def launch(kernel, dim: int, inputs: list, outputs: list, device=None, workers: 
                for first, size in parts]
     for f in futures:
         f.result()  # re-raise a tile's error here
+
+
+def map_blocks(work: Callable[[slice], None], count: int, block: int, workers: int | None = None) -> None:
+    """``work(items)`` for each slice of ``block`` consecutive items of ``count``, run concurrently on the
+    same pool as :func:`launch` (host array work: numpy releases the GIL in its loops). Each call must write
+    only its own items' outputs and launch no tiled kernel (the pool's threads would wait on themselves);
+    the result then does not depend on the threads. One thread, or one block, runs on the caller's."""
+    blocks = [slice(start, min(start + block, count)) for start in range(0, count, block)]
+    workers = cpu_workers() if workers is None else workers
+    if workers <= 1 or len(blocks) <= 1:
+        for items in blocks:
+            work(items)
+        return
+    futures = [_executor(workers).submit(work, items) for items in blocks]
+    for f in futures:
+        f.result()  # re-raise a block's error here
