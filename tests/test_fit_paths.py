@@ -270,12 +270,20 @@ def test_device_noise_passes_equal_the_host_ones(tensor):
         host = fitting.pair_noise(clean, mask, floor)
         assert (count, at) == (host.observed, host.at_floor) and 0 < at < count
         assert weight == pytest.approx(host.shot_weight, rel=clean.size * np.finfo(np.float64).eps)
+    # The counts the weights' normalisation divides by: those of the sums with zeros (every observed pair),
+    # else counted from the mask; a channel with none counts 1.
+    per_channel = np.count_nonzero(observed.reshape(-1, 3), axis=0)
+    forward.noise_sums(floor, fitting._floor_limit(floor), zeros=False)
+    np.testing.assert_array_equal(forward.observed_counts, per_channel)
     blind = observed.copy()
     blind[..., 2] = False
     unseen = dataclasses.replace(tensor, valid=valid & blind, zero=tensor.zero & blind)
-    np.testing.assert_array_equal(solver.ForwardModel(system, rd, blind, *fitting.pixel_nodes(tensor, "pixel"))
-                                  .noise_floor(), fitting.noise_floor(unseen))
+    blind_forward = solver.ForwardModel(system, rd, blind, *fitting.pixel_nodes(tensor, "pixel"))
+    np.testing.assert_array_equal(blind_forward.noise_floor(), fitting.noise_floor(unseen))
     assert fitting.noise_floor(unseen)[2] == 1.0
+    np.testing.assert_array_equal(blind_forward.observed_counts, [*per_channel[:2], 1])
+    fresh = solver.ForwardModel(system, rd, observed, *fitting.pixel_nodes(tensor, "pixel"))
+    np.testing.assert_array_equal(fresh.observed_counts, per_channel)
 
 
 def test_pixel_quadrature_by_symmetry_equals_each_pixels_own():

@@ -1471,9 +1471,7 @@ class ForwardModel:
         self.halves = wp.empty((len(ring_radii), m), dtype=wp.vec3, device=dev)  # ring_profiles' table
         self._radial = (wp.array(np.full((m, 3), (n1 - 1) / system.max_radius, np.float32), dtype=wp.vec3,
                                  device=dev), wp.zeros(m, dtype=wp.vec3, device=dev))
-        # The observed pairs per channel (three strided counts take a tenth of count_nonzero(axis=0)'s time).
-        count = np.array([np.count_nonzero(np.asarray(observed)[..., c]) for c in range(3)], np.float64)
-        self._count = np.maximum(count, 1.0)
+        self._count = None  # the observed pairs per channel (observed_counts), from noise_sums where it ran
 
     def noise_floor(self) -> np.ndarray:
         """:func:`subedit.fit.fitting.noise_floor` of the measurements, one pass on the device (kernel
@@ -1496,8 +1494,20 @@ class ForwardModel:
         f, lim = (wp.vec3(*np.asarray(a, np.float32)) for a in (floor, limit))
         s.launch(noise_sums, m, [self.rd, self.observed, f, lim, int(zeros)], [count, at, weight],
                  min_items=TILE_POINTS)
-        total = lambda a: a.numpy().sum(dtype=np.float64)  # noqa: E731  (float32 counts: exact, and so are the sums)
-        return int(total(count)), int(total(at)), float(total(weight))
+        per_channel = count.numpy().sum(axis=0, dtype=np.float64)  # float32 counts: exact, and so are the sums
+        if zeros:  # every observed pair (rd >= 0 where observed): the weights' normalisation needs no count of its own
+            self._count = np.maximum(per_channel, 1.0)
+        total = lambda a: a.numpy().sum(dtype=np.float64)  # noqa: E731
+        return int(per_channel.sum()), int(total(at)), float(total(weight))
+
+    @property
+    def observed_counts(self) -> np.ndarray:
+        """The observed pairs per channel, at least 1 each (the Fisher weights' mean is taken over them): from
+        :meth:`noise_sums` with ``zeros``, else counted once from :attr:`observed`."""
+        if self._count is None:
+            mask = self.observed.numpy().reshape(-1, 3)
+            self._count = np.maximum(np.array([np.count_nonzero(mask[:, c]) for c in range(3)], np.float64), 1.0)
+        return self._count
 
     def upload_mask(self, mask: np.ndarray) -> wp.array:
         """A boolean ``(m, K, 3)`` mask as a ``vec3ub`` device array over the pairs (on the CPU, the same memory)."""
@@ -1581,7 +1591,7 @@ class ForwardModel:
                 self.model, self.pixel, x, self.rd, self.observed, s.offsets, s.coef, s.first, s.count,
                 wp.vec3(*np.asarray(floor, np.float32)), int(local), s.width, s.height], [s.y, s.omega, weight_sum],
                 min_items=TILE_POINTS)
-            mean = weight_sum.numpy().sum(axis=0, dtype=np.float64) / self._count
+            mean = weight_sum.numpy().sum(axis=0, dtype=np.float64) / self.observed_counts
             factor = np.where(mean > 0, 1.0 / np.maximum(mean, 1e-300), 1.0).astype(np.float32)
             s.launch(scale_channels, s.omega.size, [s.omega.flatten(), wp.vec3(*factor)])
             s.update_weights()
@@ -1621,7 +1631,7 @@ class ForwardModel:
             wp.vec3(*np.asarray(floor, np.float32)), s.width, s.height],
             [s.coupling, bands[0], bands[1], rhs, weight_sum], min_items=TILE_POINTS)
         # Weights normalised to mean 1 over the observed pairs, as in retarget's other path.
-        mean = weight_sum.numpy().sum(axis=0, dtype=np.float64) / self._count
+        mean = weight_sum.numpy().sum(axis=0, dtype=np.float64) / self.observed_counts
         factor = wp.vec3(*np.where(mean > 0, 1.0 / np.maximum(mean, 1e-300), 1.0).astype(np.float32))
         s.launch(scale_blocks, m, [factor, s.reg, s.ridge, x], [*bands, rhs], min_items=TILE_KNOTS)
         s.bands, s.coupling_scale = bands, factor
