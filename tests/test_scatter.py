@@ -182,6 +182,27 @@ def test_tiles_cover_the_launch_once(count, workers):
     assert len(parts) == (1 if count < tiling.MIN_TILED else workers * tiling.TILES_PER_CORE)
 
 
+@pytest.mark.parametrize("workers", [1, 3])
+def test_map_blocks_covers_every_item_once_and_raises_a_blocks_error(workers):
+    """map_blocks hands each item to exactly one call, in blocks of at most ``block``, on 1 or 3 threads, and
+    a block's exception reaches the caller."""
+    seen = np.zeros(1000, np.int64)
+
+    def work(items: slice) -> None:
+        assert items.stop - items.start <= 64
+        seen[items] += 1
+
+    tiling.map_blocks(work, len(seen), 64, workers=workers)
+    assert (seen == 1).all()
+
+    def failing(items: slice) -> None:
+        if items.start == 128:
+            raise ValueError("block 2")
+
+    with pytest.raises(ValueError, match="block 2"):
+        tiling.map_blocks(failing, 1000, 64, workers=workers)
+
+
 def test_tiled_passes_are_bitwise_one_launch(plane, small_material, monkeypatch):
     """Irradiance, scattering and camera rays with 1, 2 and 3 threads (tiles of uneven size): each
     item is computed by the same code from the same inputs, so the images are the same bits."""
