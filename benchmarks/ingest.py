@@ -67,12 +67,13 @@ def build(folder: Path, size: int, pitch: float, radius: float, photons: float |
     return {"generate_s": time.perf_counter() - start, "images": len(manifest.images), "disk_bytes": files}
 
 
-def pooled_read(folder: Path) -> float:
-    """Seconds to decode every image with a pool of the machine's cores, one thread an image, as ingest reads."""
+def pooled_read(folder: Path, threads: int | None = None) -> float:
+    """Seconds to decode every image with a pool of ``threads`` (default the machine's cores), one thread an
+    image, as ingest reads."""
     manifest = capture.read_manifest(folder)
     paths = [folder / image.file for image in manifest.images]
     start = time.perf_counter()
-    with textures.one_thread_per_image(), ThreadPoolExecutor(os.cpu_count() or 1) as pool:
+    with textures.one_thread_per_image(), ThreadPoolExecutor(threads or os.cpu_count() or 1) as pool:
         for _ in pool.map(lambda path: capture.read_capture_image(path, manifest.width, manifest.height), paths):
             pass
     return time.perf_counter() - start
@@ -108,18 +109,12 @@ def measure(folder: Path) -> dict:
 def thread_sweep(folder: Path, counts: list[int], repeats: int = 2) -> list[dict]:
     """Best-of-``repeats`` seconds of the pooled read (one thread an image) and of ingest with each thread count."""
     manifest = capture.read_manifest(folder)
-    paths = [folder / image.file for image in manifest.images]
-    read = lambda path: capture.read_capture_image(path, manifest.width, manifest.height)  # noqa: E731
     capture.ingest(manifest)  # warm imports and the file cache
     rows = []
     for threads in counts:
         best = {"threads": threads, "read_s": float("inf"), "ingest_s": float("inf")}
         for _ in range(repeats):
-            start = time.perf_counter()
-            with textures.one_thread_per_image(), ThreadPoolExecutor(threads) as pool:
-                for _ in pool.map(read, paths):
-                    pass
-            best["read_s"] = min(best["read_s"], time.perf_counter() - start)
+            best["read_s"] = min(best["read_s"], pooled_read(folder, threads))
             start = time.perf_counter()
             capture.ingest(manifest, threads=threads)
             best["ingest_s"] = min(best["ingest_s"], time.perf_counter() - start)
