@@ -484,47 +484,64 @@ def window_start(total: np.ndarray, count: np.ndarray, floor: np.ndarray) -> np.
     pool holds them (:func:`pooled_windows`). A knot whose pairs are all zero and whose pool never holds
     them starts at half a count spread over its pairs (``0.5 f / max(count, 1)``); knots without
     observations copy the nearest knot inside that has some (outward first). docs/design.md section 2.8.
+    Each point's knots come from its own sums only, so the points run in blocks on all cores.
     """
-    total, count = pooled_windows(np.asarray(total, np.float64), np.asarray(count, np.float64),
-                                  WINDOW_COUNTS * np.asarray(floor, np.float64))
-    floor = np.asarray(floor, np.float64)
+    total, count, floor = np.asarray(total), np.asarray(count), np.asarray(floor, np.float64)
+    out = np.empty(total.shape, np.float32)
+
+    def block(items: slice) -> None:
+        out[items] = _window_start(np.asarray(total[items], np.float64), np.asarray(count[items], np.float64), floor)
+
+    tiling.map_blocks(block, len(out), STORE_BLOCK // 3)
+    return out
+
+
+def _window_start(total: np.ndarray, count: np.ndarray, floor: np.ndarray) -> np.ndarray:
+    """:func:`window_start` of a block of points, from float64 sums."""
+    total, count = pooled_windows(total, count, WINDOW_COUNTS * floor)
     seen = count > 0
     mean = np.where(total > 0, total / np.where(seen, count, 1.0), 0.5 * floor / np.maximum(count, 1.0))
     x = np.where(seen, np.log(np.maximum(mean, 1e-300)), 0.0)
     if seen.all():  # the usual case: no knot to copy from another
-        return x.astype(np.float32)
+        return x
     n1 = x.shape[1]
     q = np.arange(n1)[None, :, None]
     inner = np.maximum.accumulate(np.where(seen, q, -1), axis=1)               # last seen knot at or inside q
     outer = np.minimum.accumulate(np.where(seen, q, n1)[:, ::-1], axis=1)[:, ::-1]  # first seen at or beyond q
     source = np.where(inner >= 0, inner, np.minimum(outer, n1 - 1))
-    return np.take_along_axis(x, source, axis=1).astype(np.float32)
+    return np.take_along_axis(x, source, axis=1)
 
 
 def pooled_windows(total: np.ndarray, count: np.ndarray, enough: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Window sums ``(m, n + 1, 3)`` where each knot whose ``total`` is below ``enough`` (per channel) takes the
     sums over knots ``q - h .. q + h`` (clipped to the profile) for the smallest ``h`` that reaches it; a knot
     that no ``h`` brings there keeps its own."""
-    n1 = total.shape[1]
-    point, knot, channel = np.nonzero(total < enough)
-    if not len(point):
+    n1, channels = total.shape[1], total.shape[2]
+    short = np.flatnonzero(total < enough)  # flat (point, knot, channel) indices
+    if not len(short):
         return total, count
     zero = np.zeros_like(total[:, :1])
-    cum_total = np.concatenate([zero, np.cumsum(total, axis=1)], axis=1)
-    cum_count = np.concatenate([zero, np.cumsum(count, axis=1)], axis=1)
+    cum_total = np.concatenate([zero, np.cumsum(total, axis=1)], axis=1).reshape(-1)
+    cum_count = np.concatenate([zero, np.cumsum(count, axis=1)], axis=1).reshape(-1)
     total, count = total.copy(), count.copy()
-    enough = np.broadcast_to(np.asarray(enough, np.float64), (3,))[channel]
+    point, rest = np.divmod(short, n1 * channels)
+    knot, channel = np.divmod(rest, channels)
+    # Flat indices of one channel's running sums, (point, 0, channel) plus the knot times the channels:
+    # 1-D gathers, several times faster than indexing the 3-D sums with three index arrays.
+    base = point * ((n1 + 1) * channels) + channel
+    enough = np.broadcast_to(np.asarray(enough, np.float64), (channels,))[channel]
     # Only the knots still short are carried from one h to the next (most settle at h = 1 or 2).
     for h in range(1, n1):
         lo, hi = np.maximum(knot - h, 0), np.minimum(knot + h + 1, n1)
-        pool = cum_total[point, hi, channel] - cum_total[point, lo, channel]
+        first, last = base + lo * channels, base + hi * channels
+        pool = cum_total[last] - cum_total[first]
         take = pool >= enough
-        at = point[take], knot[take], channel[take]
-        total[at] = pool[take]
-        count[at] = cum_count[point[take], hi[take], channel[take]] - cum_count[point[take], lo[take], channel[take]]
-        short = ~take & ((lo > 0) | (hi < n1))  # a pool of the whole profile can grow no more
-        point, knot, channel, enough = point[short], knot[short], channel[short], enough[short]
-        if not len(point):
+        at = short[take]
+        total.reshape(-1)[at] = pool[take]
+        count.reshape(-1)[at] = cum_count[last[take]] - cum_count[first[take]]
+        left = ~take & ((lo > 0) | (hi < n1))  # a pool of the whole profile can grow no more
+        short, knot, base, enough = short[left], knot[left], base[left], enough[left]
+        if not len(short):
             break
     return total, count
 
