@@ -91,10 +91,10 @@ def test_window_start_pools_sparse_windows():
     np.testing.assert_allclose(sparse[0, :, 0], np.log([0.1, 0.05 / 2.0, 0.05 / 3.0]), rtol=1e-6)
 
 
-def test_window_start_is_the_same_in_blocks_on_any_number_of_threads(monkeypatch):
-    """window_start runs blocks of points concurrently (kernels.tiling.map_blocks): each point's pools and copied
-    knots are its own, so blocks of 2 points on 1 and 3 threads give one whole block's bits, with sparse,
-    zero and unseen knots in every block."""
+def test_window_start_and_tails_are_the_same_in_blocks_on_any_number_of_threads(monkeypatch):
+    """window_start and extrapolate_tails run blocks of points concurrently (kernels.tiling.map_blocks): each
+    point's pools, copied knots and tails are its own, so blocks of 2 points on 1 and 3 threads give one whole
+    block's bits, with sparse, zero and unseen knots in every block."""
     rng = np.random.default_rng(5)
     count = (rng.integers(0, 6, size=(23, 9, 3)) * (rng.uniform(size=(23, 9, 3)) > 0.25)).astype(np.float32)
     total = (rng.uniform(0.0, 0.3, size=count.shape) * (rng.uniform(size=count.shape) > 0.3) * (count > 0))
@@ -103,10 +103,13 @@ def test_window_start_is_the_same_in_blocks_on_any_number_of_threads(monkeypatch
     assert (count == 0).any() and ((total == 0) & (count > 0)).any()
     monkeypatch.setattr(fitting, "STORE_BLOCK", 3 * len(count))  # one block, on the caller's thread
     whole = fitting.window_start(total.astype(np.float32), count, floor)
+    tails = fitting.extrapolate_tails(whole, count)
+    assert (tails != whole).any()  # some tails beyond the last supported knot
     monkeypatch.setattr(fitting, "STORE_BLOCK", 6)  # blocks of 2 points
     for threads in ("1", "3"):
         monkeypatch.setenv("SUBEDIT_CPU_THREADS", threads)
         np.testing.assert_array_equal(fitting.window_start(total.astype(np.float32), count, floor), whole)
+        np.testing.assert_array_equal(fitting.extrapolate_tails(whole, count), tails)
 
 
 def test_outer_tolerance_is_never_below_outer_tol():

@@ -252,8 +252,20 @@ def extrapolate_tails(x: np.ndarray, support: np.ndarray, min_support: float = 2
     measurements had, rising tails included. Beyond the last knot ``q*`` with at least
     ``min_support`` pairs' weight, ``ln P`` continues with the steepest of: the last segment's
     slope, the profile's mean slope up to ``q*``, and the slope that loses another factor
-    ``1 / RANGE_EPS`` by ``rs``; so tails always decay and cannot inflate the albedo.
+    ``1 / RANGE_EPS`` by ``rs``; so tails always decay and cannot inflate the albedo. Each point's tails
+    are its own, so the points run in blocks on all cores.
     """
+    out = np.empty_like(x)
+
+    def block(items: slice) -> None:
+        out[items] = _extrapolated(x[items], support[items], min_support)
+
+    tiling.map_blocks(block, len(x), STORE_BLOCK // 3)
+    return out
+
+
+def _extrapolated(x: np.ndarray, support: np.ndarray, min_support: float) -> np.ndarray:
+    """:func:`extrapolate_tails` of a block of points."""
     n1 = x.shape[1]
     supported = support >= min_support
     # The last supported knot: interior gaps (e.g. a lost self pixel at r = 0) are left to the fit.
