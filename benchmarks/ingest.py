@@ -8,15 +8,18 @@ generation time, the time only to decode the images (one thread, and a pool of t
 cores: the floor of issue 16's goal, ingest at most 1.5 x that), ingest wall time, the process
 CPU of a pooled read and of ingest (fairer than walls where other work shares the cores),
 tracemalloc peak, ru_maxrss growth and their ratios to the tensor's bytes; ``--threads 1 2 4 ...``
-adds the pooled read and ingest at each decoding thread count; ``--json`` writes them.
+adds the pooled read and ingest at each decoding thread count; ``--breakdown`` times what ingest does
+beyond reading, each part alone: first touching a fresh tensor's memory, and the direct store over the
+images held in memory, on one thread and on the machine's cores; ``--json`` writes them.
 
 Usage: python benchmarks/ingest.py [--size N] [--keep DIR] [--photons P] [--capture DIR] [--threads N ...]
-       [--json FILE]
+       [--breakdown] [--json FILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import resource
@@ -31,12 +34,17 @@ from pathlib import Path
 # Benchmark the working tree, not whatever copy of the package the virtualenv last installed.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 
+import numpy as np  # noqa: E402
 from fitbench.stages import read_only  # noqa: E402
 from subedit import capture  # noqa: E402
-from subedit.io import textures  # noqa: E402
+from subedit.io import limits, textures  # noqa: E402
 from subedit.model import analytic  # noqa: E402
+from subedit.model.stencil import stencil_offsets  # noqa: E402
 
 MIB = 1 << 20
+PAGE = 4096  # bytes: touching one of them per page faults every page in
+# The module, not the function that subedit.capture exports under the same name.
+ingest_module = importlib.import_module("subedit.capture.ingest")
 
 
 def current_rss() -> int:
@@ -123,6 +131,47 @@ def thread_sweep(folder: Path, counts: list[int], repeats: int = 2) -> list[dict
     return rows
 
 
+def breakdown(folder: Path) -> dict:
+    """Seconds of ingest's work beyond reading, each part alone: first touching a fresh tensor (its float32 Rd,
+    uint8 counts and bool zeros, one byte a page), and the direct store (``_ImageStore``, every pixel a beam once)
+    into that tensor, now touched, of the images decoded beforehand and held in memory, on one thread and on a
+    pool of the machine's cores. Their sum beside the pooled read shows what ingest's overlap and contention cost."""
+    manifest = capture.read_manifest(folder)
+    offsets = stencil_offsets(manifest.max_radius_mm, manifest.pixel_pitch_mm)
+    shape = (manifest.num_points, len(offsets), 3)
+    image_bytes = manifest.width * manifest.height * 3 * 4
+    limits.check_allocation(len(manifest.images) * image_bytes + 6 * np.prod(shape, dtype=np.float64),
+                            f"{folder}: the breakdown's decoded images and tensor")
+    start = time.perf_counter()
+    tensor = (np.zeros(shape, np.float32), np.zeros(shape, np.uint8), np.zeros(shape, bool))
+    for array in tensor:
+        array.reshape(-1).view(np.uint8)[::PAGE] = 0
+    figures = {"touch_s": time.perf_counter() - start}
+    if ingest_module._coverage(manifest).max(initial=0) > 1:  # repeats: accumulated by batches, not stored directly
+        print(f"parts     first touch of a fresh tensor {figures['touch_s']:.2f} s; some pixel is a beam in several "
+              "images, so ingest accumulates batches instead of the direct store timed here", flush=True)
+        return figures
+    paths = [folder / image.file for image in manifest.images]
+    images = [capture.read_capture_image(path, manifest.width, manifest.height) for path in paths]
+    store = ingest_module._ImageStore(tensor, manifest, offsets, capture.read_dark_frame(manifest))
+    for j, image in enumerate(images):  # warm: the store's buffers, and the tensor's pages written once
+        store(j, image)
+    start = time.perf_counter()
+    for j, image in enumerate(images):
+        store(j, image)
+    figures["store_one_thread_s"] = time.perf_counter() - start
+    workers = os.cpu_count() or 1
+    start = time.perf_counter()
+    with ThreadPoolExecutor(workers) as pool:
+        for _ in pool.map(lambda j: store(j, images[j]), range(len(images))):
+            pass
+    figures["store_pool_s"], figures["store_pool_threads"] = time.perf_counter() - start, workers
+    print(f"parts     first touch of a fresh tensor {figures['touch_s']:.2f} s; the store alone (images in memory) "
+          f"{figures['store_one_thread_s']:.2f} s on one thread, {figures['store_pool_s']:.2f} s on {workers}",
+          flush=True)
+    return figures
+
+
 def report(size: int, pitch: float, radius: float, built: dict, figures: dict) -> None:
     """Print the figures, one per line."""
     tensor = figures["tensor_bytes"]
@@ -156,6 +205,8 @@ def main() -> int:
     parser.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     parser.add_argument("--threads", type=int, nargs="+", default=None,
                         help="also time the read and ingest with each of these decoding thread counts")
+    parser.add_argument("--breakdown", action="store_true",
+                        help="also time ingest's parts beyond reading alone: a fresh tensor's first touch, the store")
     parser.add_argument("--measure", type=Path, default=None, help=argparse.SUPPRESS)  # the child's entry
     args = parser.parse_args()
     if args.measure is not None:
@@ -176,6 +227,8 @@ def main() -> int:
         report(args.size, args.pitch, args.radius, built, figures)
         if args.threads:
             figures["threads"] = thread_sweep(folder, args.threads)
+        if args.breakdown:
+            figures["breakdown"] = breakdown(folder)
         if args.json is not None:
             args.json.write_text(json.dumps({**built, **figures, "size": args.size}, indent=2))
     return 0
