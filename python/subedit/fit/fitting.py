@@ -260,7 +260,7 @@ def extrapolate_tails(x: np.ndarray, support: np.ndarray, min_support: float = 2
     def block(items: slice) -> None:
         out[items] = _extrapolated(x[items], support[items], min_support)
 
-    tiling.map_blocks(block, len(x), STORE_BLOCK // 3)
+    tiling.map_blocks(block, len(x), _point_block())
     return out
 
 
@@ -504,7 +504,7 @@ def window_start(total: np.ndarray, count: np.ndarray, floor: np.ndarray) -> np.
     def block(items: slice) -> None:
         out[items] = _window_start(np.asarray(total[items], np.float64), np.asarray(count[items], np.float64), floor)
 
-    tiling.map_blocks(block, len(out), STORE_BLOCK // 3)
+    tiling.map_blocks(block, len(out), _point_block())
     return out
 
 
@@ -784,7 +784,7 @@ def _albedo(x: np.ndarray, points: np.ndarray, max_radius: float) -> np.ndarray:
         knots = monotone_log_profiles(np.moveaxis(x[chosen[items]], 1, 0), axis=0)  # (n + 1, p, 3)
         out[items] = profile.albedo(knots, max_radius, axis=0)
 
-    tiling.map_blocks(block, len(chosen), STORE_BLOCK // 3)
+    tiling.map_blocks(block, len(chosen), _point_block())
     return out
 
 
@@ -874,6 +874,13 @@ _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(2)
 _GAUSS_X, _GAUSS_W = (_GAUSS_X + 1.0) / 2.0, _GAUSS_W / 2.0  # from [-1, 1] to [0, 1]
 #: Profiles (one channel's each) per block of :func:`stored_material`, run concurrently (:func:`tiling.map_blocks`).
 STORE_BLOCK = 2048
+
+
+def _point_block() -> int:
+    """Points per block of the per-point host work (the window start, the tails, the outer steps' albedo check):
+    as many profiles as a block of :func:`stored_material`, three a point. Read at each call, so that a test
+    setting :data:`STORE_BLOCK` sets both."""
+    return max(1, STORE_BLOCK // 3)
 #: Profiles per block of :func:`project_shapes`' assembly and solve (4 m nodes each: 0.8 MB a float64 array at m = 24).
 PROJECT_BLOCK = 1024
 
