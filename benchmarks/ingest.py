@@ -4,13 +4,13 @@ Builds a capture with the in-model generator (veined wax, every pixel a beam; th
 260 x 260 pixels at 0.25 mm with rs = 4.9 mm give a stencil of K = 1201 offsets, like the
 paper's jade sample), or takes an existing one (``--capture``), then ingests it in a fresh child
 process, so that the process's peak resident set (ru_maxrss) reflects ingest alone. Prints the
-generation time, the time only to decode the images (one thread, and a pool of the machine's
-cores: the floor of issue 16's goal, ingest at most 1.5 x that), ingest wall time, the process
+generation time, the time only to decode the images (one thread, and a pool of ingest's
+decoding threads: the floor of issue 16's goal, ingest at most 1.5 x that), ingest wall time, the process
 CPU of a pooled read and of ingest (fairer than walls where other work shares the cores),
 tracemalloc peak, ru_maxrss growth and their ratios to the tensor's bytes; ``--threads 1 2 4 ...``
 adds the pooled read and ingest at each decoding thread count; ``--breakdown`` times what ingest does
 beyond reading, each part alone: first touching a fresh tensor's memory, and the direct store over the
-images held in memory, on one thread and on the machine's cores; ``--json`` writes them.
+images held in memory, on one thread and on ingest's decoding threads; ``--json`` writes them.
 
 Usage: python benchmarks/ingest.py [--size N] [--keep DIR] [--photons P] [--capture DIR] [--threads N ...]
        [--breakdown] [--json FILE]
@@ -76,12 +76,12 @@ def build(folder: Path, size: int, pitch: float, radius: float, photons: float |
 
 
 def pooled_read(folder: Path, threads: int | None = None) -> float:
-    """Seconds to decode every image with a pool of ``threads`` (default the machine's cores), one thread an
-    image, as ingest reads."""
+    """Seconds to decode every image with a pool of ``threads`` (default ingest's, ``decoding_threads``), one
+    thread an image, as ingest reads."""
     manifest = capture.read_manifest(folder)
     paths = [folder / image.file for image in manifest.images]
     start = time.perf_counter()
-    with textures.one_thread_per_image(), ThreadPoolExecutor(threads or os.cpu_count() or 1) as pool:
+    with textures.one_thread_per_image(), ThreadPoolExecutor(ingest_module.decoding_threads(threads)) as pool:
         for _ in pool.map(lambda path: capture.read_capture_image(path, manifest.width, manifest.height), paths):
             pass
     return time.perf_counter() - start
@@ -135,7 +135,8 @@ def breakdown(folder: Path) -> dict:
     """Seconds of ingest's work beyond reading, each part alone: first touching a fresh tensor (its float32 Rd,
     uint8 counts and bool zeros, one byte a page), and the direct store (``_ImageStore``, every pixel a beam once)
     into that tensor, now touched, of the images decoded beforehand and held in memory, on one thread and on a
-    pool of the machine's cores. Their sum beside the pooled read shows what ingest's overlap and contention cost."""
+    pool of ingest's decoding threads. Their sum beside the pooled read shows what ingest's overlap and contention
+    cost."""
     manifest = capture.read_manifest(folder)
     offsets = stencil_offsets(manifest.max_radius_mm, manifest.pixel_pitch_mm)
     shape = (manifest.num_points, len(offsets), 3)
@@ -160,7 +161,7 @@ def breakdown(folder: Path) -> dict:
     for j, image in enumerate(images):
         store(j, image)
     figures["store_one_thread_s"] = time.perf_counter() - start
-    workers = os.cpu_count() or 1
+    workers = ingest_module.decoding_threads()
     start = time.perf_counter()
     with ThreadPoolExecutor(workers) as pool:
         for _ in pool.map(lambda j: store(j, images[j]), range(len(images))):
@@ -181,7 +182,7 @@ def report(size: int, pitch: float, radius: float, built: dict, figures: dict) -
     print(f"tensor    {tensor / MIB:.1f} MiB (rd float32 + mask), {figures['valid_fraction']:.3f} of entries valid; "
           f"one image {figures['image_bytes'] / MIB:.2f} MiB")
     print(f"read      {figures['read_serial_s']:.2f} s in one thread, {figures['read_pool_s']:.2f} s with "
-          f"{os.cpu_count()} threads (only decoding the images)")
+          f"{ingest_module.decoding_threads()} threads (only decoding the images)")
     print(f"ingest    {figures['ingest_s']:.2f} s wall ({figures['ingest_traced_s']:.2f} s under tracemalloc) = "
           f"{figures['ingest_s'] / figures['read_pool_s']:.2f} x the pooled read; "
           f"load average {figures['load_average']}")

@@ -6,7 +6,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import sys
+import threading
 import tracemalloc
 from pathlib import Path
 
@@ -866,6 +868,29 @@ def test_the_decoding_pool_reads_each_image_on_one_thread_and_restores_openimage
     finally:
         oiio.attribute("threads", saved[0])
         oiio.attribute("exr_threads", saved[1])
+
+
+def test_the_decoding_pool_uses_a_few_threads_by_default_and_any_count_asked_for(tmp_path, monkeypatch):
+    # Past a few threads the readers queue for the GIL (ingest_module.DECODING_THREADS): by default the pool
+    # takes the cores this process may run on, at most that many; an explicit count is kept as asked.
+    capture.generate_capture(wax(12, 10), tmp_path / "cap")
+    manifest = capture.read_manifest(tmp_path / "cap")
+    ingest_module = sys.modules["subedit.capture.ingest"]  # the package's name ``ingest`` is the function
+    assert len(manifest.images) > 6
+    for cores, asked, used in ((16, None, ingest_module.DECODING_THREADS), (2, None, 2), (1, None, 1), (16, 6, 6)):
+        monkeypatch.setattr(os, "sched_getaffinity", lambda pid, cores=cores: set(range(cores)), raising=False)
+        assert ingest_module.decoding_threads(asked) == used
+        # The first `used` images wait until `used` threads hold one each (FIFO: each blocked thread holds
+        # one), so a smaller pool times out; the names show no more threads than that ran.
+        start = threading.Barrier(used)
+
+        def thread_name(j: int, image, start=start, used=used) -> str:
+            if j < used:
+                start.wait(timeout=30)
+            return threading.current_thread().name
+
+        names = set(map_images(manifest, thread_name, threads=asked, ahead=None))
+        assert len(names) == used, (cores, asked, names)
 
 
 def test_ingest_reads_views_of_the_decoded_pixels_bit_for_bit(tmp_path):

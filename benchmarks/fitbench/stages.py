@@ -19,6 +19,7 @@ before the change (``SUBEDIT_BENCH_PYTHON=OLD/python``; the child command uses t
 from __future__ import annotations
 
 import contextlib
+import importlib
 import json
 import os
 import subprocess
@@ -38,8 +39,14 @@ STAGES = ("ingest", "prep", "solve", "retarget", "post", "write")
 REPO = Path(__file__).resolve().parents[2]
 
 
+def decoding_threads() -> int:
+    """Ingest's decoding threads by default (an older library's, for a before column: the machine's cores)."""
+    module = importlib.import_module("subedit.capture.ingest")
+    return module.decoding_threads() if hasattr(module, "decoding_threads") else os.cpu_count() or 1
+
+
 def read_only(folder: Path) -> dict:
-    """Seconds to decode every image of the capture: in this thread, and with a pool of the machine's cores.
+    """Seconds to decode every image of the capture: in this thread, and with a pool of ingest's decoding threads.
 
     The pool runs twice: as ingest reads (one decoding thread per image, ``textures.one_thread_per_image``)
     and with OpenImageIO's own threads splitting each image too; ``read_pool_seconds``, the ratio's
@@ -57,7 +64,7 @@ def read_only(folder: Path) -> dict:
     pools = {}
     for name, decoding in (("one_thread", textures.one_thread_per_image), ("shared", contextlib.nullcontext)):
         start = time.perf_counter()
-        with decoding(), ThreadPoolExecutor(os.cpu_count() or 1) as pool:
+        with decoding(), ThreadPoolExecutor(decoding_threads()) as pool:
             for _ in pool.map(read, paths):
                 pass
         pools[name] = time.perf_counter() - start

@@ -1,8 +1,9 @@
 """Streaming ingest of a capture into the :class:`~subedit.model.stencil.StencilTensor`.
 
 :func:`ingest` streams the images, ``rd[i, k, c] = Rd(x_i, x_i + d_k)`` over the fixed stencil of
-offsets ``d_k`` with ``|d_k| h <= rs``, plus a validity mask. A pool of threads decodes the images
-a few ahead (OpenImageIO and numpy release the GIL). When no pixel is a beam twice, the thread
+offsets ``d_k`` with ``|d_k| h <= rs``, plus a validity mask. A pool of a few threads decodes the
+images a few ahead (OpenImageIO and numpy release the GIL for most of an image, not all of it:
+:data:`DECODING_THREADS`). When no pixel is a beam twice, the thread
 that decoded an image also stores its windows, whole rows of the tensor that no other image
 writes (:class:`_ImageStore`); otherwise the calling thread adds the encoded windows of many
 images at once, repeats in rounds (docs/design.md section 2.10). Peak memory is the tensor plus
@@ -43,6 +44,11 @@ MAX_CHUNK_ENTRIES = 1 << 20
 MIN_CHUNK_ENTRIES = 1 << 15
 #: Images each decoding thread works ahead of the accumulation (bounds the decoded images held).
 READ_AHEAD = 2
+#: Most decoding threads by default. Each image holds the GIL for part of its read and store (its open,
+#: the binding's calls, a dozen numpy calls on small arrays), so past a few threads they queue for it: on
+#: a 16-core H100 machine ingest of a 110² capture took 1.06 / 0.93 / 1.42 s on 1 / 4 / 16 threads and
+#: only reading its images 0.91 / 0.46 / 0.63 s (docs/benchmarks.md, fourth round).
+DECODING_THREADS = 4
 # Per-sample reason codes; a higher code wins when an entry is invalid in every repeat, so the
 # reason an entry is counted under does not depend on the order of the images.
 VALID, NON_POSITIVE, SATURATED, NON_FINITE = 0, 1, 2, 3
@@ -362,11 +368,22 @@ def chunk_entries(tensor_entries: int) -> int:
     return max(MIN_CHUNK_ENTRIES, min(MAX_CHUNK_ENTRIES, tensor_entries // 16))
 
 
+def decoding_threads(threads: int | None = None) -> int:
+    """Decoding threads for ``threads``; None: the cores this process may run on, at most :data:`DECODING_THREADS`."""
+    if threads is not None:
+        return max(1, int(threads))
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, DECODING_THREADS))
+
+
 def read_images(manifest: CaptureManifest, threads: int | None = None,
                 transform: Callable[[np.ndarray], T] | None = None) -> Iterator[np.ndarray | T]:
     """The capture's images ``(H, W, 3)`` in manifest order, decoded by ``threads`` threads a few images ahead.
 
-    ``threads`` defaults to the machine's cores; 1 decodes in this thread. ``transform``, when
+    ``threads`` defaults to :func:`decoding_threads`; 1 decodes in this thread. ``transform``, when
     given, is applied to each image in its decoding thread (numpy, like OpenImageIO, releases the
     GIL) and its results are yielded instead. A read error is raised here, for the image it names,
     in manifest order.
@@ -389,7 +406,7 @@ def map_images(manifest: CaptureManifest, work: Callable[[int, np.ndarray], T], 
     """
     folder, width, height = capture_folder(manifest), manifest.width, manifest.height
     paths = [folder / image.file for image in manifest.images]
-    threads = max(1, os.cpu_count() or 1) if threads is None else max(1, int(threads))
+    threads = decoding_threads(threads)
 
     def load(j: int) -> T:
         return work(j, read_capture_channels(paths[j], width, height))
@@ -498,7 +515,7 @@ def ingest(capture: str | os.PathLike | CaptureManifest, progress: Progress | No
 
     ``rd[i, k]`` is the value at exit pixel ``x_i + d_k`` (minus the dark frame) in the images
     where pixel ``i`` is a beam, averaged over those where the sample is valid. ``threads``
-    decode the images (default: the machine's cores; the result does not depend on it). Peak
+    decode the images (default :func:`decoding_threads`; the result does not depend on it). Peak
     memory is the tensor (float32 sums plus one byte of count per entry, which becomes the mask in
     place, and one byte per entry of the ``zero`` mask: entries measured as ``<= 0``) plus a few
     padded images and windows per decoding thread, and with repeated beams one batch of windows
