@@ -1,13 +1,13 @@
 """Streaming ingest of a capture into the :class:`~subedit.model.stencil.StencilTensor`.
 
 :func:`ingest` streams the images, ``rd[i, k, c] = Rd(x_i, x_i + d_k)`` over the fixed stencil of
-offsets ``d_k`` with ``|d_k| h <= rs``, plus a validity mask. A pool of a few threads decodes the
-images a few ahead (OpenImageIO and numpy release the GIL for most of an image, not all of it:
-:data:`DECODING_THREADS`). When no pixel is a beam twice, the thread
-that decoded an image also stores its windows, whole rows of the tensor that no other image
-writes (:class:`_ImageStore`); otherwise the calling thread adds the encoded windows of many
-images at once, repeats in rounds (docs/design.md section 2.10). Peak memory is the tensor plus
-a few padded images and windows per thread (and one batch's windows with repeats)."""
+offsets ``d_k`` with ``|d_k| h <= rs``, plus a validity mask. A pool of threads (a few:
+:data:`DECODING_THREADS`) decodes the images ahead of the caller; OpenImageIO and numpy release the
+GIL for most of an image's work, not all of it. When no pixel is a beam twice, the thread that
+decoded an image also stores its windows, whole rows of the tensor that no other image writes
+(:class:`_ImageStore`); otherwise the calling thread adds the encoded windows of many images at
+once, repeats in rounds (docs/design.md section 2.10). Peak memory is the tensor plus a few padded
+images and windows per thread (and one batch's windows with repeats)."""
 
 from __future__ import annotations
 
