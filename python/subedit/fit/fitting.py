@@ -874,6 +874,8 @@ _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(2)
 _GAUSS_X, _GAUSS_W = (_GAUSS_X + 1.0) / 2.0, _GAUSS_W / 2.0  # from [-1, 1] to [0, 1]
 #: Profiles (one channel's each) per block of :func:`stored_material`, run concurrently (:func:`tiling.map_blocks`).
 STORE_BLOCK = 2048
+#: Profiles per block of :func:`project_shapes`' assembly and solve (4 m nodes each: 0.8 MB a float64 array at m = 24).
+PROJECT_BLOCK = 1024
 
 
 def _point_block() -> int:
@@ -881,8 +883,6 @@ def _point_block() -> int:
     as many profiles as a block of :func:`stored_material`, three a point. Read at each call, so that a test
     setting :data:`STORE_BLOCK` sets both."""
     return max(1, STORE_BLOCK // 3)
-#: Profiles per block of :func:`project_shapes`' assembly and solve (4 m nodes each: 0.8 MB a float64 array at m = 24).
-PROJECT_BLOCK = 1024
 
 
 def project_shapes(phat: np.ndarray, alpha: np.ndarray, max_radius: float, pixel_pitch: float,
