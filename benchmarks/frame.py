@@ -10,8 +10,12 @@ Figures:
 
 * ``frames``: ``subedit render SHOT --frames 1:N --json`` run as a user runs it (a fresh process,
   EXR written per frame), after a warm-up run that fills Warp's kernel cache: per frame the seconds of
-  every stage (``scene``, ``materials``, ``setup``, ``irradiance``, ``scatter``, ``camera``, which
-  add up to the frame's ``total``) and the write; the whole command's wall time.
+  every stage (``scene``, ``materials``, ``setup``, ``irradiance``, ``scatter``, ``camera``, and
+  ``write``, the wait for a writer thread, which add up to the frame's ``total``), ``written`` (the
+  write itself, behind the next frame's render); the whole command's wall time.
+* ``writers`` (``--writers 1 2 4``): the last frame's image written 12 times through
+  :class:`subedit.io.frame_writer.FrameWriter` with each count of writer threads: seconds a frame (what
+  the render loop waits for when the writes are the slower part) and each write's own.
 * ``culling`` (``--culling``): in one process, the renderer's session (:class:`RenderSession`, what
   ``subedit render`` runs) on the full view and the close-up, with culling on and off: the scatter
   pass's seconds (best of ``--repeat`` frames after the first), the points each pass computed, and the
@@ -122,15 +126,18 @@ def frame_rows(record: dict) -> list[dict]:
     for f in record["frames"]:
         s = f["seconds"]
         rows.append({"frame": f["frame"], **{k: s.get(k, 0.0) for k in STAGES}, "write": s.get("write", 0.0),
-                     "total": s["total"], "shading_points": f["shading_points"], "pairs": f["pairs"],
-                     "culled": f.get("culled", {})})
+                     "total": s["total"], "written": f.get("write_seconds") or 0.0,
+                     "shading_points": f["shading_points"], "pairs": f["pairs"], "culled": f.get("culled", {})})
     return rows
 
 
 def show_frames(rows: list[dict]) -> None:
-    print("frame  " + "  ".join(f"{k:>10}" for k in (*STAGES, "total", "write")) + "   (ms)")
+    """Per frame the stages, ``write`` (the wait for a writer, in ``total``) and ``written`` (the write
+    itself, on its thread, behind the next frame's render)."""
+    names = (*STAGES, "write", "total", "written")
+    print("frame  " + "  ".join(f"{k:>10}" for k in names) + "   (ms)")
     for r in rows:
-        print(f"{r['frame']:5g}  " + "  ".join(f"{1e3 * r[k]:10.1f}" for k in (*STAGES, "total", "write")))
+        print(f"{r['frame']:5g}  " + "  ".join(f"{1e3 * r[k]:10.1f}" for k in names))
 
 
 def culling(shot: Path, resolution: tuple[int, int], device: str, repeat: int) -> dict:
@@ -153,6 +160,30 @@ def culling(shot: Path, resolution: tuple[int, int], device: str, repeat: int) -
         scale = float(np.abs(off.rgb[shown]).max()) if shown.any() else 1.0
         out[f"{camera.rsplit('/', 1)[-1]}, max relative pixel difference"] = (
             float(np.abs(on.rgb - off.rgb)[shown].max() / scale) if shown.any() else 0.0)
+    return out
+
+
+def writers(image: Path, counts: list[int], frames: int, folder: Path) -> dict:
+    """Seconds per frame of ``frames`` writes of a rendered frame's image through ``FrameWriter`` with each
+    count of writer threads (what the render loop waits for when the writes are slower than its frames),
+    and one write alone."""
+    import numpy as np
+    from subedit.io import frame_writer, images, textures
+
+    rgb = np.ascontiguousarray(textures.read_exr(image)[0][..., :3])
+    folder.mkdir(parents=True, exist_ok=True)
+    out = {}
+    start = time.perf_counter()
+    images.write_frames([folder / "alone.exr"], rgb, {})
+    out["one write alone"] = time.perf_counter() - start
+    for threads in counts:
+        start = time.perf_counter()
+        with frame_writer.FrameWriter(threads=threads) as writer:
+            for k in range(frames):
+                writer.submit(k, [folder / f"w{threads}.{k:04d}.exr"], rgb, {})
+            written = writer.close()
+        out[f"{threads} writer(s)"] = {"per_frame": (time.perf_counter() - start) / frames,
+                                       "write": sum(w.seconds for w in written) / frames}
     return out
 
 
@@ -186,6 +217,8 @@ def main() -> int:
     parser.add_argument("--frames", type=int, default=3, help="frames 1..N (default 3)")
     parser.add_argument("--culling", action="store_true", help="also the culling figures (module notes)")
     parser.add_argument("--repeat", type=int, default=2, help="culling: frames after the first, best taken")
+    parser.add_argument("--writers", type=int, nargs="*", default=[],
+                        help="also: per-frame seconds of 12 writes of the last frame through 1, 2, ... writer threads")
     parser.add_argument("--shot", type=Path, help="an existing benchmark shot (--build-only --keep DIR)")
     parser.add_argument("--keep", type=Path, help="keep the shot and renders in this folder")
     parser.add_argument("--build-only", action="store_true", help="build the shot (in --keep) and stop")
@@ -223,6 +256,13 @@ def main() -> int:
                           f"ms, frame {1e3 * s['total']:.1f} ms; points {value['culled']}")
                 else:
                     print(f"{name}: {value:.2e}")
+        if args.writers:
+            last = sorted((work / "frames").glob("f.*.exr"))[-1]
+            result["writers"] = writers(last, args.writers, 12, work / "writes")
+            for name, value in result["writers"].items():
+                shown = (f"{1e3 * value['per_frame']:.1f} ms a frame ({1e3 * value['write']:.1f} ms each write)"
+                         if isinstance(value, dict) else f"{1e3 * value:.1f} ms")
+                print(f"{name}: {shown}")
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / f"frame_{args.device}.json").write_text(json.dumps(result, indent=2))
         chart(rows, args.out / f"frame_{args.device}.png", f"subedit render, demo shot, {resolution}, {args.device}")

@@ -123,6 +123,34 @@ def test_irradiance_distant_point_fresnel_and_visibility():
     assert np.all(e < ref + 1e-7) and np.any(e < 0.99 * ref)
 
 
+def test_irradiance_in_chunks_of_emitters_sums_every_one_in_a_fixed_order():
+    """CUDA splits the emitters into chunks summed in order (passes.irradiance_chunks); the same kernels
+    on the CPU: every chunking gives the one-chunk sum within float32 reordering, each bitwise alike."""
+    stage = _stage()
+    scenes.define_grid_mesh(stage, "/Plane", 4.0, 9, x0=-2.0, y0=-2.0)
+    scenes.define_grid_mesh(stage, "/Blocker", 2.0, 2, z=1.0, x0=-2.5, y0=-2.5)  # shadows a corner
+    _distant(stage, "/Sun", 3.0, rotate_x=20.0)
+    UsdLux.DomeLight.Define(stage, "/Dome").CreateIntensityAttr(0.5)
+    rect = UsdLux.RectLight.Define(stage, "/Rect")
+    rect.CreateIntensityAttr(2.0)
+    rect.AddTranslateOp().Set(Gf.Vec3d(1.0, 0.0, 3.0))
+    sc = scene.load_scene(stage, require_camera=False)
+    pts = shading_points(sc)
+    em = lights.emitters(sc.lights, dome_samples=24, area_samples=9)
+    assert len(em.kind) == 34
+    ds = passes.DeviceScene(pts, None, MPU, "cpu", profiles=False)
+    one = ds.irradiance(em, chunks=1).numpy()
+    assert np.all(one[:81].max(axis=1) > 0)  # every plane point lit by something
+    for chunks in (2, 3, 7, 34, 100):  # 7: a short last chunk; 100: more chunks than emitters
+        e = ds.irradiance(em, chunks=chunks).numpy()
+        # A sum of 34 positive float32 terms in another order: within 34 ulp of the largest.
+        np.testing.assert_allclose(e, one, rtol=34 * np.finfo(np.float32).eps, atol=0)
+        np.testing.assert_array_equal(ds.irradiance(em, chunks=chunks).numpy(), e)
+    assert passes.chunk_size(34, 7) == (5, 7) and passes.chunk_size(34, 100) == (1, 34)
+    assert passes.chunk_size(145, 18) == (9, 17)  # rounding the size up would leave the 18th empty
+    assert passes.irradiance_chunks(len(pts), len(em.kind), "cpu") == 1
+
+
 # --------------------------------------------------------------------------- profiles
 def test_kernel_profile_matches_eval_params_profile(small_material):
     mat = replace(small_material, scale=1.5)

@@ -9,6 +9,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,7 @@ import pytest
 from pxr import Sdf, Usd, UsdShade
 from subedit.edit import bake
 from subedit.errors import InputError
-from subedit.io import atomic, images, textures
+from subedit.io import atomic, frame_writer, images, limits, textures
 from subedit.model import analytic
 from subedit.testing import kills
 from subedit.usd import material_io, stage_io
@@ -178,6 +179,91 @@ def test_a_frame_killed_between_its_renames_keeps_every_file_whole(tmp_path):
         jobs.remove_temporaries(paths)
         assert leftovers(tmp_path) == []
         images.write_frames(paths, np.full((4, 4, 3), 0.25, np.float32), {"subedit:renderKey": "old"})
+
+
+def _gated_writes(monkeypatch, fail: set[int] = frozenset()) -> list[threading.Event]:
+    """images.write_frames held until frame k's event is set (frames named f<k>.exr; ``fail``: those
+    that then fail as on a full disk); the writer's threads call it through the module."""
+    gates = [threading.Event() for _ in range(4)]
+    real = images.write_frames
+
+    def gated(paths, rgb, metadata=None, **kw):
+        k = int(Path(paths[0]).stem[1:])
+        assert gates[k].wait(30)
+        if k in fail:
+            raise InputError(f"{paths[0]}: cannot write rendered frame (No space left on device)")
+        return real(paths, rgb, metadata, **kw)
+
+    monkeypatch.setattr(images, "write_frames", gated)
+    return gates
+
+
+def _frame(k: int) -> np.ndarray:
+    return np.full((4, 4, 3), 0.25 * (k + 1), np.float32)
+
+
+def test_frames_are_written_behind_the_render_and_reported_in_order(tmp_path, monkeypatch):
+    """FrameWriter: a frame is handed over at once while a writer is free, the next waits while every
+    writer is busy (or the memory holds no more frames), and the writes are reported in the frames'
+    order, whichever finished first, each file whole."""
+    gates = _gated_writes(monkeypatch)
+    paths = [[tmp_path / f"f{k}.exr"] for k in range(3)]
+    with frame_writer.FrameWriter(threads=2) as writer:
+        writer.submit(0, paths[0], _frame(0))
+        writer.submit(1, paths[1], _frame(1))
+        third = threading.Thread(target=writer.submit, args=(2, paths[2], _frame(2)))
+        third.start()
+        third.join(0.3)
+        assert third.is_alive()  # two writes in flight: the third frame waits for a writer
+        gates[1].set()
+        third.join(30)
+        assert not third.is_alive()
+        assert writer.done() == []  # frame 1 is written, but frame 0 is reported first
+        gates[0].set()
+        gates[2].set()
+        written = writer.close()
+    assert [w.key for w in written] == [0, 1, 2] and [w.paths for w in written] == paths
+    assert all(w.error is None and w.seconds > 0 for w in written)
+    for k in range(3):
+        np.testing.assert_array_equal(textures.read_exr(paths[k][0])[0], _frame(k))
+    assert leftovers(tmp_path) == []
+
+    # Memory for one frame in flight: the second waits for the first whatever the threads.
+    per_frame = 4 * 4 * frame_writer.BYTES_PER_PIXEL_IN_FLIGHT
+    monkeypatch.setattr(limits, "available_memory", lambda: int(1.5 * per_frame / limits.MEMORY_FRACTION))
+    gates = _gated_writes(monkeypatch)
+    with frame_writer.FrameWriter(threads=4) as writer:
+        writer.submit(0, [tmp_path / "f0.exr"], _frame(0))
+        second = threading.Thread(target=writer.submit, args=(1, [tmp_path / "f1.exr"], _frame(1)))
+        second.start()
+        second.join(0.3)
+        assert second.is_alive()
+        gates[0].set()
+        gates[1].set()
+        second.join(30)
+        assert [w.key for w in writer.close()] == [0, 1]
+
+
+@pytest.mark.parametrize("keep_going", [False, True])
+def test_no_frame_is_written_after_a_failed_one_unless_the_writer_keeps_going(tmp_path, monkeypatch, keep_going):
+    """A failed write publishes nothing of its frame; ``subedit render``'s writer then refuses the next
+    frame with that error (frame 2 never written), a farm chunk's keeps going and reports it."""
+    gates = _gated_writes(monkeypatch, fail={1})
+    for gate in gates:
+        gate.set()
+    paths = [[tmp_path / f"f{k}.exr"] for k in range(3)]
+    with frame_writer.FrameWriter(threads=1, keep_going=keep_going) as writer:
+        writer.submit(0, paths[0], _frame(0))
+        writer.submit(1, paths[1], _frame(1))
+        if not keep_going:
+            with pytest.raises(InputError, match=r"f1.exr: cannot write rendered frame \(No space left"):
+                writer.submit(2, paths[2], _frame(2))
+        else:
+            writer.submit(2, paths[2], _frame(2))
+        written = writer.close()
+    assert [w.key for w in written] == [0, 1, 2][:3 if keep_going else 2]
+    assert written[1].paths == [] and "No space left" in str(written[1].error)
+    assert sorted(p.name for p in tmp_path.iterdir()) == (["f0.exr", "f2.exr"] if keep_going else ["f0.exr"])
 
 
 def test_stale_staging_is_removed_but_a_live_one_kept(tmp_path):

@@ -232,6 +232,11 @@ def test_bad_shots_fail_with_one_clear_message(wax_shot, tmp_path):
     def render(path):
         return next(shot.render_frames(path, [None], options=options))
 
+    (tmp_path / "file").write_text("not a folder")
+    result = run_subedit("render", wax_shot, "-o", tmp_path / "file" / "x.####.exr", "--frames", "1:3",
+                         "--resolution", "4x4")  # the first frame's write fails: no frame after it is written
+    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert "x.0001.exr: cannot write rendered frame" in result.stderr and "Traceback" not in result.stderr
     nocam = _variant(wax_shot, tmp_path / "nocam.usda", lambda s: s.GetPrimAtPath("/Cam").SetActive(False))
     with pytest.raises(InputError, match="nocam.usda: the stage has no camera"):
         render(nocam)
@@ -275,6 +280,10 @@ def test_render_command_frames_outputs_and_json(wax_shot, tmp_path):
     assert first["outputs"] == [str(out / "wax.0101.exr"), str(out / "wax.0101.png")]
     assert first["resolution"] == [8, 6] and first["shading_points"] == 17 * 17 and first["pairs"] > 0
     assert set(shot.PASSES) <= set(first["seconds"])
+    for f in record["frames"]:  # the stages and the wait for a writer make up the frame; the write ran behind
+        seconds = f["seconds"]
+        assert seconds["total"] == pytest.approx(sum(v for k, v in seconds.items() if k != "total"), rel=1e-9)
+        assert f["write_seconds"] > 0 and len(f["outputs"]) == 2
     assert sorted(p.name for p in out.iterdir()) == ["wax.0101.exr", "wax.0101.png", "wax.0103.exr", "wax.0103.png"]
     spec = oiio.ImageInput.open(str(out / "wax.0103.exr")).spec()
     assert (spec.width, spec.height) == (8, 6) and spec.getattribute("subedit:frame") == 103.0
@@ -305,6 +314,11 @@ def test_render_command_bad_input_exits_2_with_one_line(wax_shot, tmp_path):
         result = run_subedit("render", wax_shot, "-o", tmp_path / "x.exr", *extra)
         assert result.returncode == 2 and message in result.stderr, (extra, result.stderr)
         assert len(result.stderr.strip().splitlines()) == 1 or "usage:" in result.stderr
+    (tmp_path / "file").write_text("not a folder")
+    result = run_subedit("render", wax_shot, "-o", tmp_path / "file" / "x.####.exr", "--frames", "1:3",
+                         "--resolution", "4x4")  # the first frame's write fails: no frame after it is written
+    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert "x.0001.exr: cannot write rendered frame" in result.stderr and "Traceback" not in result.stderr
     nocam = _variant(wax_shot, tmp_path / "nocam.usda", lambda s: s.GetPrimAtPath("/Cam").SetActive(False))
     result = run_subedit("render", nocam, "-o", tmp_path / "x.exr")
     assert result.returncode == 2 and result.stderr.strip().endswith("nocam.usda: the stage has no camera")

@@ -25,7 +25,10 @@ config's default display and view, or --display and --view. The config in use is
 colorConfiguration when it resolves, else $OCIO, else OCIO's built-in studio config (where
 scene_linear is lin_rec709_scene). Without -o the render settings' products' productName are used.
 A frame's outputs are one set: all are written and checked before the first is renamed into place,
-so a failure (a full disk) publishes none of them.
+so a failure (a full disk) publishes none of them. Frames are written on background threads while
+the next one renders; after a failed write no later frame is written, and the command exits 2.
+--json's seconds.write is what a frame waited for a writer (the last frame: for every write),
+write_seconds the write itself.
 
 Frames: --frames takes usdrecord's specs, comma-separated: 101, 101:110, 101:110x2, 1:2x0.25.
 OUT then needs one frame token: a run of # (####: zero-padded to 4; ####.##: two decimals) or
@@ -188,9 +191,16 @@ def render_options(args: argparse.Namespace):
                               area_samples=args.area_samples, cutoff=args.cutoff, background=not args.no_background)
 
 
+def frame_record(frame, seconds: dict) -> dict:
+    """The --json record of a rendered frame (its outputs, and the write's own seconds, added once written)."""
+    return {"frame": frame.time, "outputs": [], "camera": frame.camera.path, "resolution": list(frame.resolution),
+            "shading_points": frame.shading_points, "pairs": frame.pairs, "points_by_kind": frame.points_by_kind,
+            "seconds": seconds, "write_seconds": None, "culled": frame.culled, "warnings": frame.warnings}
+
+
 @uses_warp
 def run(args: argparse.Namespace) -> int:
-    from subedit.io import images
+    from subedit.io import frame_writer, images
     from subedit.render import shot
     from subedit.usd import frames as frame_specs
 
@@ -201,29 +211,42 @@ def run(args: argparse.Namespace) -> int:
     times = [None if frame_specs.is_default_time(f) else f for f in frames]
     records, warned = [], set()
     bars = FrameBars(enabled=not args.json)
-    try:
-        for frame, files in zip(shot.render_frames(args.stage, times, args.prims, args.camera, args.settings,
-                                                   options, bars), outputs, strict=True):
-            meta = frame.metadata(args.stage)
-            start = time.perf_counter()
-            written = [str(p) for p in images.write_frames(files, frame.image.rgb, meta, args.display, args.view,
-                                                           half=args.half, config=config)]  # one set per frame
-            # The frame's stages, then its files: the stages still add up to the whole frame's total.
-            write = time.perf_counter() - start
-            seconds = {**frame.seconds, "write": write, "total": frame.seconds["total"] + write}
-            for w in frame.warnings:
-                if w not in warned:
-                    warned.add(w)
-                    print(f"subedit render: warning: {w}", file=sys.stderr)
-            records.append({"frame": frame.time, "outputs": written, "camera": frame.camera.path,
-                            "resolution": list(frame.resolution), "shading_points": frame.shading_points,
-                            "pairs": frame.pairs, "points_by_kind": frame.points_by_kind, "seconds": seconds,
-                            "culled": frame.culled, "warnings": frame.warnings})
+
+    def report(written: list) -> None:
+        for w in written:
+            if w.error is not None:
+                raise w.error  # the first failed set: the frames not yet written are discarded
+            record = records[w.key]
+            record["outputs"], record["write_seconds"] = [str(p) for p in w.paths], w.seconds
             if not args.json:
-                label = "default time" if frame.time is None else f"frame {frame.time:g}"
-                print(f"{label}: {', '.join(written)} ({frame.resolution[0]}x{frame.resolution[1]}, "
-                      f"{frame.shading_points:,} shading points, {frame.pairs:,} pairs, "
-                      f"{seconds['total']:.2f} s on {args.device})")
+                label = "default time" if record["frame"] is None else f"frame {record['frame']:g}"
+                width, height = record["resolution"]
+                print(f"{label}: {', '.join(record['outputs'])} ({width}x{height}, "
+                      f"{record['shading_points']:,} shading points, {record['pairs']:,} pairs, "
+                      f"{record['seconds']['total']:.2f} s on {args.device})")
+
+    try:
+        with frame_writer.FrameWriter(display=args.display, view=args.view, half=args.half,
+                                      config=config) as writer:
+            for frame, files in zip(shot.render_frames(args.stage, times, args.prims, args.camera, args.settings,
+                                                       options, bars), outputs, strict=True):
+                for w in frame.warnings:
+                    if w not in warned:
+                        warned.add(w)
+                        print(f"subedit render: warning: {w}", file=sys.stderr)
+                # One set per frame, written while the next renders: "write" is what this frame waited for a
+                # writer (the last, for every write to finish), so the stages still add up to the loop's time.
+                wait = writer.submit(len(records), files, frame.image.rgb, frame.metadata(args.stage))
+                records.append(frame_record(frame, {**frame.seconds, "write": wait,
+                                                    "total": frame.seconds["total"] + wait}))
+                report(writer.done())
+            start = time.perf_counter()
+            last = writer.close()
+            if records:
+                drained = time.perf_counter() - start
+                records[-1]["seconds"]["write"] += drained
+                records[-1]["seconds"]["total"] += drained
+            report(last)
     finally:
         bars.close()
     if args.json:

@@ -19,7 +19,8 @@ Kernels, in the order a frame runs them:
 
 1. :func:`lookup_texels`, :func:`point_constants`, :func:`point_radius`, :func:`self_energy_kernel`:
    each point's :class:`Profiles` fields, gather radius and self term (once per scene).
-2. :func:`irradiance_kernel`: ``E_j`` with shadow rays and Fresnel transmittance (step 2).
+2. :func:`irradiance_kernel`: ``E_j`` with shadow rays and Fresnel transmittance (step 2), in chunks
+   of the emitters on CUDA, summed in order by :func:`sum_chunks_kernel`.
 3. :func:`scatter_points_kernel` (the records, once per scene), :func:`scatter_kernel`:
    ``B(x_o) = 1/pi sum_j Rd(x_j, x_o) E_j A_j`` over a ``wp.HashGrid`` (step 3, paper eq. 3-4; the
    quadrature of :mod:`subedit.render.quadrature`), storing the pair weights on request, and
@@ -458,24 +459,31 @@ def emitter_geometry(em: EmitterArrays, k: int, p: wp.vec3, far: float):
 
 
 @wp.kernel
-def irradiance_kernel(surface: Surface, looks: Looks, em: EmitterArrays, far: float, first: int,
-                      out: wp.array(dtype=wp.vec3)):
+def irradiance_kernel(surface: Surface, looks: Looks, em: EmitterArrays, far: float, per_chunk: int, first: int,
+                      out: wp.array2d(dtype=wp.vec3)):
     """E_j = sum_emitters V emission max(0, n . l) Ft(theta) / Ft(0), times 1 / d^2 for a point and
     max(0, n_l . -l) / d^2 for an area emitter (docs/design.md section 5 step 2; lights.py); V = 0 when
     the shadow ray from x_j + eps n hits the mesh (cut-outs let it through). Zero at ordinary surfaces'
-    points, which take no part in the scattering (section 5.6). Point i = tid + ``first`` (a tile of
-    the points, kernels.tiling)."""
-    i = wp.tid() + first
+    points, which take no part in the scattering (section 5.6).
+
+    ``out[c, i]`` is the sum over chunk c of the emitters (``per_chunk`` consecutive emitters, the
+    last chunk what is left) for point i, thread tid + ``first`` = c N + i (a tile of them, kernels.tiling):
+    neighbouring threads trace the same emitter from neighbouring points. With one chunk ``out[0]``
+    is E_j; more chunks give a GPU work enough to fill it, summed by :func:`sum_chunks_kernel`."""
+    t = wp.tid() + first
+    count = out.shape[1]
+    c = t / count
+    i = t - c * count
     m = surface.material[i]
     if looks.kind[m] != SUBEDIT:
-        out[i] = wp.vec3(0.0)
+        out[c, i] = wp.vec3(0.0)
         return
     p = surface.position[i]
     n = surface.normal[i]
     origin = p + surface.eps * n
     eta = surface.ior[m]
     e = wp.vec3(0.0)
-    for k in range(em.kind.shape[0]):
+    for k in range(c * per_chunk, wp.min(em.kind.shape[0], (c + 1) * per_chunk)):
         to_light = -em.where[k]
         falloff = float(1.0)
         max_t = far
@@ -498,6 +506,17 @@ def irradiance_kernel(surface: Surface, looks: Looks, em: EmitterArrays, far: fl
             visible = unblocked(surface, looks, origin, to_light, max_t)
         if visible:
             e = e + em.emission[k] * (cos * falloff * fresnel_ratio(cos, eta))
+    out[c, i] = e
+
+
+@wp.kernel
+def sum_chunks_kernel(partial: wp.array2d(dtype=wp.vec3), first: int, out: wp.array(dtype=wp.vec3)):
+    """E_j = sum_c partial[c, j], chunk by chunk in order (a fixed order: the same sum every run, which
+    atomic adds would not give)."""
+    i = wp.tid() + first
+    e = wp.vec3(0.0)
+    for c in range(partial.shape[0]):
+        e = e + partial[c, i]
     out[i] = e
 
 

@@ -10,6 +10,8 @@ profiles and the acceleration structures once; its passes launch the kernels of
    when a shadow ray from ``x_j + eps n_j`` towards it hits the mesh, times the Fresnel
    transmittance into the material normalised at normal incidence, ``Ft(theta_i) / Ft(0)`` with
    ``Ft = 1 - Fr`` (unpolarised Fresnel reflectance from air into ``ior``; 1 when ``ior = 1``).
+   On CUDA a thread sums one chunk of the emitters for one point and the chunks are added in order
+   (:func:`irradiance_chunks`; docs/design.md section 5.2).
 3. :meth:`DeviceScene.scatter`: the exitant radiance
 
        B(x_o) = 1/pi sum_j Rd(x_j, x_o) E_j A_j,   Rd(x_j, x_o) = sqrt(P_j(r) P_o(r))   (paper eq. 3-4)
@@ -72,6 +74,13 @@ SHADOW_EPS = 1.0e-4
 #: ``kernels.SUBEDIT`` (so its irradiance is skipped) nor ``kernels.ORDINARY`` (so it is never a
 #: cut-out: shadow rays stop at it as at any SubEdit surface).
 CULLED = 2
+
+#: Threads per multiprocessor the irradiance pass aims for on CUDA (:func:`irradiance_chunks`): the
+#: resident threads of one, so that a launch is about one full wave.
+IRRADIANCE_THREADS_PER_SM = 2048
+#: Fewest emitters in one chunk of the irradiance pass on CUDA: a thread's own cost (its point's
+#: position, normal and material) is paid once per chunk, so a chunk traces at least these many rays.
+MIN_CHUNK_EMITTERS = 8
 
 #: Slack of the view-volume tests, relative to the scene's diagonal (float rounding of the planes).
 CULL_EPS = 1.0e-5
@@ -436,17 +445,26 @@ class DeviceScene:
         self.culled = culled
         return {"points": total, "irradiance": culled.needed, "scatter": culled.visible}
 
-    def irradiance(self, lights) -> wp.array:
-        """E_j (N vec3) from :class:`~subedit.render.lights.Emitters` or scene lights (module notes, step 2)."""
+    def irradiance(self, lights, chunks: int | None = None) -> wp.array:
+        """E_j (N vec3) from :class:`~subedit.render.lights.Emitters` or scene lights (module notes, step 2);
+        ``chunks``: the emitters in about this many chunks, summed in order (None: :func:`irradiance_chunks`)."""
         em = lights if isinstance(lights, Emitters) else emitters(lights)
         self.emitters = em
         with wp.ScopedDevice(self.dev):
             self._emitter_arrays = _emitter_arrays(em)
-            out = wp.zeros(len(self.points), dtype=wp.vec3)
+            count = len(self.points)
+            if chunks is None:
+                chunks = irradiance_chunks(count, len(em.kind), self.dev)
+            per_chunk, chunks = chunk_size(len(em.kind), chunks)
+            partial = wp.empty((chunks, count), dtype=wp.vec3)
             surface, looks = ((self.culled.surface, self.culled.looks) if self.culled and self.culled.surface
                               else (self.surface, self.looks))
-            tiling.launch(kernels.irradiance_kernel, len(self.points),
-                          inputs=[surface, looks, self._emitter_arrays, self.far], outputs=[out])
+            tiling.launch(kernels.irradiance_kernel, chunks * count,
+                          inputs=[surface, looks, self._emitter_arrays, self.far, per_chunk], outputs=[partial])
+            if chunks == 1:
+                return partial.reshape(count)  # E_j itself: the one chunk is every emitter
+            out = wp.empty(count, dtype=wp.vec3)
+            tiling.launch(kernels.sum_chunks_kernel, count, inputs=[partial], outputs=[out])
         return out
 
     @property
@@ -498,6 +516,26 @@ class DeviceScene:
                                   _target_arrays(targets), self._dome_map(env, background)],
                           outputs=[out, alpha])
         return out, alpha
+
+
+def irradiance_chunks(points: int, emitters: int, device) -> int:
+    """How many chunks the irradiance pass splits the emitters into. On the CPU one (the tiles over
+    points fill the cores); on CUDA as many as bring the threads, points x chunks, to one full wave
+    of the GPU (:data:`IRRADIANCE_THREADS_PER_SM` per multiprocessor), each of at least
+    :data:`MIN_CHUNK_EMITTERS`: a few tens of thousands of points, one thread each, leave most of an
+    H100 idle while each thread traces a shadow ray per emitter."""
+    dev = wp.get_device(device)
+    if not dev.is_cuda or points == 0:
+        return 1
+    wanted = -(-dev.sm_count * IRRADIANCE_THREADS_PER_SM // points)
+    return max(1, min(wanted, emitters // MIN_CHUNK_EMITTERS))
+
+
+def chunk_size(emitters: int, chunks: int) -> tuple[int, int]:
+    """``(per_chunk, chunks)`` for about ``chunks`` chunks of consecutive emitters: every chunk full but
+    the last, and none empty (the count rounded down where rounding the size up leaves one empty)."""
+    per_chunk = max(1, -(-emitters // max(1, chunks)))
+    return per_chunk, max(1, -(-emitters // per_chunk))
 
 
 def irradiance(points: ShadingPoints, lights, device: str = "cpu",
