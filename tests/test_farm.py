@@ -109,6 +109,7 @@ def test_local_cluster_of_two_workers_renders_the_serial_frames(shot, serial, tm
     first = record["frames"][0]
     assert {"open", "scene", "materials", "setup", "irradiance", "scatter", "camera", "write", "total"} <= \
         set(first["seconds"])
+    assert first["seconds"]["written"] > 0  # the write itself, behind the next frame's render
     assert first["worker"] in record["workers"]
     # Each output carries its frame's render key, and frames differ (the key light turns).
     found = {keys.output_key(out / f"s.{f:04d}.exr") for f in range(1, 7)}

@@ -90,6 +90,26 @@ def test_session_frames_equal_fresh_renders_and_reuse_static_work(tmp_path):
     assert kept[0] is kept[1] is kept[2]
 
 
+def test_a_light_unchanged_since_the_last_frame_traces_no_ray(tmp_path, monkeypatch):
+    """The irradiance of each light is kept while the light and the device scene are unchanged: frame 2
+    traces the turning key's one emitter alone, frame 3 the dome too (its texture switched), and each
+    frame is still a fresh render's (the test above)."""
+    path = scenes.animated_shot(tmp_path, (1, 3), count=12, dome_switch=3, material_size=8)
+    traced = []
+    real = passes.DeviceScene._run_irradiance
+
+    def spy(self, begin, end, chunks):
+        traced[-1].append(end - begin)
+        return real(self, begin, end, chunks)
+
+    monkeypatch.setattr(passes.DeviceScene, "_run_irradiance", spy)
+    session = shot.RenderSession(path, options=shot.RenderOptions(resolution=(8, 8), dome_samples=32))
+    for f in (1.0, 2.0, 3.0):
+        traced.append([])
+        session.render(f)
+    assert [sorted(t) for t in traced] == [[1, 32], [1], [1, 32]]
+
+
 def test_animated_points_are_read_every_frame(tmp_path, wax):
     """A mesh with time-sampled points is extracted per frame: the session's frame 3 (the plane lifted)
     is a fresh render's, and differs from frame 1's."""

@@ -123,9 +123,10 @@ def test_irradiance_distant_point_fresnel_and_visibility():
     assert np.all(e < ref + 1e-7) and np.any(e < 0.99 * ref)
 
 
-def test_irradiance_in_chunks_of_emitters_sums_every_one_in_a_fixed_order():
-    """CUDA splits the emitters into chunks summed in order (passes.irradiance_chunks); the same kernels
-    on the CPU: every chunking gives the one-chunk sum within float32 reordering, each bitwise alike."""
+def test_irradiance_in_chunks_and_by_light_sums_every_emitter_in_a_fixed_order():
+    """CUDA splits the emitters into chunks summed in order (passes.irradiance_chunks), and a render sums
+    them light by light, keeping each light's irradiance while it is unchanged; the same kernels on the
+    CPU: every split gives the one-chunk sum within float32 reordering, each bitwise alike."""
     stage = _stage()
     scenes.define_grid_mesh(stage, "/Plane", 4.0, 9, x0=-2.0, y0=-2.0)
     scenes.define_grid_mesh(stage, "/Blocker", 2.0, 2, z=1.0, x0=-2.5, y0=-2.5)  # shadows a corner
@@ -146,6 +147,16 @@ def test_irradiance_in_chunks_of_emitters_sums_every_one_in_a_fixed_order():
         # A sum of 34 positive float32 terms in another order: within 34 ulp of the largest.
         np.testing.assert_allclose(e, one, rtol=34 * np.finfo(np.float32).eps, atol=0)
         np.testing.assert_array_equal(ds.irradiance(em, chunks=chunks).numpy(), e)
+    # Light by light (the runs of LightCache): each light's irradiance kept under its key, added in order.
+    runs = [("sun", 1), ("dome", 24), ("rect", 9)]
+    by_light = ds.irradiance(em, runs=runs).numpy()
+    np.testing.assert_allclose(by_light, one, rtol=34 * np.finfo(np.float32).eps, atol=0)
+    brighter = replace(em, emission=2 * em.emission)
+    np.testing.assert_array_equal(ds.irradiance(brighter, runs=runs).numpy(), by_light)  # kept: nothing traced
+    renamed = [(f"{key} 2", n) for key, n in runs]
+    np.testing.assert_allclose(ds.irradiance(brighter, runs=renamed).numpy(), 2 * by_light, rtol=1e-6)
+    fresh = passes.DeviceScene(pts, None, MPU, "cpu", profiles=False)
+    np.testing.assert_array_equal(fresh.irradiance(em, runs=runs).numpy(), by_light)  # as if kept or not
     assert passes.chunk_size(34, 7) == (5, 7) and passes.chunk_size(34, 100) == (1, 34)
     assert passes.chunk_size(145, 18) == (9, 17)  # rounding the size up would leave the 18th empty
     assert passes.irradiance_chunks(len(pts), len(em.kind), "cpu") == 1

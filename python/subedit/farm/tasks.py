@@ -11,7 +11,8 @@ A frame that raises is reported in the task's result with its error, and the chu
 still render; the client retries it (:mod:`subedit.farm.jobs`). A frame's outputs are written as
 one set (:func:`subedit.io.images.write_frames`): each to a temporary file beside its target, all
 checked before any is renamed into place, so a worker killed mid-write leaves at most hidden
-temporaries, which the client removes.
+temporaries, which the client removes. The sets are written on writer threads while the next frame
+renders (:mod:`subedit.io.frame_writer`); a frame's result comes once its files are published.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import math
 import os
 import threading
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 
 from ..errors import SubEditError
@@ -139,30 +141,56 @@ def error_text(exc: BaseException) -> str:
 
 
 def render_chunk(job: RenderJob, frames: list[FrameWork]) -> list[FrameResult]:
-    """Render ``frames`` of ``job`` in order and write their outputs; one result per frame."""
-    from ..io import images
+    """Render ``frames`` of ``job`` in order and write their outputs, each frame's files on a writer
+    thread while the next renders (:class:`subedit.io.frame_writer.FrameWriter`, going on after a
+    failed write: each frame reports its own outcome); one result per frame, in order."""
+    from ..io import frame_writer
 
     _quiet_warp(job.options.device)
     address = worker_address()
-    results = []
-    with _Worker.lock:
-        for work in frames:
+    results: list[FrameResult | None] = [None] * len(frames)
+    begun: dict[int, tuple] = {}  # frame index -> started, seconds, (shading points, pairs, warnings)
+
+    def finish(written: list) -> None:
+        for w in written:
+            started, seconds, counts = begun.pop(w.key)
+            if w.error is not None:
+                results[w.key] = FrameResult(frames[w.key].frame, address, error=error_text(w.error),
+                                             started=started, finished=time.time())
+                continue
+            results[w.key] = FrameResult(frames[w.key].frame, address, [os.fspath(p) for p in w.paths],
+                                         {**seconds, "written": w.seconds}, *counts, started=started,
+                                         finished=time.time())
+
+    writer = None
+    with _Worker.lock, ExitStack() as stack:
+        for index, work in enumerate(frames):
             start, started = time.perf_counter(), time.time()
             try:
                 session = _session(job)
                 opened = time.perf_counter() - start
                 frame = session.render(None if math.isnan(work.frame) else work.frame)
+                if writer is None:  # the stage's colour config is known once its session is open
+                    writer = stack.enter_context(frame_writer.FrameWriter(
+                        display=job.display, view=job.view, half=job.half, config=_Worker.config, keep_going=True))
                 meta = {**frame.metadata(job.stage), KEY_ATTRIBUTE: work.key}
-                t = time.perf_counter()
-                written = [os.fspath(p) for p in images.write_frames(list(work.outputs), frame.image.rgb, meta,
-                                                                     job.display, job.view, half=job.half,
-                                                                     config=_Worker.config)]
                 passes = {k: v for k, v in frame.seconds.items() if k != "total"}
-                seconds = {"open": opened, **passes, "write": time.perf_counter() - t,
-                           "total": time.perf_counter() - start}
-                results.append(FrameResult(work.frame, address, written, seconds, frame.shading_points,
-                                           frame.pairs, frame.warnings, started=started, finished=time.time()))
+                wait = writer.submit(index, list(work.outputs), frame.image.rgb, meta)
+                # "write": the wait for a writer thread, so the stages add up to the frame's time on the
+                # worker; "written": the write itself, behind the next frame.
+                seconds = {"open": opened, **passes, "write": wait, "total": time.perf_counter() - start}
+                begun[index] = (started, seconds, (frame.shading_points, frame.pairs, frame.warnings))
             except Exception as exc:  # reported per frame; the chunk's other frames still render
-                results.append(FrameResult(work.frame, address, error=error_text(exc), started=started,
-                                           finished=time.time()))
+                results[index] = FrameResult(work.frame, address, error=error_text(exc), started=started,
+                                             finished=time.time())
+            if writer is not None:
+                finish(writer.done())
+        if writer is not None:
+            drain = time.perf_counter()
+            rest = writer.close()
+            if begun:  # the chunk's last frame waits for every write, as subedit render's does
+                seconds, waited = begun[max(begun)][1], time.perf_counter() - drain
+                seconds["write"] += waited
+                seconds["total"] += waited
+            finish(rest)
     return results

@@ -19,8 +19,9 @@ Kernels, in the order a frame runs them:
 
 1. :func:`lookup_texels`, :func:`point_constants`, :func:`point_radius`, :func:`self_energy_kernel`:
    each point's :class:`Profiles` fields, gather radius and self term (once per scene).
-2. :func:`irradiance_kernel`: ``E_j`` with shadow rays and Fresnel transmittance (step 2), in chunks
-   of the emitters on CUDA, summed in order by :func:`sum_chunks_kernel`.
+2. :func:`irradiance_kernel`: ``E_j`` with shadow rays and Fresnel transmittance (step 2), light by
+   light, in chunks of the emitters on CUDA, summed in order by :func:`sum_chunks_kernel` and
+   :func:`accumulate_kernel`.
 3. :func:`scatter_points_kernel` (the records, once per scene), :func:`scatter_kernel`:
    ``B(x_o) = 1/pi sum_j Rd(x_j, x_o) E_j A_j`` over a ``wp.HashGrid`` (step 3, paper eq. 3-4; the
    quadrature of :mod:`subedit.render.quadrature`), storing the pair weights on request, and
@@ -459,15 +460,15 @@ def emitter_geometry(em: EmitterArrays, k: int, p: wp.vec3, far: float):
 
 
 @wp.kernel
-def irradiance_kernel(surface: Surface, looks: Looks, em: EmitterArrays, far: float, per_chunk: int, first: int,
-                      out: wp.array2d(dtype=wp.vec3)):
+def irradiance_kernel(surface: Surface, looks: Looks, em: EmitterArrays, far: float, begin: int, end: int,
+                      per_chunk: int, first: int, out: wp.array2d(dtype=wp.vec3)):
     """E_j = sum_emitters V emission max(0, n . l) Ft(theta) / Ft(0), times 1 / d^2 for a point and
     max(0, n_l . -l) / d^2 for an area emitter (docs/design.md section 5 step 2; lights.py); V = 0 when
     the shadow ray from x_j + eps n hits the mesh (cut-outs let it through). Zero at ordinary surfaces'
     points, which take no part in the scattering (section 5.6).
 
-    ``out[c, i]`` is the sum over chunk c of the emitters (``per_chunk`` consecutive emitters, the
-    last chunk what is left) for point i, thread tid + ``first`` = c N + i (a tile of them, kernels.tiling):
+    ``out[c, i]`` is the sum over chunk c of emitters ``begin`` to ``end`` (``per_chunk`` consecutive
+    emitters, the last chunk what is left) for point i, thread tid + ``first`` = c N + i (a tile of them, kernels.tiling):
     neighbouring threads trace the same emitter from neighbouring points. With one chunk ``out[0]``
     is E_j; more chunks give a GPU work enough to fill it, summed by :func:`sum_chunks_kernel`."""
     t = wp.tid() + first
@@ -483,7 +484,7 @@ def irradiance_kernel(surface: Surface, looks: Looks, em: EmitterArrays, far: fl
     origin = p + surface.eps * n
     eta = surface.ior[m]
     e = wp.vec3(0.0)
-    for k in range(c * per_chunk, wp.min(em.kind.shape[0], (c + 1) * per_chunk)):
+    for k in range(begin + c * per_chunk, wp.min(end, begin + (c + 1) * per_chunk)):
         to_light = -em.where[k]
         falloff = float(1.0)
         max_t = far
@@ -518,6 +519,13 @@ def sum_chunks_kernel(partial: wp.array2d(dtype=wp.vec3), first: int, out: wp.ar
     for c in range(partial.shape[0]):
         e = e + partial[c, i]
     out[i] = e
+
+
+@wp.kernel
+def accumulate_kernel(part: wp.array(dtype=wp.vec3), first: int, out: wp.array(dtype=wp.vec3)):
+    """out_j += part_j: E_j as the sum of each light's irradiance, light by light in order."""
+    i = wp.tid() + first
+    out[i] = out[i] + part[i]
 
 
 # --------------------------------------------------------------------------- scattering

@@ -53,6 +53,7 @@ kernels run on ``cpu`` and ``cuda``.
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Hashable
 from dataclasses import dataclass
 
 import numpy as np
@@ -330,6 +331,8 @@ class DeviceScene:
         self.culled: _Culled | None = None  # the camera culling in force (cull)
         self._materials = materials
         self._dome: tuple | None = None  # the last camera pass's environment and its device record
+        self._runs: dict = {}  # each light's irradiance, by its key (irradiance)
+        self._runs_state: object = None  # the culling they were computed under
         if materials is not None and len(materials) < len(points.material_paths):
             raise InputError(f"{len(points.material_paths)} materials are bound but {len(materials)} were given")
         entries = list(materials) if materials is not None else [None] * max(1, len(points.material_paths))
@@ -351,6 +354,7 @@ class DeviceScene:
         if kinds.shape != self.scatters.shape or np.any(kinds != self.scatters):
             raise InputError("set_materials: the new materials must keep each bound path's kind (SubEdit or not)")
         self._materials, self.culled = materials, None  # ranges and ior may change what a camera needs
+        self._runs = {}  # the irradiance depends on ior
         with wp.ScopedDevice(self.dev):
             self.surface.ior = wp.array(_iors(self.points, materials), dtype=wp.float32)
             if len(self.subedit_points):
@@ -445,26 +449,57 @@ class DeviceScene:
         self.culled = culled
         return {"points": total, "irradiance": culled.needed, "scatter": culled.visible}
 
-    def irradiance(self, lights, chunks: int | None = None) -> wp.array:
-        """E_j (N vec3) from :class:`~subedit.render.lights.Emitters` or scene lights (module notes, step 2);
-        ``chunks``: the emitters in about this many chunks, summed in order (None: :func:`irradiance_chunks`)."""
+    def irradiance(self, lights, chunks: int | None = None, runs: list[tuple[Hashable, int]] | None = None
+                   ) -> wp.array:
+        """E_j (N vec3) from :class:`~subedit.render.lights.Emitters` or scene lights (module notes, step 2).
+
+        ``runs``: the emitters as consecutive runs, ``(key, count)`` per light in order
+        (:class:`subedit.render.shot.LightCache`); a run's irradiance is kept under its key while this
+        scene's culling and ``ior`` are the same, so a light unchanged since the last pass traces no ray,
+        and E_j is the runs' irradiance added in order (the same sum whether kept or traced: a frame
+        does not depend on the frames before it). ``chunks``: each run's emitters in about this many
+        chunks, summed in order (None: :func:`irradiance_chunks`)."""
         em = lights if isinstance(lights, Emitters) else emitters(lights)
         self.emitters = em
+        state = self.culled.key if self.culled else None
+        if state != self._runs_state:
+            self._runs, self._runs_state = {}, state
         with wp.ScopedDevice(self.dev):
             self._emitter_arrays = _emitter_arrays(em)
-            count = len(self.points)
-            if chunks is None:
-                chunks = irradiance_chunks(count, len(em.kind), self.dev)
-            per_chunk, chunks = chunk_size(len(em.kind), chunks)
-            partial = wp.empty((chunks, count), dtype=wp.vec3)
-            surface, looks = ((self.culled.surface, self.culled.looks) if self.culled and self.culled.surface
-                              else (self.surface, self.looks))
-            tiling.launch(kernels.irradiance_kernel, chunks * count,
-                          inputs=[surface, looks, self._emitter_arrays, self.far, per_chunk], outputs=[partial])
-            if chunks == 1:
-                return partial.reshape(count)  # E_j itself: the one chunk is every emitter
-            out = wp.empty(count, dtype=wp.vec3)
-            tiling.launch(kernels.sum_chunks_kernel, count, inputs=[partial], outputs=[out])
+            if runs is None:
+                return self._run_irradiance(0, len(em.kind), chunks)
+            kept, parts, begin = {}, [], 0
+            for key, count in runs:
+                part = self._runs.get(key)
+                if part is None:
+                    part = self._run_irradiance(begin, begin + count, chunks)
+                kept[key] = part
+                parts.append(part)
+                begin += count
+            if begin != len(em.kind):
+                raise ValueError(f"irradiance runs cover {begin} emitters of {len(em.kind)}")
+            self._runs = kept  # the lights of this pass: a light gone is forgotten
+            out = wp.clone(parts[0]) if parts else wp.zeros(len(self.points), dtype=wp.vec3)
+            for part in parts[1:]:
+                tiling.launch(kernels.accumulate_kernel, len(self.points), inputs=[part], outputs=[out])
+        return out
+
+    def _run_irradiance(self, begin: int, end: int, chunks: int | None) -> wp.array:
+        """The irradiance of emitters ``begin`` to ``end`` of the last uploaded ones, at every point."""
+        count = len(self.points)
+        if chunks is None:
+            chunks = irradiance_chunks(count, end - begin, self.dev)
+        per_chunk, chunks = chunk_size(end - begin, chunks)
+        partial = wp.empty((chunks, count), dtype=wp.vec3)
+        surface, looks = ((self.culled.surface, self.culled.looks) if self.culled and self.culled.surface
+                          else (self.surface, self.looks))
+        tiling.launch(kernels.irradiance_kernel, chunks * count,
+                      inputs=[surface, looks, self._emitter_arrays, self.far, begin, end, per_chunk],
+                      outputs=[partial])
+        if chunks == 1:
+            return partial.reshape(count)  # E_j itself: the one chunk is every emitter of the run
+        out = wp.empty(count, dtype=wp.vec3)
+        tiling.launch(kernels.sum_chunks_kernel, count, inputs=[partial], outputs=[out])
         return out
 
     @property

@@ -234,7 +234,8 @@ def _stage_warnings(sc: scene.Scene, counts: dict[str, int], cache: MaterialCach
 
 class LightCache:
     """Each light's emitters and specular target, kept while the light is unchanged: a static dome's
-    texture is read once per render, an animated key light recomputed each frame."""
+    texture is read once per render, an animated key light recomputed each frame; and a key per light
+    that stays the same while it is, under which the device scene keeps its irradiance."""
 
     def __init__(self) -> None:
         self._held: dict[str, tuple] = {}
@@ -246,8 +247,10 @@ class LightCache:
                 options.dome_samples, options.area_samples)
 
     def get(self, sc_lights: list, options: RenderOptions):
-        """``(emitters, specular targets, environment)`` of ``sc_lights`` (:mod:`subedit.render.lights`)."""
-        parts = []
+        """``(emitters, specular targets, environment, runs)`` of ``sc_lights`` (:mod:`subedit.render.lights`);
+        ``runs`` are each light's ``(key, emitter count)`` in the emitters' order, the key the same while
+        the light is unchanged (:meth:`DeviceScene.irradiance` keeps its irradiance under it)."""
+        parts, runs = [], []
         for lt in sc_lights:
             key = self._key(lt, options)
             held = self._held.get(lt.path)
@@ -257,10 +260,12 @@ class LightCache:
                         lights.environment([lt]) if lt.kind == "dome" else None)
                 self._held[lt.path] = held
             parts.append(held[1:])
+            if len(held[1].kind):
+                runs.append(((lt.path, key), len(held[1].kind)))
         emitters = _concatenate([p[0] for p in parts], lights.emitters([]))
         targets = _concatenate([p[1] for p in parts], lights.specular_targets([]))
         env = next((p[2] for p in parts if p[2] is not None), None)  # the first dome's, as lights.environment
-        return emitters, targets, env
+        return emitters, targets, env, runs
 
 
 def _concatenate(items: list, empty):
@@ -369,7 +374,7 @@ def render_scene(sc: scene.Scene, options: RenderOptions | None = None, cache: M
     warnings += _stage_warnings(sc, kinds, cache)
     t = lap("materials", t)
     ds = scenes.get(points, materials, sc.meters_per_unit, options)
-    emitters, targets, env = scenes.lights.get(sc.lights, options)
+    emitters, targets, env, runs = scenes.lights.get(sc.lights, options)
     width, height = image_size(sc, options)
     settings = sc.settings
     camera = sc.camera.conformed(width / height * (settings.pixel_aspect_ratio if settings else 1.0),
@@ -377,7 +382,7 @@ def render_scene(sc: scene.Scene, options: RenderOptions | None = None, cache: M
     culled = ds.cull(camera if options.cull else None)
     warnings += scenes.tessellation_warnings(points, materials, sc.meters_per_unit)
     t = lap("setup", t)
-    e = ds.irradiance(emitters)
+    e = ds.irradiance(emitters, runs=runs)  # a light unchanged since the last frame traces no ray
     t = lap("irradiance", t)
     b, pairs = ds.scatter(e)
     t = lap("scatter", t)
