@@ -467,10 +467,10 @@ def irradiance_kernel(surface: Surface, looks: Looks, em: EmitterArrays, far: fl
     the shadow ray from x_j + eps n hits the mesh (cut-outs let it through). Zero at ordinary surfaces'
     points, which take no part in the scattering (section 5.6).
 
-    ``out[c, i]`` is the sum over chunk c of emitters ``begin`` to ``end`` (``per_chunk`` consecutive
-    emitters, the last chunk what is left) for point i, thread tid + ``first`` = c N + i (a tile of them, kernels.tiling):
-    neighbouring threads trace the same emitter from neighbouring points. With one chunk ``out[0]``
-    is E_j; more chunks give a GPU work enough to fill it, summed by :func:`sum_chunks_kernel`."""
+    ``out[c, i]`` sums chunk c of emitters ``begin`` to ``end`` (``per_chunk`` consecutive emitters,
+    the last chunk what is left) for point i; thread tid + ``first`` = c N + i (a tile of them,
+    kernels.tiling), so neighbouring threads trace the same emitter from neighbouring points. With one
+    chunk ``out[0]`` is the run's E_j; more chunks fill a GPU, summed by :func:`sum_chunks_kernel`."""
     t = wp.tid() + first
     count = out.shape[1]
     c = t / count
