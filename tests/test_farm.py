@@ -223,10 +223,12 @@ def test_dask_cli_scheduler_and_worker_serve_the_job(shot, serial, tmp_path):
                                "--no-dashboard", "--scheduler-file", str(info)], env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     try:
-        deadline = time.monotonic() + 60
-        while not info.is_file() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        address = json.loads(info.read_text())["address"]
+        deadline, address = time.monotonic() + 60, ""
+        while not address and time.monotonic() < deadline:
+            try:  # the scheduler creates the file, then writes it: an empty or partial file is not yet it
+                address = json.loads(info.read_text())["address"]
+            except (OSError, ValueError, KeyError):
+                time.sleep(0.1)
         assert address.startswith("tcp://127.0.0.1:")
         procs.append(subprocess.Popen([str(BIN / "dask"), "worker", address, "--host", "127.0.0.1", "--nthreads", "1",
                                        "--nworkers", "1", "--no-dashboard", "--preload", farm_cluster.PRELOAD], env=env,
