@@ -11,7 +11,8 @@ profiles and the acceleration structures once; its passes launch the kernels of
    transmittance into the material normalised at normal incidence, ``Ft(theta_i) / Ft(0)`` with
    ``Ft = 1 - Fr`` (unpolarised Fresnel reflectance from air into ``ior``; 1 when ``ior = 1``).
    On CUDA a thread sums one chunk of the emitters for one point and the chunks are added in order
-   (:func:`irradiance_chunks`; docs/design.md section 5.2).
+   (:func:`irradiance_chunks`; docs/design.md section 5.2); given the lights' runs of emitters, each
+   light's irradiance is kept while it is unchanged (section 5.8).
 3. :meth:`DeviceScene.scatter`: the exitant radiance
 
        B(x_o) = 1/pi sum_j Rd(x_j, x_o) E_j A_j,   Rd(x_j, x_o) = sqrt(P_j(r) P_o(r))   (paper eq. 3-4)
