@@ -118,6 +118,27 @@ def test_local_cluster_of_two_workers_renders_the_serial_frames(shot, serial, tm
     assert temporaries(out) == []
 
 
+def test_a_chunk_whose_frame_cannot_be_written_reports_it_and_writes_the_others(shot, serial, tmp_path):
+    """A worker's chunk writes behind its render (io.frame_writer, going on after a failure): the frame
+    whose folder is a file fails with the write's one-line error and nothing of it published; the frames
+    either side are written, each the serial render's, and every result comes back in frame order."""
+    from subedit.farm import tasks
+    from subedit.render.shot import RenderOptions
+
+    (tmp_path / "blocked").write_text("a file where the frame's folder should be")
+    outputs = [tmp_path / "out" / "c.0001.exr", tmp_path / "blocked" / "c.0002.exr", tmp_path / "out" / "c.0003.exr"]
+    job = tasks.RenderJob(stage=str(shot), options=RenderOptions(resolution=(32, 32)), stage_key="k", sequence=True)
+    work = [tasks.FrameWork(float(f), (str(p),), f"key{f}") for f, p in zip((1, 2, 3), outputs, strict=True)]
+    results = tasks.render_chunk(job, work)
+    assert [r.frame for r in results] == [1.0, 2.0, 3.0]
+    assert results[1].outputs == [] and "c.0002.exr: cannot write rendered frame" in results[1].error
+    for k in (0, 2):
+        assert results[k].error is None and results[k].outputs == [str(outputs[k])]
+        assert results[k].seconds["written"] > 0
+        np.testing.assert_array_equal(pixels(outputs[k]), serial[k + 1])
+    assert temporaries(tmp_path / "out") == []
+
+
 def test_a_worker_killed_mid_job_loses_no_frame(dask_cluster, shot, serial, tmp_path):
     address, client = dask_cluster
     out = tmp_path / "out"
