@@ -33,7 +33,8 @@ from . import colour, images, limits
 
 #: Writer threads: frames whose files are being written while the next one renders. OpenEXR
 #: compresses each file on its own pool of threads too; a second writer keeps a frame's serial
-#: parts (the open, the header, the checks and renames) from holding up the one after it.
+#: parts (the open, the header, the checks and renames) from holding up the one after it: 19.2 against
+#: 23.3 ms a frame at 480x360 on a 2-core CPU (docs/benchmarks.md, fifth round of the frame figures).
 WRITE_THREADS = 2
 
 #: Host memory one frame in flight costs per pixel: its RGB float32 image and the writer's
