@@ -154,7 +154,8 @@ def test_irradiance_in_chunks_and_by_light_sums_every_emitter_in_a_fixed_order()
     brighter = replace(em, emission=2 * em.emission)
     np.testing.assert_array_equal(ds.irradiance(brighter, runs=runs).numpy(), by_light)  # kept: nothing traced
     renamed = [(f"{key} 2", n) for key, n in runs]
-    np.testing.assert_allclose(ds.irradiance(brighter, runs=renamed).numpy(), 2 * by_light, rtol=1e-6)
+    # Doubling every emission doubles each term and each sum exactly in float32: traced again, bit for bit.
+    np.testing.assert_array_equal(ds.irradiance(brighter, runs=renamed).numpy(), 2 * by_light)
     fresh = passes.DeviceScene(pts, None, MPU, "cpu", profiles=False)
     np.testing.assert_array_equal(fresh.irradiance(em, runs=runs).numpy(), by_light)  # as if kept or not
     assert passes.chunk_size(34, 7) == (5, 7) and passes.chunk_size(34, 100) == (1, 34)
