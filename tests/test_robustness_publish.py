@@ -247,7 +247,8 @@ def test_frames_are_written_behind_the_render_and_reported_in_order(tmp_path, mo
 @pytest.mark.parametrize("keep_going", [False, True])
 def test_no_frame_is_written_after_a_failed_one_unless_the_writer_keeps_going(tmp_path, monkeypatch, keep_going):
     """A failed write publishes nothing of its frame; ``subedit render``'s writer then refuses the next
-    frame with that error (frame 2 never written), a farm chunk's keeps going and reports it."""
+    frame with that error (one writer: frame 2 is handed over after the failure, never written), a farm
+    chunk's keeps going and reports it."""
     gates = _gated_writes(monkeypatch, fail={1})
     for gate in gates:
         gate.set()

@@ -26,7 +26,8 @@ colorConfiguration when it resolves, else $OCIO, else OCIO's built-in studio con
 scene_linear is lin_rec709_scene). Without -o the render settings' products' productName are used.
 A frame's outputs are one set: all are written and checked before the first is renamed into place,
 so a failure (a full disk) publishes none of them. Frames are written on background threads while
-the next one renders; after a failed write no later frame is written, and the command exits 2.
+the next one renders; after a failed write no further frame is started (one already being
+written finishes), the frames written are listed, and the command exits 2.
 --json's seconds.write is what a frame waited for a writer (the last frame: for every write),
 write_seconds the write itself.
 
@@ -212,10 +213,12 @@ def run(args: argparse.Namespace) -> int:
     records, warned = [], set()
     bars = FrameBars(enabled=not args.json)
 
-    def report(written: list) -> None:
+    def report(written: list, stopping: bool = False) -> None:
         for w in written:
             if w.error is not None:
-                raise w.error  # the first failed set: the frames not yet written are discarded
+                if stopping:
+                    continue  # the command already stops with an error
+                raise w.error  # the first failed set: the writer takes no further frame
             record = records[w.key]
             record["outputs"], record["write_seconds"] = [str(p) for p in w.paths], w.seconds
             if not args.json:
@@ -225,28 +228,35 @@ def run(args: argparse.Namespace) -> int:
                       f"{record['shading_points']:,} shading points, {record['pairs']:,} pairs, "
                       f"{record['seconds']['total']:.2f} s on {args.device})")
 
+    def render_all(writer: frame_writer.FrameWriter) -> None:
+        for frame, files in zip(shot.render_frames(args.stage, times, args.prims, args.camera, args.settings,
+                                                   options, bars), outputs, strict=True):
+            for w in frame.warnings:
+                if w not in warned:
+                    warned.add(w)
+                    print(f"subedit render: warning: {w}", file=sys.stderr)
+            # One set per frame, written while the next renders: "write" is what this frame waited for a
+            # writer (the last, for every write to finish), so the stages still add up to the loop's time.
+            wait = writer.submit(len(records), files, frame.image.rgb, frame.metadata(args.stage))
+            records.append(frame_record(frame, {**frame.seconds, "write": wait,
+                                                "total": frame.seconds["total"] + wait}))
+            report(writer.done())
+        start = time.perf_counter()
+        last = writer.close()
+        if records:
+            drained = time.perf_counter() - start
+            records[-1]["seconds"]["write"] += drained
+            records[-1]["seconds"]["total"] += drained
+        report(last)
+
     try:
         with frame_writer.FrameWriter(display=args.display, view=args.view, half=args.half,
                                       config=config) as writer:
-            for frame, files in zip(shot.render_frames(args.stage, times, args.prims, args.camera, args.settings,
-                                                       options, bars), outputs, strict=True):
-                for w in frame.warnings:
-                    if w not in warned:
-                        warned.add(w)
-                        print(f"subedit render: warning: {w}", file=sys.stderr)
-                # One set per frame, written while the next renders: "write" is what this frame waited for a
-                # writer (the last, for every write to finish), so the stages still add up to the loop's time.
-                wait = writer.submit(len(records), files, frame.image.rgb, frame.metadata(args.stage))
-                records.append(frame_record(frame, {**frame.seconds, "write": wait,
-                                                    "total": frame.seconds["total"] + wait}))
-                report(writer.done())
-            start = time.perf_counter()
-            last = writer.close()
-            if records:
-                drained = time.perf_counter() - start
-                records[-1]["seconds"]["write"] += drained
-                records[-1]["seconds"]["total"] += drained
-            report(last)
+            try:
+                render_all(writer)
+            except BaseException:
+                report(writer.close(), stopping=True)  # the frames written before the error are still listed
+                raise
     finally:
         bars.close()
     if args.json:

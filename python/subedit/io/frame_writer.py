@@ -10,9 +10,10 @@ meanwhile; OpenImageIO releases the GIL while it compresses and writes.
 What a reader sees is what :func:`~subedit.io.images.write_frames` gives: each frame's files
 appear as one set, whole, or not at all. :meth:`FrameWriter.done` and :meth:`FrameWriter.close`
 report finished writes in the order the frames were handed over, a failed one (a full disk) with
-its exception and nothing published. After a failure no later frame is written (``subedit render``
-stops with the error; the writes already running finish, each publishing its set or nothing),
-unless the writer keeps going (a farm chunk, which reports each frame's outcome).
+its exception and nothing published. Once a write has failed no further frame is handed to a
+writer (``subedit render`` stops with the error; a later frame already being written, with two
+writers, finishes and publishes its set or nothing), unless the writer keeps going (a farm chunk,
+which reports each frame's outcome).
 Each frame in flight holds its image and the writer's converted copy, so :meth:`FrameWriter.submit`
 bounds the frames in flight by the memory available as well as by the threads.
 """
@@ -56,7 +57,7 @@ class Written:
 class FrameWriter:
     """Writes frames' output sets on ``threads`` background threads (module notes); ``display``,
     ``view``, ``half`` and ``config`` are those of :func:`subedit.io.images.write_frames`;
-    ``keep_going``: frames are still written after one failed (a farm chunk's), else none are. Use it
+    ``keep_going``: frames are still taken after one failed (a farm chunk's), else none are. Use it
     as a context manager: leaving the block by an exception waits for the writes running."""
 
     def __init__(self, threads: int = WRITE_THREADS, display: str | None = None, view: str | None = None,
@@ -106,7 +107,7 @@ class FrameWriter:
         if not self.keep_going:
             failed = next((f.exception() for _, f in self._pending if f.done() and f.exception()), None)
             if failed is not None:
-                raise failed  # no frame is written after a failed one
+                raise failed  # no frame is handed over once one has failed
         self._pending.append((key, self._pool.submit(self._write, list(paths), rgb, metadata)))
         return time.perf_counter() - start
 
