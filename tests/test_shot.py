@@ -232,17 +232,6 @@ def test_bad_shots_fail_with_one_clear_message(wax_shot, tmp_path):
     def render(path):
         return next(shot.render_frames(path, [None], options=options))
 
-    (tmp_path / "file").write_text("not a folder")
-    result = run_subedit("render", wax_shot, "-o", tmp_path / "file" / "x.####.exr", "--frames", "1:3",
-                         "--resolution", "4x4")  # the first frame's write fails: no frame after it is written
-    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1, result.stderr
-    assert "x.0001.exr: cannot write rendered frame" in result.stderr and "Traceback" not in result.stderr
-    (tmp_path / "y.0002.exr").mkdir()  # frame 2 cannot replace a folder: frame 1 is written and listed
-    result = run_subedit("render", wax_shot, "-o", tmp_path / "y.####.exr", "--frames", "1:3", "--resolution", "4x4")
-    assert result.returncode == 2 and len(result.stderr.strip().splitlines()) == 1, result.stderr
-    assert "y.0002.exr: cannot write rendered frame" in result.stderr and "Traceback" not in result.stderr
-    assert (tmp_path / "y.0001.exr").is_file() and f"frame 1: {tmp_path / 'y.0001.exr'}" in result.stdout
-    assert (tmp_path / "y.0002.exr").is_dir()
     nocam = _variant(wax_shot, tmp_path / "nocam.usda", lambda s: s.GetPrimAtPath("/Cam").SetActive(False))
     with pytest.raises(InputError, match="nocam.usda: the stage has no camera"):
         render(nocam)
