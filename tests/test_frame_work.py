@@ -110,6 +110,45 @@ def test_a_light_unchanged_since_the_last_frame_traces_no_ray(tmp_path, monkeypa
     assert [sorted(t) for t in traced] == [[1, 32], [1], [1, 32]]
 
 
+def test_a_camera_that_holds_still_traces_its_rays_once(tmp_path, wax, monkeypatch):
+    """The camera and mirror rays' hits are kept while the camera holds still: frames 1 and 2 trace them
+    once, frame 3 (the camera moved) again, and every frame is bit for bit a fresh render's. The hits
+    hold every case the shading reads (rays missing the plane, mirror rays reaching the card above it
+    or the sky). New materials with the same ``ior`` keep them; another ``ior`` traces them again."""
+    path = close_up_stage(tmp_path, wax, ior=1.4, card=True)
+    stage = Usd.Stage.Open(path)
+    move = UsdGeom.Xformable(stage.GetPrimAtPath("/Cam")).GetOrderedXformOps()[0]
+    for f, x in ((1, 0.0), (2, 0.0), (3, 3.0)):
+        move.Set(Gf.Vec3d(x, 0.0, 64.0), f)
+    stage.GetRootLayer().Save()
+    traced = []
+    launch = passes.tiling.launch
+
+    def spy(kernel, *args, **kwargs):
+        traced[-1] += kernel is passes.kernels.camera_trace_kernel
+        return launch(kernel, *args, **kwargs)
+
+    monkeypatch.setattr(passes.tiling, "launch", spy)
+    session = shot.RenderSession(path, camera_path="/Cam", options=shot.RenderOptions(resolution=(16, 16)))
+    for f in (1.0, 2.0, 3.0):
+        traced.append(0)
+        frame = session.render(f)
+        np.testing.assert_array_equal(frame.image.rgb, render(path, "/Cam", True, f).image.rgb)
+        np.testing.assert_array_equal(frame.image.alpha, render(path, "/Cam", True, f).image.alpha)
+        traced[-1] -= 2  # the two fresh renders' own traces
+    assert traced == [1, 0, 1]
+    ds = session.scenes._scene
+    hits = ds._hits[1]
+    faces, mirrors = hits.face.numpy(), hits.mirror_face.numpy()
+    assert (faces == passes.kernels.MISSED).any() and (faces >= 0).any()
+    assert (mirrors == passes.kernels.MISSED).any() and (mirrors >= 0).any()
+    kept = ds._hits
+    ds.set_materials(list(ds._materials))
+    assert ds._hits is kept
+    ds.set_materials([dataclasses.replace(m, ior=1.3) for m in ds._materials])
+    assert ds._hits is None
+
+
 def test_animated_points_are_read_every_frame(tmp_path, wax):
     """A mesh with time-sampled points is extracted per frame: the session's frame 3 (the plane lifted)
     is a fresh render's, and differs from frame 1's."""

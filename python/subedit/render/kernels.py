@@ -27,8 +27,10 @@ Kernels, in the order a frame runs them:
    quadrature of :mod:`subedit.render.quadrature`), storing the pair weights on request, and
    :func:`scatter_cached_kernel`, the same sum from the stored weights, sized by
    :func:`scatter_count_kernel` when the first scatter stores them (section 5.10).
-4. :func:`camera_kernel`: one ray per pixel, ``B`` interpolated, plus mirror reflection (step 4);
-   ordinary surfaces shaded at the hit (docs/design.md section 5.6).
+4. :func:`camera_trace_kernel`: one ray per pixel and its mirror ray, traced into a :class:`CameraHits`
+   (kept while the camera and the geometry are the same), then :func:`camera_shade_kernel`: ``B``
+   interpolated at the hit plus what the mirror ray sees (step 4); ordinary surfaces shaded at the
+   hit (docs/design.md section 5.6).
 
 Ordinary (non-SubEdit) surfaces take no part in steps 1-3: the irradiance kernel leaves them at
 zero and the scatter pass runs over the SubEdit points alone. Every ray (shadow, camera, mirror)
@@ -177,6 +179,28 @@ class CameraView:
     height: wp.int32
     near: wp.float32
     far: wp.float32
+
+
+#: :class:`CameraHits` face codes: the ray hit nothing; the mirror ray was not traced (no SubEdit hit,
+#: or a Fresnel reflectance of 0). A ray that ends in more than MAX_CUTOUTS cut-outs keeps face -1.
+MISSED = wp.constant(-2)
+NOT_TRACED = wp.constant(-3)
+
+
+@wp.struct
+class CameraHits:
+    """Each pixel's camera-ray hit and its mirror ray's (:func:`camera_trace_kernel`): ``face`` (or
+    :data:`MISSED`), ``hit`` = (bu, bv, t) with t from the near plane, and ``normal`` the face's geometric
+    normal; the same three for the mirror ray, or :data:`NOT_TRACED`. They depend on the camera, the
+    mesh, its cut-outs and ``ior`` only, so a frame that changes none of them shades them again
+    without tracing (docs/design.md section 5.8)."""
+
+    face: wp.array(dtype=wp.int32)
+    hit: wp.array(dtype=wp.vec3)
+    normal: wp.array(dtype=wp.vec3)
+    mirror_face: wp.array(dtype=wp.int32)
+    mirror_hit: wp.array(dtype=wp.vec3)
+    mirror_normal: wp.array(dtype=wp.vec3)
 
 
 @wp.struct
@@ -892,27 +916,34 @@ def seen_radiance(surface: Surface, looks: Looks, b: wp.array(dtype=wp.vec3), em
 
 
 @wp.func
+def mirror_ray(surface: Surface, m: int, n: wp.vec3, cos_o: float, face_normal: wp.vec3, p: wp.vec3, d: wp.vec3):
+    """Fr(theta_o) at a SubEdit hit p of material m (shading normal n) and the mirror ray: its origin,
+    offset off the face to the side it leaves, and its direction r = d + 2 cos_o n."""
+    fr = fresnel_outside(cos_o, surface.ior[m])
+    r = d + 2.0 * cos_o * n
+    return fr, p + surface.eps * face_normal * wp.sign(wp.dot(face_normal, r)), r
+
+
+@wp.func
 def shade_hit(surface: Surface, looks: Looks, b: wp.array(dtype=wp.vec3), em: EmitterArrays, far: float,
               targets: TargetArrays, dome: DomeMap, face: int, bu: float, bv: float, face_normal: wp.vec3,
-              p: wp.vec3, d: wp.vec3) -> wp.vec3:
+              p: wp.vec3, d: wp.vec3, f2: int, mirror_hit: wp.vec3, mirror_normal: wp.vec3) -> wp.vec3:
     """Ft(theta_o)/Ft(0) B + Fr(theta_o) L(reflected) where ray direction d hits a SubEdit ``face`` at p,
     barycentrics (bu, bv) (docs/design.md section 5 step 4): B and the shading normal interpolated; the
-    mirror ray sees the targets and the dome, or the surface it hits (:func:`seen_radiance`). An ordinary
-    surface is shaded by :func:`ordinary_radiance` (section 5.6)."""
+    mirror ray (its face ``f2``, (bu, bv, t) and normal from :func:`camera_trace_kernel`) sees the targets and
+    the dome, or the surface it hits (:func:`seen_radiance`). An ordinary surface is shaded by
+    :func:`ordinary_radiance` (section 5.6)."""
     m = surface.material[surface.indices[face * 3]]
     if looks.kind[m] == ORDINARY:
         return ordinary_radiance(surface, looks, em, far, face, bu, bv, face_normal, p, d)
     n, cos_o = shading_normal(surface, face, bu, bv, d)
     colour = subedit_radiance(surface, b, face, bu, bv, n, cos_o)
-    eta = surface.ior[m]
-    fr = fresnel_outside(cos_o, eta)
-    if fr > 0.0:
-        r = d + 2.0 * cos_o * n
-        origin = p + surface.eps * face_normal * wp.sign(wp.dot(face_normal, r))
-        hit, t, f2, u2, v2, n2 = trace(surface, looks, origin, r, far)
-        if hit and f2 >= 0:
-            colour = colour + fr * seen_radiance(surface, looks, b, em, far, f2, u2, v2, n2, origin + t * r, r)
-        elif not hit:
+    if f2 != NOT_TRACED:
+        fr, origin, r = mirror_ray(surface, m, n, cos_o, face_normal, p, d)
+        if f2 >= 0:
+            colour = colour + fr * seen_radiance(surface, looks, b, em, far, f2, mirror_hit[0], mirror_hit[1],
+                                                 mirror_normal, origin + mirror_hit[2] * r, r)
+        elif f2 == MISSED:
             spec = target_radiance(targets, origin, r)
             if dome.present != 0:
                 spec = spec + environment_radiance(dome, r)
@@ -920,25 +951,70 @@ def shade_hit(surface: Surface, looks: Looks, b: wp.array(dtype=wp.vec3), em: Em
     return colour
 
 
+@wp.func
+def depth_per_t(cam: CameraView, d: wp.vec3) -> float:
+    """View depth per unit of ray parameter along the pixel ray d (d . forward): the clipping range's
+    planes lie at t = near / depth_per_t and far / depth_per_t."""
+    return wp.dot(d, -wp.normalize(cam.back))
+
+
 @wp.kernel
-def camera_kernel(surface: Surface, looks: Looks, b: wp.array(dtype=wp.vec3), em: EmitterArrays, far: float,
-                  cam: CameraView, targets: TargetArrays, dome: DomeMap, first: int, out: wp.array(dtype=wp.vec3),
-                  alpha: wp.array(dtype=float)):
-    """Pixel = Ft(theta_o)/Ft(0) B(hit) + Fr(theta_o) L(reflected) (docs/design.md section 5 step 4), or an
-    ordinary surface's radiance (section 5.6), for the ray through the pixel's centre, clipped to
-    [near, far] in view depth t (d . forward), through cut-outs; rays that miss show the dome
-    (background on) or black, with alpha 0. Pixel tid + ``first`` (a tile of the image, kernels.tiling)."""
+def camera_trace_kernel(surface: Surface, looks: Looks, far: float, cam: CameraView, first: int, hits: CameraHits):
+    """The ray through pixel tid's centre, clipped to [near, far] in view depth, through cut-outs, and at a
+    SubEdit hit with Fr(theta_o) > 0 its mirror ray (docs/design.md section 5 step 4), into ``hits``.
+    Pixel tid + ``first`` (a tile of the image, kernels.tiling). The rays are traced in the kernel's body,
+    not a function: on the CPU every call copies the Surface and Looks records (1.5 KB)."""
     tid = wp.tid() + first
     o, d = pixel_ray(cam, tid)
-    depth_per_t = wp.dot(d, -wp.normalize(cam.back))
-    t0 = cam.near / depth_per_t
-    hit, t, face, bu, bv, ng = trace(surface, looks, o + t0 * d, d, cam.far / depth_per_t - t0)
+    per_t = depth_per_t(cam, d)
+    t0 = cam.near / per_t
+    hit, t, face, bu, bv, ng = trace(surface, looks, o + t0 * d, d, cam.far / per_t - t0)
+    f2 = NOT_TRACED
+    if not hit:
+        face = MISSED
+    elif face >= 0:
+        m = surface.material[surface.indices[face * 3]]
+        if looks.kind[m] != ORDINARY:
+            n, cos_o = shading_normal(surface, face, bu, bv, d)
+            fr, origin, r = mirror_ray(surface, m, n, cos_o, ng, o + (t0 + t) * d, d)
+            if fr > 0.0:
+                hit2, t2, f2, u2, v2, n2 = trace(surface, looks, origin, r, far)
+                if not hit2:
+                    f2 = MISSED
+                hits.mirror_hit[tid] = wp.vec3(u2, v2, t2)
+                hits.mirror_normal[tid] = n2
+    hits.face[tid] = face
+    hits.hit[tid] = wp.vec3(bu, bv, t)
+    hits.normal[tid] = ng
+    hits.mirror_face[tid] = f2
+
+
+@wp.kernel
+def camera_shade_kernel(surface: Surface, looks: Looks, b: wp.array(dtype=wp.vec3), em: EmitterArrays, far: float,
+                        cam: CameraView, targets: TargetArrays, dome: DomeMap, hits: CameraHits, first: int,
+                        out: wp.array(dtype=wp.vec3), alpha: wp.array(dtype=float)):
+    """Pixel = Ft(theta_o)/Ft(0) B(hit) + Fr(theta_o) L(reflected) (docs/design.md section 5 step 4), or an
+    ordinary surface's radiance (section 5.6), at pixel tid's hits (:func:`camera_trace_kernel`; no ray
+    traced but an ordinary surface's shadow rays); rays that miss show the dome (background on) or
+    black, with alpha 0. Pixel tid + ``first``."""
+    tid = wp.tid() + first
+    o, d = pixel_ray(cam, tid)
+    face = hits.face[tid]
     colour = wp.vec3(0.0)
     a = float(0.0)
-    if hit and face >= 0:
-        colour = shade_hit(surface, looks, b, em, far, targets, dome, face, bu, bv, ng, o + (t0 + t) * d, d)
+    if face >= 0:
+        h = hits.hit[tid]
+        p = o + (cam.near / depth_per_t(cam, d) + h[2]) * d  # camera_trace_kernel's hit point, to the bit
+        f2 = hits.mirror_face[tid]
+        mirror_hit = wp.vec3(0.0)
+        mirror_normal = wp.vec3(0.0)
+        if f2 >= 0:  # read only where written
+            mirror_hit = hits.mirror_hit[tid]
+            mirror_normal = hits.mirror_normal[tid]
+        colour = shade_hit(surface, looks, b, em, far, targets, dome, face, h[0], h[1], hits.normal[tid], p, d, f2,
+                           mirror_hit, mirror_normal)
         a = 1.0
-    elif not hit and dome.present != 0 and dome.background != 0:
+    elif face == MISSED and dome.present != 0 and dome.background != 0:
         colour = environment_radiance(dome, d)
     out[tid] = colour
     alpha[tid] = a

@@ -334,6 +334,7 @@ class DeviceScene:
         self._dome: tuple | None = None  # the last camera pass's environment and its device record
         self._runs: dict = {}  # each light's irradiance, by its key (irradiance)
         self._runs_state: object = None  # the culling they were computed under
+        self._hits: tuple | None = None  # the last camera pass's key and its kernels.CameraHits (camera)
         if materials is not None and len(materials) < len(points.material_paths):
             raise InputError(f"{len(points.material_paths)} materials are bound but {len(materials)} were given")
         entries = list(materials) if materials is not None else [None] * max(1, len(points.material_paths))
@@ -356,8 +357,11 @@ class DeviceScene:
             raise InputError("set_materials: the new materials must keep each bound path's kind (SubEdit or not)")
         self._materials, self.culled = materials, None  # ranges and ior may change what a camera needs
         self._runs = {}  # the irradiance depends on ior
+        iors = _iors(self.points, materials)
+        if not np.array_equal(iors, self.surface.ior.numpy()):
+            self._hits = None  # the mirror rays' Fresnel factor, which decides whether they are traced
         with wp.ScopedDevice(self.dev):
-            self.surface.ior = wp.array(_iors(self.points, materials), dtype=wp.float32)
+            self.surface.ior = wp.array(iors, dtype=wp.float32)
             if len(self.subedit_points):
                 self.profiles = self._profiles(materials)
                 self._gather(self.cutoff)
@@ -530,11 +534,39 @@ class DeviceScene:
             self._dome = (env, background, _dome_map(env, background))
         return self._dome[2]
 
+    def camera_hits(self, camera, width: int, height: int) -> tuple[kernels.CameraView, kernels.CameraHits]:
+        """The pixel rays of ``camera`` and their hits (:func:`kernels.camera_trace_kernel`), traced once
+        and kept while the camera, the image size and this scene's ``ior`` are the same (the mesh and its
+        cut-outs are this scene's own), so a frame whose camera holds still traces no camera ray. A
+        moving camera traces into the last hits' arrays."""
+        key = (_camera_key(camera), int(width), int(height))
+        view = _camera_view(camera, width, height)
+        last = self._hits
+        if last is not None and last[0] == key:
+            return view, last[1]
+        count = width * height
+        self._hits = None
+        if last is not None and last[1].face.shape[0] == count:
+            hits = last[1]
+        else:
+            del last  # its memory is free before the new arrays are allocated
+            hits = kernels.CameraHits()
+            with wp.ScopedDevice(self.dev):
+                hits.face, hits.mirror_face = wp.empty(count, dtype=wp.int32), wp.empty(count, dtype=wp.int32)
+                hits.hit, hits.normal = wp.empty(count, dtype=wp.vec3), wp.empty(count, dtype=wp.vec3)
+                hits.mirror_hit, hits.mirror_normal = wp.empty(count, dtype=wp.vec3), wp.empty(count, dtype=wp.vec3)
+        with wp.ScopedDevice(self.dev):
+            tiling.launch(kernels.camera_trace_kernel, count, inputs=[self.surface, self.looks, self.far, view],
+                          outputs=[hits])
+        self._hits = (key, hits)
+        return view, hits
+
     def camera(self, b, camera, width: int, height: int, targets: SpecularTargets | None = None,
                env: Environment | None = None, background: bool = True, lights=None) -> tuple[wp.array, wp.array]:
         """Radiance (H*W vec3, row-major from the top-left pixel) and alpha of ``camera`` (a
-        :class:`subedit.usd.scene.Camera`) from the points' ``b`` (module notes, step 4). Ordinary
-        surfaces are lit by ``lights`` (emitters or scene lights), else the last irradiance pass's."""
+        :class:`subedit.usd.scene.Camera`) from the points' ``b`` (module notes, step 4): the
+        :meth:`camera_hits` shaded. Ordinary surfaces are lit by ``lights`` (emitters or scene lights),
+        else the last irradiance pass's."""
         targets = targets if targets is not None else specular_targets([])
         count = width * height
         with wp.ScopedDevice(self.dev):
@@ -545,11 +577,12 @@ class DeviceScene:
             else:
                 em = _emitter_arrays(emitters([]))
             b = b if isinstance(b, wp.array) else _vec3(b)
+            view, hits = self.camera_hits(camera, width, height)
             out = wp.zeros(count, dtype=wp.vec3)
             alpha = wp.zeros(count, dtype=wp.float32)
-            tiling.launch(kernels.camera_kernel, count,
-                          inputs=[self.surface, self.looks, b, em, self.far, _camera_view(camera, width, height),
-                                  _target_arrays(targets), self._dome_map(env, background)],
+            tiling.launch(kernels.camera_shade_kernel, count,
+                          inputs=[self.surface, self.looks, b, em, self.far, view, _target_arrays(targets),
+                                  self._dome_map(env, background), hits],
                           outputs=[out, alpha])
         return out, alpha
 

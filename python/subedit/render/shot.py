@@ -50,8 +50,9 @@ from .points import ShadingPoints, shading_points
 from .quadrature import tessellation_warnings
 
 #: Memory one image pixel costs through the camera pass and the write: RGB and alpha float32 on the
-#: device, their host copy, and the file's float (or display) conversion: 4 x 16 bytes.
-BYTES_PER_PIXEL = 64
+#: device, their host copy, and the file's float (or display) conversion: 4 x 16 bytes; and the
+#: pixel's kept camera and mirror hits on the device (kernels.CameraHits): 2 x (4 + 12 + 12) bytes.
+BYTES_PER_PIXEL = 64 + 56
 #: Image width when neither the options nor the render settings give a resolution (usdrecord's default).
 DEFAULT_WIDTH = 960
 
