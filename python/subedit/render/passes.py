@@ -578,8 +578,8 @@ class DeviceScene:
                 em = _emitter_arrays(emitters([]))
             b = b if isinstance(b, wp.array) else _vec3(b)
             view, hits = self.camera_hits(camera, width, height)
-            out = wp.zeros(count, dtype=wp.vec3)
-            alpha = wp.zeros(count, dtype=wp.float32)
+            out = wp.empty(count, dtype=wp.vec3)  # the kernel writes every pixel
+            alpha = wp.empty(count, dtype=wp.float32)
             tiling.launch(kernels.camera_shade_kernel, count,
                           inputs=[self.surface, self.looks, b, em, self.far, view, _target_arrays(targets),
                                   self._dome_map(env, background), hits],
