@@ -191,6 +191,37 @@ def test_close_up_culls_points_and_keeps_visible_pixels(tmp_path, wax):
     assert full.culled["scatter"] == COUNT * COUNT and full.culled["irradiance"] >= full.culled["scatter"]
 
 
+def test_a_culled_scatter_sums_at_the_visible_points_alone(tmp_path, wax):
+    """The culled pass computes B at the visible points alone, gathering from the needed ones: there
+    its pair counts are the unculled pass's and B is within float rounding of it (the sums may run in
+    another order), elsewhere both are zero. Its table has the visible points' rows and reads back
+    the same bits."""
+    path = close_up_stage(tmp_path, wax)
+    session = shot.RenderSession(path, camera_path="/CloseUp", options=shot.RenderOptions(resolution=(16, 16)))
+    frame = session.render(1.0)
+    ds = session.scenes._scene
+    reach = ds.cutoff * ds.max_range_mm / ds.mm_per_unit
+    visible, needed = passes.camera_culling(ds.points, ds.scatters, passes._iors(ds.points, ds._materials),
+                                            frame.camera, reach)
+    assert 0 < len(visible) < len(needed) < 0.5 * len(ds.points)
+    e = ds.irradiance(ds.emitters)  # E on the needed points
+    runs = [[a.numpy() for a in ds.scatter(e)] for _ in range(3)]  # direct, storing the table, reading it
+    culled = ds.culled
+    assert culled.scatter_pass.table is not None and len(culled.scatter_pass.table[0]) == len(visible) + 1
+    ds.culled = None
+    b_off, pairs_off = (a.numpy() for a in ds.scatter(e))
+    ds.culled = culled
+    b_on, pairs_on = runs[0]
+    shown = np.zeros(len(ds.points), bool)
+    shown[visible] = True
+    np.testing.assert_array_equal(pairs_on[shown], pairs_off[shown])
+    assert not pairs_on[~shown].any() and not b_on[~shown].any()
+    np.testing.assert_allclose(b_on[shown], b_off[shown], rtol=1e-5, atol=1e-7 * float(b_off.max()))
+    for b, pairs in runs[1:]:
+        np.testing.assert_array_equal(b, b_on)
+        np.testing.assert_array_equal(pairs, pairs_on)
+
+
 def test_review_renders_cull_per_material_set(tmp_path, wax):
     """A review renderer culls for each set of materials it renders: a wider-ranged override needs more
     points than the default, each render equals its unculled review render, and the default rendered

@@ -22,7 +22,8 @@ Kernels, in the order a frame runs them:
 2. :func:`irradiance_kernel`: ``E_j`` with shadow rays and Fresnel transmittance (step 2), light by
    light, in chunks of the emitters on CUDA, summed in order by :func:`sum_chunks_kernel` and
    :func:`accumulate_kernel`.
-3. :func:`scatter_points_kernel` (the records, once per scene), :func:`scatter_kernel`:
+3. :func:`scatter_points_kernel` and :func:`grid_slots_kernel` (the records and the query order, once per
+   scene), :func:`scatter_kernel`:
    ``B(x_o) = 1/pi sum_j Rd(x_j, x_o) E_j A_j`` over a ``wp.HashGrid`` (step 3, paper eq. 3-4; the
    quadrature of :mod:`subedit.render.quadrature`), storing the pair weights on request, and
    :func:`scatter_cached_kernel`, the same sum from the stored weights, sized by
@@ -646,8 +647,8 @@ def add_pair(acc: wp.vec3, w: wp.vec3, e_j: wp.vec3, j: int, k: int, store: bool
 def scatter_kernel(grid: wp.uint64, pts: wp.array(dtype=ScatterPoint), log_shape: wp.array(dtype=float),
                    self_weight: wp.array(dtype=wp.vec3), query_radius: wp.array(dtype=float),
                    scene_index: wp.array(dtype=wp.int32), e: wp.array(dtype=wp.vec3), mm_per_unit: float,
-                   cell: float, offsets: wp.array(dtype=wp.int32), first: int, out: wp.array(dtype=wp.vec3),
-                   pairs: wp.array(dtype=wp.int32), cols: wp.array(dtype=wp.int32),
+                   cell: float, offsets: wp.array(dtype=wp.int32), queries: wp.array(dtype=wp.int32), first: int,
+                   out: wp.array(dtype=wp.vec3), pairs: wp.array(dtype=wp.int32), cols: wp.array(dtype=wp.int32),
                    weights: wp.array(dtype=wp.vec3)):
     """B(x_o) = sum_{j within x_o's range} W_oj E_j, W_oj = Rd(o, j) A_j / pi (pair_weight; Rd =
     sqrt(P_j(r) P_o(r)), paper eq. 3-4, docs/design.md sections 5.3, 5.4) and W_oo = int_disc P_o dA / pi
@@ -655,10 +656,12 @@ def scatter_kernel(grid: wp.uint64, pts: wp.array(dtype=ScatterPoint), log_shape
     the scene's index). Near pairs (the seven-point rule's) are set aside and summed after the
     candidate loop, so on CUDA a warp's lanes run the costly rule together rather than one branch
     each (section 5.10). ``cell`` > 0 queries every point with that radius (the grid's cell, so lanes
-    of one cell walk the same candidates on CUDA), else with its own. With ``offsets`` of more than one
-    entry each pair's slot and weight are also stored from ``offsets[g]`` (scatter_cached_kernel's
-    table), in the order they are summed."""
-    g = wp.hash_grid_point_id(grid, wp.tid() + first)
+    of one cell walk the same candidates on CUDA), else with its own. Thread q computes B at slot
+    ``queries[q]`` (every slot, or the visible points of a culled pass, in the grid's order: section 5.9).
+    With ``offsets`` of more than one entry each pair's slot and weight are also stored from
+    ``offsets[q]`` (scatter_cached_kernel's table), in the order they are summed."""
+    q = wp.tid() + first
+    g = queries[q]
     rec_o = pts[g]
     p = rec_o.position
     po = record_profile(rec_o)
@@ -666,8 +669,8 @@ def scatter_kernel(grid: wp.uint64, pts: wp.array(dtype=ScatterPoint), log_shape
     k = int(0)
     end = int(0)
     if offsets.shape[0] > 1:
-        k = offsets[g]
-        end = offsets[g + 1]
+        k = offsets[q]
+        end = offsets[q + 1]
     acc = wp.vec3(0.0)
     near = NearSlots()
     n_near = int(0)
@@ -698,17 +701,18 @@ def scatter_kernel(grid: wp.uint64, pts: wp.array(dtype=ScatterPoint), log_shape
         k += 1
     out[scene_index[g]] = acc
     if offsets.shape[0] > 1:
-        k -= offsets[g]
+        k -= offsets[q]
     pairs[scene_index[g]] = k
 
 
 @wp.kernel
 def scatter_count_kernel(grid: wp.uint64, pts: wp.array(dtype=ScatterPoint), query_radius: wp.array(dtype=float),
-                         cell: float, first: int, counts: wp.array(dtype=wp.int32)):
-    """The pairs scatter_kernel sums at each point (itself and every candidate within its radius, by the
-    same query and the same comparison), without a profile evaluated: the table's sizes before the
-    first scatter, when that scatter is to store it (docs/design.md section 5.10). Grid order."""
-    g = wp.hash_grid_point_id(grid, wp.tid() + first)
+                         cell: float, queries: wp.array(dtype=wp.int32), first: int, counts: wp.array(dtype=wp.int32)):
+    """The pairs scatter_kernel sums at slot ``queries[q]`` (itself and every candidate within its radius,
+    by the same query and the same comparison), without a profile evaluated: the table's sizes before
+    the first scatter, when that scatter is to store it (docs/design.md section 5.10). Query order."""
+    q = wp.tid() + first
+    g = queries[q]
     p = pts[g].position
     own_r = query_radius[g]
     k = int(0)
@@ -717,22 +721,31 @@ def scatter_count_kernel(grid: wp.uint64, pts: wp.array(dtype=ScatterPoint), que
     while wp.hash_grid_query_next(query, j):
         if j == g or not (wp.length(pts[j].position - p) > own_r):  # scatter_kernel's test, negated
             k += 1
-    counts[g] = k
+    counts[q] = k
 
 
 @wp.kernel
 def scatter_cached_kernel(offsets: wp.array(dtype=wp.int32), cols: wp.array(dtype=wp.int32),
                           weights: wp.array(dtype=wp.vec3), scene_index: wp.array(dtype=wp.int32),
-                          e: wp.array(dtype=wp.vec3), first: int, out: wp.array(dtype=wp.vec3),
-                          pairs: wp.array(dtype=wp.int32)):
+                          e: wp.array(dtype=wp.vec3), queries: wp.array(dtype=wp.int32), first: int,
+                          out: wp.array(dtype=wp.vec3), pairs: wp.array(dtype=wp.int32)):
     """B(x_o) = sum_j W_oj E_j from the stored table of scatter_kernel (docs/design.md section 5.10): the
-    same weights summed in the same order, so the same B to the last bit, without a profile evaluated."""
-    g = wp.tid() + first
+    same weights summed in the same order, so the same B to the last bit, without a profile evaluated.
+    Row q of the table is slot ``queries[q]``'s."""
+    q = wp.tid() + first
+    g = queries[q]
     acc = wp.vec3(0.0)
-    for k in range(offsets[g], offsets[g + 1]):
+    for k in range(offsets[q], offsets[q + 1]):
         acc = acc + wp.cw_mul(weights[k], e[cols[k]])
     out[scene_index[g]] = acc
-    pairs[scene_index[g]] = offsets[g + 1] - offsets[g]
+    pairs[scene_index[g]] = offsets[q + 1] - offsets[q]
+
+
+@wp.kernel
+def grid_slots_kernel(grid: wp.uint64, slots: wp.array(dtype=wp.int32)):
+    """The scatter pass's slots in the hash grid's order (its cells'), the order queries run in."""
+    tid = wp.tid()
+    slots[tid] = wp.hash_grid_point_id(grid, tid)
 
 
 @wp.kernel

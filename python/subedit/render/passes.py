@@ -277,7 +277,8 @@ def camera_culling(points: ShadingPoints, scatters: np.ndarray, iors: np.ndarray
 @dataclass
 class _Culled:
     """One camera's culling on the device: the camera's key, the point counts, the irradiance pass's
-    surface and looks (culled points of kind :data:`CULLED`), the scatter pass over the needed points."""
+    surface and looks (culled points of kind :data:`CULLED`), the scatter pass: B at the visible points,
+    gathered from the needed ones."""
 
     key: tuple
     visible: int
@@ -450,7 +451,8 @@ class DeviceScene:
             culled.looks = _copy_struct(self.looks, kernels.Looks)
             culled.looks.kind = _ints(np.append(self.looks.kind.numpy(), CULLED))
             culled.scatter_pass = ScatterPass(self.surface, self.profiles, needed, self.points.position, self.cutoff,
-                                              self.max_range_mm, self.mm_per_unit, self.dev, sequence=self.sequence)
+                                              self.max_range_mm, self.mm_per_unit, self.dev, sequence=self.sequence,
+                                              queries=visible)
         self.culled = culled
         return {"points": total, "irradiance": culled.needed, "scatter": culled.visible}
 

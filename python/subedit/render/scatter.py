@@ -72,14 +72,16 @@ class ScatterPass:
     """Step 3 over the SubEdit points ``subset`` (scene indices) of a device scene (module notes).
 
     ``surface`` and ``profiles`` are the scene's records, ``cutoff`` the gather radius in ranges,
-    ``max_range_mm`` the largest scaled range. ``cache`` False always evaluates the profiles (no
-    table), as an animated scene would every frame; ``sequence`` stores the table in the first run
-    (module notes).
+    ``max_range_mm`` the largest scaled range. ``queries``: the points (scene indices, within
+    ``subset``) where B is computed, gathering from all of ``subset`` (a culled camera's visible
+    points, docs/design.md section 5.9); None: every point of ``subset``. ``cache`` False always
+    evaluates the profiles (no table), as an animated scene would every frame; ``sequence`` stores
+    the table in the first run (module notes).
     """
 
     def __init__(self, surface: kernels.Surface, profiles: kernels.Profiles, subset: np.ndarray,
                  position: np.ndarray, cutoff: float, max_range_mm: float, mm_per_unit: float, device,
-                 cache: bool = True, sequence: bool = False):
+                 cache: bool = True, sequence: bool = False, queries: np.ndarray | None = None):
         self.dev = wp.get_device(device)
         self.mm_per_unit = float(mm_per_unit)
         self.log_shape = profiles.log_shape
@@ -109,6 +111,13 @@ class ScatterPass:
         self.grid_points = wp.array(np.ascontiguousarray(position[order], np.float32), dtype=wp.vec3, device=self.dev)
         self.grid = wp.HashGrid(GRID_DIM, GRID_DIM, GRID_DIM, device=self.dev)
         self.grid.build(self.grid_points, self.cell)
+        slots = wp.empty(self.size, dtype=wp.int32, device=self.dev)
+        wp.launch(kernels.grid_slots_kernel, dim=self.size, inputs=[self.grid.id], outputs=[slots], device=self.dev)
+        slots = slots.numpy()
+        if queries is not None:
+            slots = slots[np.isin(order[slots], queries)]
+        self.queries = wp.array(slots, dtype=wp.int32, device=self.dev)
+        self.query_points = order[slots]  # the queries' scene indices, in query order
         self._none_i = wp.zeros(1, dtype=wp.int32, device=self.dev)
         self._none_v = wp.zeros(1, dtype=wp.vec3, device=self.dev)
 
@@ -124,20 +133,20 @@ class ScatterPass:
         wp.launch(kernels.gather_vec3, dim=self.size, inputs=[e, self.scene_index], outputs=[e_grid], device=self.dev)
         if self.table is not None:
             offsets, slots, weights = self.table
-            tiling.launch(kernels.scatter_cached_kernel, self.size, inputs=[offsets, slots, weights, self.scene_index,
-                                                                            e_grid], outputs=[out, pairs],
-                          device=self.dev)
+            tiling.launch(kernels.scatter_cached_kernel, len(self.query_points),
+                          inputs=[offsets, slots, weights, self.scene_index, e_grid, self.queries],
+                          outputs=[out, pairs], device=self.dev)
         else:
             offsets, slots, weights = self._none_i, self._none_i, self._none_v
             # CUDA queries every point with the cell's radius: one cell's lanes then walk the same candidates.
             cell = self.cell if self.dev.is_cuda else 0.0
             counts = None
             if self.cache and self._first_pairs is not None:
-                counts = self._first_pairs.numpy()[self.scene_index.numpy()]  # scene order to grid order
+                counts = self._first_pairs.numpy()[self.query_points]  # scene order to query order
             elif self.cache and self.sequence and self.calls == 0:
-                counted = wp.empty(self.size, dtype=wp.int32, device=self.dev)
-                tiling.launch(kernels.scatter_count_kernel, self.size,
-                              inputs=[self.grid.id, self.points, self.radius, cell], outputs=[counted],
+                counted = wp.empty(len(self.query_points), dtype=wp.int32, device=self.dev)
+                tiling.launch(kernels.scatter_count_kernel, len(self.query_points),
+                              inputs=[self.grid.id, self.points, self.radius, cell, self.queries], outputs=[counted],
                               device=self.dev)
                 counts = counted.numpy()
             if counts is not None:
@@ -145,16 +154,16 @@ class ScatterPass:
                 if table is not None:
                     offsets, slots, weights = self.table = table
                 self._first_pairs = None
-            tiling.launch(kernels.scatter_kernel, self.size,
+            tiling.launch(kernels.scatter_kernel, len(self.query_points),
                           inputs=[self.grid.id, self.points, self.log_shape, self.self_weight, self.radius,
-                                  self.scene_index, e_grid, self.mm_per_unit, cell, offsets],
+                                  self.scene_index, e_grid, self.mm_per_unit, cell, offsets, self.queries],
                           outputs=[out, pairs, slots, weights], device=self.dev)
             if self.calls == 0 and self.cache and self.table is None:
                 self._first_pairs = wp.clone(pairs)  # the table's sizes: the caller owns ``pairs``
         self.calls += 1
 
     def _allocate_table(self, counts: np.ndarray):
-        """Offsets and empty slot and weight arrays for ``counts`` pairs per point (grid order), or None
+        """Offsets and empty slot and weight arrays for ``counts`` pairs per query (query order), or None
         when the table would take more than :func:`table_budget`."""
         offsets = np.concatenate([[0], np.cumsum(counts.astype(np.int64))])
         total = int(offsets[-1])
