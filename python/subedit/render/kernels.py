@@ -527,8 +527,10 @@ def irradiance_kernel(surface: Surface, looks: Looks, em: EmitterArrays, far: fl
         if cos <= 0.0 or falloff <= 0.0:
             continue
         # The one query inline when nothing can be cut out: through a function it is 1.5-2x slower on the CPU.
-        visible = not wp.mesh_query_ray(surface.mesh, origin, to_light, max_t).result
-        if looks.cutouts != 0:
+        visible = False
+        if looks.cutouts == 0:
+            visible = not wp.mesh_query_ray(surface.mesh, origin, to_light, max_t).result
+        else:  # one trace through the cut-outs, not the plain query as well
             visible = unblocked(surface, looks, origin, to_light, max_t)
         if visible:
             e = e + em.emission[k] * (cos * falloff * fresnel_ratio(cos, eta))
@@ -981,7 +983,12 @@ def camera_trace_kernel(surface: Surface, looks: Looks, far: float, cam: CameraV
     o, d = pixel_ray(cam, tid)
     per_t = depth_per_t(cam, d)
     t0 = cam.near / per_t
-    hit, t, face, bu, bv, ng = trace(surface, looks, o + t0 * d, d, cam.far / per_t - t0)
+    hit, t, face, bu, bv, ng = False, float(0.0), int(-1), float(0.0), float(0.0), wp.vec3(0.0)
+    if looks.cutouts == 0:  # trace's first case inline: through a function the query is 10 % slower on the CPU
+        q = wp.mesh_query_ray(surface.mesh, o + t0 * d, d, cam.far / per_t - t0)
+        hit, t, face, bu, bv, ng = bool(q.result), float(q.t), int(q.face), float(q.u), float(q.v), wp.vec3(q.normal)
+    else:
+        hit, t, face, bu, bv, ng = trace(surface, looks, o + t0 * d, d, cam.far / per_t - t0)
     f2 = NOT_TRACED
     if not hit:
         face = MISSED
