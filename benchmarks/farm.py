@@ -63,6 +63,8 @@ import time
 from contextlib import contextmanager
 from pathlib import Path
 
+import exits  # one line and exit code 2 for bad input, as the tools
+
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "docs" / "benchmarks"
 #: Dask's CLI, run by this interpreter (its ``bin`` folder need not be on PATH, e.g. with ``pip --target``).
@@ -82,7 +84,7 @@ def farm_render(shot: Path, out: Path, frames: str, resolution: str, device: str
                   "--device", device, *where, *extra, "--json")
     wall = time.perf_counter() - start
     if run.returncode != 0:
-        sys.exit(f"farm benchmark: subedit farm render failed ({run.returncode}):\n{run.stderr}")
+        raise exits.CommandFailed("subedit farm render", run.returncode, run.stderr)
     record = json.loads(run.stdout)
     record["wall"] = wall
     return record
@@ -106,7 +108,7 @@ def independent(shot: Path, out: Path, frames: int, resolution: str, processes: 
     busy, first = [], []
     for run, (stdout, stderr) in zip(runs, results, strict=True):
         if run.returncode != 0:
-            sys.exit(f"farm benchmark: subedit render failed ({run.returncode}):\n{stderr}")
+            raise exits.CommandFailed("subedit render", run.returncode, stderr)
         totals = [f["seconds"]["total"] for f in json.loads(stdout)["frames"]]
         busy.append(sum(totals))
         first.append(totals[0])
@@ -201,13 +203,13 @@ def demo_shot(folder: Path, frames: int, resolution: str) -> Path:
     mesh = run_subedit("mesh", bunny, "-o", folder / "bunny.usda", "--units", "m", "--scale", "0.25",
                    "--for-material", material, "--uv", "planar")
     if mesh.returncode != 0:
-        sys.exit(f"farm benchmark: subedit mesh failed:\n{mesh.stderr}")
+        raise exits.CommandFailed("subedit mesh", mesh.returncode, mesh.stderr)
     shot = folder / "shot.usda"
     built = subprocess.run([sys.executable, str(REPO / "examples" / "shot.py"), str(shot), "--model",
                             str(folder / "bunny.usda"), "--material", str(material), "--resolution", resolution,
                             "--frames", f"1:{frames}"], capture_output=True, text=True)
     if built.returncode != 0:
-        sys.exit(f"farm benchmark: examples/shot.py failed:\n{built.stderr}")
+        raise exits.CommandFailed("examples/shot.py", built.returncode, built.stderr)
     return shot
 
 
@@ -367,4 +369,4 @@ def _kill_later(out: Path, worker: subprocess.Popen, after: int):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(exits.run(main))

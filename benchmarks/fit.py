@@ -45,4 +45,6 @@ import sys
 from fitbench.cli import main
 
 if __name__ == "__main__":
-    sys.exit(main(description=__doc__.splitlines()[0]))
+    import exits
+
+    sys.exit(exits.run(main, description=__doc__.splitlines()[0]))

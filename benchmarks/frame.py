@@ -44,6 +44,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import exits  # noqa: E402  (one line and exit code 2 for bad input, as the tools)
 from farm import demo_shot, run_subedit  # noqa: E402  (the demo shot, built one way for every benchmark)
 
 REPO = Path(__file__).resolve().parents[1]
@@ -115,7 +116,7 @@ def render_command(shot: Path, out: Path, frames: int, resolution: str, device: 
                       resolution, "--device", device, "--json")
     wall = time.perf_counter() - start
     if run.returncode != 0:
-        sys.exit(f"frame benchmark: subedit render failed ({run.returncode}):\n{run.stderr}")
+        raise exits.CommandFailed("subedit render", run.returncode, run.stderr)
     record = json.loads(run.stdout)
     record["wall"] = wall
     return record
@@ -273,4 +274,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(exits.run(main))

@@ -36,6 +36,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import exits  # one line and exit code 2 for bad input, as the tools
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
@@ -160,7 +161,7 @@ def speed(args: argparse.Namespace) -> dict:
             after = resource.getrusage(resource.RUSAGE_CHILDREN)
             cpus.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
             if done.returncode != 0:
-                sys.exit(f"benchmark: subedit hallucinate failed: {done.stderr.strip()}")
+                raise exits.CommandFailed("subedit hallucinate", done.returncode, done.stderr)
         inner = json.loads(done.stdout)["seconds"]
         inner["start-up"] = walls[-1] - inner["total"]  # interpreter, imports, argument parsing (the last run's)
         record["command"] = {"wall_seconds": min(walls), "cpu_seconds": min(cpus), "stages_wall": inner}
@@ -253,4 +254,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(exits.run(main))

@@ -236,4 +236,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    import exits
+
+    sys.exit(exits.run(main))

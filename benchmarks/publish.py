@@ -62,4 +62,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import exits
+
+    sys.exit(exits.run(main))

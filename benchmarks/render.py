@@ -385,4 +385,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    import exits
+
+    sys.exit(exits.run(main))

@@ -29,6 +29,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import exits  # one line and exit code 2 for bad input, as the tools
+
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "build" / "bench" / "review"
 
@@ -40,7 +42,7 @@ def run_verb(*args: str) -> tuple[dict, float]:
     result = subprocess.run(command, capture_output=True, text=True)
     wall = time.perf_counter() - start
     if result.returncode != 0:
-        sys.exit(f"review benchmark: {' '.join(command[3:])} failed:\n{result.stderr}")
+        raise exits.CommandFailed(f"subedit {args[0]}", result.returncode, result.stderr)
     return json.loads(result.stdout), wall
 
 
@@ -123,4 +125,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(exits.run(main))

@@ -108,4 +108,6 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import exits
+
+    sys.exit(exits.run(main))

@@ -49,7 +49,6 @@ def failure(exc: BaseException, flags: dict[str, str]) -> tuple[int, str]:
     The library's errors and the environment's (files, memory, USD) are the user's to fix: exit 2,
     named by file where the exception knows it. Anything else is a bug: exit 3.
     """
-    from pxr import Tf
     from subedit.errors import SubEditError
 
     if isinstance(exc, SubEditError):
@@ -62,12 +61,19 @@ def failure(exc: BaseException, flags: dict[str, str]) -> tuple[int, str]:
         return EXIT_BAD_INPUT, f"not enough memory for this input ({one_line(exc) or 'MemoryError'})"
     if isinstance(exc, RecursionError):
         return EXIT_BAD_INPUT, "input nested too deeply to read"
-    if isinstance(exc, Tf.ErrorException):
+    if _is_usd_error(exc):
         return EXIT_BAD_INPUT, "USD: " + one_line(exc)
     if isinstance(exc, UnicodeError):
         return EXIT_BAD_INPUT, f"not UTF-8 text ({one_line(exc)})"
     return EXIT_INTERNAL, (f"internal error {type(exc).__name__}: {one_line(exc, 200)} "
                            "(rerun with --debug for the traceback, and please report it)")
+
+
+def _is_usd_error(exc: BaseException) -> bool:
+    """Whether ``exc`` is USD's error; a process that never imported USD cannot have raised one (the
+    benchmarks that run on GPU machines without usd-core share :func:`failure`)."""
+    tf = sys.modules.get("pxr.Tf")
+    return tf is not None and isinstance(exc, tf.ErrorException)
 
 
 def option_defaults(source: type | Callable) -> dict[str, object]:

@@ -1,0 +1,76 @@
+"""The benchmark scripts end as the tools do (benchmarks/exits.py): unusable input is one line on
+stderr naming the file and exit code 2, not a traceback."""
+
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+
+import pytest
+from subedit.errors import InputError
+
+from .conftest import REPO
+
+BENCHMARKS = REPO / "benchmarks"
+sys.path.insert(0, str(BENCHMARKS))
+
+import exits  # noqa: E402
+
+
+def _script(name: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(BENCHMARKS / name), *args], capture_output=True, text=True,
+                          timeout=300, cwd=REPO)
+
+
+def _last_statement_calls_run(path) -> bool:
+    """Whether the script's ``__main__`` block exits through ``exits.run``."""
+    tree = ast.parse(path.read_text())
+    guard = [node for node in tree.body if isinstance(node, ast.If) and "__main__" in ast.unparse(node.test)]
+    return bool(guard) and "exits.run(main" in ast.unparse(guard[-1])
+
+
+def test_every_benchmark_script_exits_through_run():
+    scripts = [p for p in sorted(BENCHMARKS.glob("*.py")) if p.name != "exits.py"]
+    assert scripts
+    assert [p.name for p in scripts if not _last_statement_calls_run(p)] == []
+
+
+@pytest.mark.parametrize("error, code", [(InputError("/x.usda: stage file not found"), 2),
+                                         (FileNotFoundError(2, "No such file or directory", "/x.exr"), 2),
+                                         (RuntimeError("a bug"), 3),
+                                         (exits.CommandFailed("subedit render", 2, "warning\nsubedit render: error: "
+                                                              "/x.usda: stage file not found\n"), 2)])
+def test_run_turns_each_exception_into_one_line_and_its_code(error, code, capsys, monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["benchmarks/frame.py"])
+
+    def main() -> int:
+        raise error
+
+    assert exits.run(main) == code
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("benchmarks/frame.py: error: ")
+    assert ("/x" in err) == (code == 2)
+
+
+def test_run_passes_the_exit_code_through_and_debug_lets_the_traceback_through(monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["benchmarks/frame.py", "--debug"])
+    assert exits.run(lambda: 0) == 0 and sys.argv == ["benchmarks/frame.py"]  # its parser never sees --debug
+    monkeypatch.setattr(sys, "argv", ["benchmarks/frame.py", "--debug"])
+    with pytest.raises(RuntimeError):
+        exits.run(lambda: (_ for _ in ()).throw(RuntimeError("a bug")))
+
+
+def test_a_missing_capture_is_one_line_and_exit_code_2(tmp_path):
+    run = _script("ingest.py", "--capture", str(tmp_path / "missing"))
+    assert run.returncode == 2
+    assert run.stderr.splitlines() == [f"benchmarks/ingest.py: error: {tmp_path / 'missing'}: capture folder not found"]
+
+
+def test_a_failed_subedit_command_reports_its_own_line_and_code(tmp_path):
+    run = _script("frame.py", "--device", "cpu", "--shot", str(tmp_path / "missing.usda"), "--frames", "1",
+                  "--out", str(tmp_path / "out"))
+    assert run.returncode == 2
+    assert run.stderr.strip().splitlines() == [
+        f"benchmarks/frame.py: error: subedit render failed (exit code 2): subedit render: error: "
+        f"{tmp_path / 'missing.usda'}: stage file not found"]
