@@ -13,17 +13,18 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the checkout's tools/, installed or not
 
-from tools.cli import EXIT_INTERRUPTED, EXIT_OK, failure  # noqa: E402
+from tools.cli import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, failure, one_line  # noqa: E402
 
 
 class CommandFailed(Exception):
     """A command the benchmark runs failed: ``what`` it was, its exit code, and its stderr (the last line,
-    the tools' one-line error, is what the script reports)."""
+    the tools' one-line error, is what the script reports; the exit code is the script's, or 1 for a
+    command killed by a signal)."""
 
     def __init__(self, what: str, returncode: int, stderr: str) -> None:
         lines = [line for line in (stderr or "").splitlines() if line.strip()]
-        super().__init__(f"{what} failed (exit code {returncode}): {lines[-1] if lines else 'no message'}")
-        self.returncode = returncode
+        super().__init__(one_line(f"{what} failed (exit code {returncode}): {lines[-1] if lines else 'no message'}"))
+        self.returncode = returncode if returncode > 0 else EXIT_FAILED  # killed by a signal: negative
 
 
 def run(main: Callable[..., int | None], *args, **kwargs) -> int:

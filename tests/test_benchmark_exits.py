@@ -40,7 +40,8 @@ def test_every_benchmark_script_exits_through_run():
                                          (FileNotFoundError(2, "No such file or directory", "/x.exr"), 2),
                                          (RuntimeError("a bug"), 3),
                                          (exits.CommandFailed("subedit render", 2, "warning\nsubedit render: error: "
-                                                              "/x.usda: stage file not found\n"), 2)])
+                                                              "/x.usda: stage file not found\n"), 2),
+                                         (exits.CommandFailed("subedit render", -9, ""), 1)])
 def test_run_turns_each_exception_into_one_line_and_its_code(error, code, capsys, monkeypatch):
     monkeypatch.setattr(sys, "argv", ["benchmarks/frame.py"])
 
@@ -50,7 +51,7 @@ def test_run_turns_each_exception_into_one_line_and_its_code(error, code, capsys
     assert exits.run(main) == code
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("benchmarks/frame.py: error: ")
-    assert ("/x" in err) == (code == 2)
+    assert ("/x" in err) == (code == 2)  # the file is named where the input was at fault
 
 
 def test_run_passes_the_exit_code_through_and_debug_lets_the_traceback_through(monkeypatch):
