@@ -825,14 +825,19 @@ def test_manifest_files_in_subfolders_and_links(tmp_path):
     assert str(info.value).startswith(str(folder / "img1.exr"))
 
 
-@pytest.mark.parametrize("threads", [1, 3])
+@pytest.mark.parametrize("threads, runs", [(1, 8), (3, 8), (3, 1)])
 @pytest.mark.parametrize("damage, message", [(corrupt, "cannot read image"), (Path.unlink, "not found")])
-def test_direct_store_names_a_damaged_or_missing_image_in_order(tmp_path, threads, damage, message):
+def test_direct_store_names_a_damaged_or_missing_image_in_order(tmp_path, monkeypatch, threads, runs, damage,
+                                                                message):
     # Every pixel a beam once (the decoding threads store the rows); image 5 fails after the
-    # manifest was read, so the error comes from the decoding thread, for that image, in order.
+    # manifest was read, so the error comes from the decoding thread, for that image, in order: also
+    # when it lies inside a run of images one task decodes (one run a thread: images 0-6 the first).
+    ingest_module = sys.modules["subedit.capture.ingest"]
+    monkeypatch.setattr(ingest_module, "TASKS_PER_THREAD", runs)
     capture.generate_capture(wax(12, 10), tmp_path / "cap")
     manifest = capture.read_manifest(tmp_path / "cap")
     assert len(manifest.images) > 6 and len(manifest.all_beams()) == 12 * 10
+    assert runs == 8 or ingest_module.run_length(len(manifest.images), threads) > 6
     bad = tmp_path / "cap" / manifest.images[5].file
     damage(bad)
     calls = []
@@ -880,12 +885,13 @@ def test_the_decoding_pool_uses_a_few_threads_by_default_and_any_count_asked_for
     for cores, asked, used in ((16, None, ingest_module.DECODING_THREADS), (2, None, 2), (1, None, 1), (16, 6, 6)):
         monkeypatch.setattr(os, "sched_getaffinity", lambda pid, cores=cores: set(range(cores)), raising=False)
         assert ingest_module.decoding_threads(asked) == used
-        # The first `used` images wait until `used` threads hold one each (FIFO: each blocked thread holds
-        # one), so a smaller pool times out; the names show no more threads than that ran.
+        # The first images of the first `used` runs wait until `used` threads hold one each (FIFO: each blocked
+        # thread holds one), so a smaller pool times out; the names show no more threads than that ran.
         start = threading.Barrier(used)
+        firsts = set(range(0, len(manifest.images), ingest_module.run_length(len(manifest.images), used))[:used])
 
-        def thread_name(j: int, image, start=start, used=used) -> str:
-            if j < used:
+        def thread_name(j: int, image, start=start, firsts=firsts) -> str:
+            if j in firsts:
                 start.wait(timeout=30)
             return threading.current_thread().name
 
@@ -916,3 +922,21 @@ def test_ingest_reads_views_of_the_decoded_pixels_bit_for_bit(tmp_path):
         assert np.array_equal(tensor.rd.view(np.uint32), reference.rd.view(np.uint32))
         assert np.array_equal(tensor.valid, reference.valid) and np.array_equal(tensor.zero, reference.zero)
         assert tensor.invalid_counts == reference.invalid_counts
+
+
+def test_the_direct_store_in_runs_of_images_equals_one_thread_bit_for_bit(tmp_path, monkeypatch):
+    # Every image queued at once goes in runs of consecutive images, one task a run (map_images(ahead=None)):
+    # the tensor and tallies are one thread's whatever the runs' length, and the progress comes in order.
+    ingest_module = sys.modules["subedit.capture.ingest"]
+    capture.generate_capture(wax(12, 10), tmp_path / "cap", noise=capture.NoiseModel(photons=40), seed=4)
+    total = len(capture.read_manifest(tmp_path / "cap").images)
+    reference = capture.ingest(tmp_path / "cap", threads=1)
+    for runs in (1, 2, 8):
+        monkeypatch.setattr(ingest_module, "TASKS_PER_THREAD", runs)
+        calls = []
+        tensor = capture.ingest(tmp_path / "cap", threads=3,
+                                progress=lambda done, total, calls=calls: calls.append(done))
+        assert ingest_module.run_length(total, 3) == -(-total // (3 * runs))
+        assert np.array_equal(tensor.rd.view(np.uint32), reference.rd.view(np.uint32))
+        assert np.array_equal(tensor.valid, reference.valid) and np.array_equal(tensor.zero, reference.zero)
+        assert tensor.invalid_counts == reference.invalid_counts and calls == list(range(1, total + 1))

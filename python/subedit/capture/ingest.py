@@ -47,8 +47,14 @@ READ_AHEAD = 2
 #: Most decoding threads by default. Each image holds the GIL for part of its read and store (its open,
 #: the binding's calls, a dozen numpy calls on small arrays), so past a few threads they queue for it: on
 #: a 16-core H100 machine ingest of a 110² capture took 1.06 / 0.93 / 1.42 s on 1 / 4 / 16 threads and
-#: only reading its images 0.91 / 0.46 / 0.63 s (docs/benchmarks.md, fourth round).
+#: only reading its images 0.91 / 0.46 / 0.63 s (docs/benchmarks.md, "The whole fit on this CPU, re-measured").
 DECODING_THREADS = 4
+#: Tasks per decoding thread when every image is queued at once (``map_images(ahead=None)``): each task
+#: decodes and stores a run of consecutive images, so the caller takes one list of results a task instead
+#: of one future an image. A future's hand-off between threads cost 40-90 us an image on a 2-core CPU
+#: (the store of a 110² capture alone: 0.15 s in a loop, 0.22-0.30 s through a pool of one thread), and
+#: the caller's wake-ups queue for the GIL with the decoding threads (docs/benchmarks.md, ingest).
+TASKS_PER_THREAD = 8
 # Per-sample reason codes; a higher code wins when an entry is invalid in every repeat, so the
 # reason an entry is counted under does not depend on the order of the images.
 VALID, NON_POSITIVE, SATURATED, NON_FINITE = 0, 1, 2, 3
@@ -399,10 +405,11 @@ def map_images(manifest: CaptureManifest, work: Callable[[int, np.ndarray], T], 
     See :func:`read_images`. Image ``j`` comes from :func:`~subedit.capture.format.read_capture_channels`
     (a view of its decoded pixels where it can be); ``work`` runs in the thread that decoded it, at
     most ``ahead x threads`` images ahead of the caller, which bounds the results held.
-    ``ahead=None`` submits every image at once, for work whose results are small (the direct
+    ``ahead=None`` queues every image at once, for work whose results are small (the direct
     store's tallies): no thread then waits for the caller to take the oldest result before it may
-    start the next image. A failure is raised for its image, in manifest order, and the images not
-    yet started are dropped.
+    start the next image, and the images go in runs of consecutive ones, :data:`TASKS_PER_THREAD`
+    runs a thread (:func:`_map_runs`). A failure is raised for its image, in manifest order, after
+    the results of the images before it, and the images not yet started are dropped.
     """
     folder, width, height = capture_folder(manifest), manifest.width, manifest.height
     paths = [folder / image.file for image in manifest.images]
@@ -414,10 +421,13 @@ def map_images(manifest: CaptureManifest, work: Callable[[int, np.ndarray], T], 
     if threads == 1:
         yield from (load(j) for j in range(len(paths)))
         return
-    in_flight = len(paths) if ahead is None else threads * max(1, int(ahead))
+    in_flight = threads * max(1, int(ahead or 1))
     # The pool decodes images side by side, each on its own thread (one_thread_per_image).
     with textures.one_thread_per_image(), \
             ThreadPoolExecutor(max_workers=threads, thread_name_prefix="subedit-ingest") as pool:
+        if ahead is None:
+            yield from _map_runs(pool, load, len(paths), threads)
+            return
         pending: deque = deque()
         upcoming = iter(range(len(paths)))
         try:
@@ -434,6 +444,37 @@ def map_images(manifest: CaptureManifest, work: Callable[[int, np.ndarray], T], 
         finally:
             for future in pending:
                 future.cancel()
+
+
+def run_length(count: int, threads: int) -> int:
+    """Images per run of :func:`_map_runs`: :data:`TASKS_PER_THREAD` runs a thread, at least one image."""
+    return max(1, math.ceil(count / (max(1, threads) * TASKS_PER_THREAD)))
+
+
+def _map_runs(pool: ThreadPoolExecutor, load: Callable[[int], T], count: int, threads: int) -> Iterator[T]:
+    """``load(j)`` for ``j`` in ``range(count)``, in runs of consecutive ``j`` queued at once on ``pool``;
+    results in order. A run stops at its first failure, which is raised after the results before it."""
+    size = run_length(count, threads)
+
+    def run(first: int) -> tuple[list[T], BaseException | None]:
+        done = []
+        for j in range(first, min(first + size, count)):
+            try:
+                done.append(load(j))
+            except BaseException as exc:  # raised by the caller, in order, after the images before it
+                return done, exc
+        return done, None
+
+    runs = [pool.submit(run, first) for first in range(0, count, size)]
+    try:
+        for future in runs:
+            done, failed = future.result()
+            yield from done
+            if failed is not None:
+                raise failed
+    finally:
+        for future in runs:
+            future.cancel()  # not yet started: dropped
 
 
 def _batches(manifest: CaptureManifest, offsets: np.ndarray, max_beams: int, windows: np.ndarray,
