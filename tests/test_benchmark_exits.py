@@ -13,9 +13,20 @@ from subedit.errors import InputError
 from .conftest import REPO
 
 BENCHMARKS = REPO / "benchmarks"
-sys.path.insert(0, str(BENCHMARKS))
 
-import exits  # noqa: E402
+
+def _load_exits():
+    """``benchmarks/exits.py`` as a module, with ``sys.path`` as it was (its script names shadow nothing)."""
+    saved = list(sys.path)
+    sys.path.insert(0, str(BENCHMARKS))
+    try:
+        import exits
+    finally:
+        sys.path[:] = saved
+    return exits
+
+
+exits = _load_exits()
 
 
 def _script(name: str, *args: str) -> subprocess.CompletedProcess:
