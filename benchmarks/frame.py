@@ -10,9 +10,10 @@ Figures:
 
 * ``frames``: ``subedit render SHOT --frames 1:N --json`` run as a user runs it (a fresh process,
   EXR written per frame), after a warm-up run that fills Warp's kernel cache: per frame the seconds of
-  every stage (``scene``, ``materials``, ``setup``, ``irradiance``, ``scatter``, ``camera``, and
-  ``write``, the wait for a writer thread, which add up to the frame's ``total``), ``written`` (the
-  write itself, behind the next frame's render); the whole command's wall time.
+  every stage (``scene``, ``materials``, ``setup``, ``irradiance``, ``scatter``, ``camera``,
+  ``readback``, the image's copy to the host, and ``write``, the wait for a writer thread, which add up
+  to the frame's ``total``), ``written`` (the write itself, behind the next frame's render); the whole
+  command's wall time.
 * ``writers`` (``--writers 1 2 4``): the last frame's image written 12 times through
   :class:`subedit.io.frame_writer.FrameWriter` with each count of writer threads: seconds a frame (what
   the render loop waits for when the writes are the slower part) and each write's own.
@@ -49,7 +50,7 @@ from farm import demo_shot, run_subedit  # noqa: E402  (the demo shot, built one
 
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "docs" / "benchmarks"
-STAGES = ("scene", "materials", "setup", "irradiance", "scatter", "camera")
+STAGES = ("scene", "materials", "setup", "irradiance", "scatter", "camera", "readback")
 #: The close-up's lens, relative to the shot camera's: it sees about a tenth of the bunny's points (front and back).
 CLOSE_UP_ZOOM = 8.0
 

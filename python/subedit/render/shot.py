@@ -61,7 +61,7 @@ DEFAULT_WIDTH = 960
 #: set-up (BVH, hash grid, profile constants, emitters, camera culling, tessellation checks), then
 #: the three kernels' passes (the camera's with the image's copy to the host). Contiguous: their
 #: sum is the frame (``total``).
-PASSES = ("scene", "materials", "setup", "irradiance", "scatter", "camera")
+PASSES = ("scene", "materials", "setup", "irradiance", "scatter", "camera", "readback")
 
 #: Kinds of shading points counted in ``Frame.points_by_kind``: SubEdit materials, UsdPreviewSurface
 #: surfaces, meshes without a material shown in their ``displayColor``, and mid grey (no colour, or
@@ -388,9 +388,11 @@ def render_scene(sc: scene.Scene, options: RenderOptions | None = None, cache: M
     b, pairs = ds.scatter(e)
     t = lap("scatter", t)
     rgb, alpha = ds.camera(b, camera, width, height, targets, env, options.background)
+    t = lap("camera", t)
+    # The image and the pair counts on the host: a copy from a GPU, views of the arrays on the CPU.
     image = Image.from_device(rgb, alpha, width, height)
     pair_count = int(pairs.numpy().astype(np.int64).sum())
-    lap("camera", t)
+    lap("readback", t)
     if sum(1 for lt in sc.lights if lt.kind == "dome") > 1:
         warnings.append("more than one dome light: all light the scene, only the first is seen in the background "
                         "and in reflections")
