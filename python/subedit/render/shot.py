@@ -59,7 +59,7 @@ DEFAULT_WIDTH = 960
 #: Passes of a frame, in order, as reported to the progress callback and timed in ``Frame.seconds``:
 #: the scene at the frame's time, the shading points and materials (edit stacks baked), the device
 #: set-up (BVH, hash grid, profile constants, emitters, camera culling, tessellation checks), then
-#: the three kernels' passes (the camera's with the image's copy to the host). Contiguous: their
+#: the three kernels' passes, and the image's copy to the host (``readback``). Contiguous: their
 #: sum is the frame (``total``).
 PASSES = ("scene", "materials", "setup", "irradiance", "scatter", "camera", "readback")
 
