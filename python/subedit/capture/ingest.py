@@ -421,13 +421,13 @@ def map_images(manifest: CaptureManifest, work: Callable[[int, np.ndarray], T], 
     if threads == 1:
         yield from (load(j) for j in range(len(paths)))
         return
-    in_flight = threads * max(1, int(ahead or 1))
     # The pool decodes images side by side, each on its own thread (one_thread_per_image).
     with textures.one_thread_per_image(), \
             ThreadPoolExecutor(max_workers=threads, thread_name_prefix="subedit-ingest") as pool:
         if ahead is None:
             yield from _map_runs(pool, load, len(paths), threads)
             return
+        in_flight = threads * max(1, int(ahead))
         pending: deque = deque()
         upcoming = iter(range(len(paths)))
         try:
