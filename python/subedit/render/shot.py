@@ -48,6 +48,7 @@ from . import lights
 from .passes import DeviceScene, Image
 from .points import ShadingPoints, shading_points
 from .quadrature import tessellation_warnings
+from .readback import HostImages
 
 #: Memory one image pixel costs through the camera pass and the write: RGB and alpha float32 on the
 #: device, their host copy, and the file's float (or display) conversion: 4 x 16 bytes; and the
@@ -284,7 +285,8 @@ class DeviceSceneCache:
     """The last frame's shading points and :class:`DeviceScene`, used again while the next frame has
     the same meshes, materials and options: static geometry uploads its BVH, hash grid, profiles and
     textures once per shot, and only the lights and the camera change from frame to frame
-    (docs/design.md section 5.8). Also keeps each light's emitters (:class:`LightCache`). ``sequence``:
+    (docs/design.md section 5.8). Also keeps each light's emitters (:class:`LightCache`) and the host arrays
+    a GPU's images are copied into (:class:`~subedit.render.readback.HostImages`). ``sequence``:
     more frames follow (a multi-frame render, a farm job), so a new scene stores its pair table in its
     first frame (render.scatter) — unless the scene before it served a single frame: geometry that
     changes every frame (a deforming mesh) would never read its table, and a scene that turns out to
@@ -299,6 +301,7 @@ class DeviceSceneCache:
         self._meshes: list | None = None  # held, so their ids stay theirs while compared
         self._points: ShadingPoints | None = None
         self.lights = LightCache()
+        self.host_images = HostImages()
 
     def points(self, sc: scene.Scene) -> ShadingPoints:
         """The shading points of ``sc``: the last frame's when its meshes are the same objects (static
@@ -389,8 +392,8 @@ def render_scene(sc: scene.Scene, options: RenderOptions | None = None, cache: M
     t = lap("scatter", t)
     rgb, alpha = ds.camera(b, camera, width, height, targets, env, options.background)
     t = lap("camera", t)
-    # The image and the pair counts on the host: a copy from a GPU, views of the arrays on the CPU.
-    image = Image.from_device(rgb, alpha, width, height)
+    # The image and the pair counts on the host: a copy from a GPU into kept arrays, views of the arrays on the CPU.
+    image = scenes.host_images.image(rgb, alpha, width, height)
     pair_count = int(pairs.numpy().astype(np.int64).sum())
     lap("readback", t)
     if sum(1 for lt in sc.lights if lt.kind == "dome") > 1:
