@@ -5,6 +5,8 @@ table against the direct sum, and tiled launches against one launch, on the ``cp
 from __future__ import annotations
 
 import math
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -201,6 +203,28 @@ def test_map_blocks_covers_every_item_once_and_raises_a_blocks_error(workers):
 
     with pytest.raises(ValueError, match="block 2"):
         tiling.map_blocks(failing, 1000, 64, workers=workers)
+
+
+def test_map_blocks_runs_at_most_host_threads_blocks_at_once(monkeypatch):
+    """By default map_blocks keeps HOST_THREADS of the pool's threads busy, not all of them: its numpy calls
+    take the GIL back between them, so more threads wait on each other (kernels.tiling notes)."""
+    monkeypatch.setenv("SUBEDIT_CPU_THREADS", "8")
+    monkeypatch.setattr(tiling, "HOST_THREADS", 2)
+    assert tiling.host_workers() == 2
+    lock, running, most = threading.Lock(), [0], [0]
+
+    def work(items: slice) -> None:
+        with lock:
+            running[0] += 1
+            most[0] = max(most[0], running[0])
+        time.sleep(0.01)  # long enough for every free thread to have taken a block
+        with lock:
+            running[0] -= 1
+
+    tiling.map_blocks(work, 16, 1)
+    assert most[0] == 2
+    monkeypatch.setenv("SUBEDIT_CPU_THREADS", "1")
+    assert tiling.host_workers() == 1
 
 
 def test_tiled_passes_are_bitwise_one_launch(plane, small_material, monkeypatch):

@@ -10,7 +10,8 @@ does not depend on the number of threads or on which thread ran which tile. On C
 launches too small to pay for the threads, it is one ordinary launch with ``first = 0``.
 
 :func:`map_blocks` runs host array work (numpy, which releases the GIL in its loops) over blocks
-of items on the same pool, with the same guarantee when each block writes only its own items.
+of items on the same pool, with the same guarantee when each block writes only its own items, on at
+most :data:`HOST_THREADS` of its threads at once (:func:`host_workers`).
 """
 
 from __future__ import annotations
@@ -30,6 +31,13 @@ TILES_PER_CORE = 4
 #: Launches below this many items run as one (a tile's launch overhead would outweigh the work).
 MIN_TILED = 4096
 
+#: Threads that run :func:`map_blocks`' host array work at once. Its numpy calls are short (a block of a
+#: few thousand profiles' float64 arrays), so each thread takes the GIL back between them, and beyond a
+#: few threads they mostly wait for it: the fit's stored material took 0.30 s on one thread of this
+#: 2-core CPU, 0.21 s on two and 0.55 s on sixteen; 0.42 s on all sixteen cores of an H200's host
+#: (docs/benchmarks.md, "Host work on a few threads").
+HOST_THREADS = 4
+
 _pool: tuple[int, ThreadPoolExecutor] | None = None  # (threads, pool), made on the first tiled launch
 _pool_lock = threading.Lock()
 
@@ -47,6 +55,11 @@ def cpu_workers() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not Linux
         return max(1, os.cpu_count() or 1)
+
+
+def host_workers() -> int:
+    """The threads :func:`map_blocks` uses by default: :func:`cpu_workers`, at most :data:`HOST_THREADS`."""
+    return min(cpu_workers(), HOST_THREADS)
 
 
 def _executor(workers: int) -> ThreadPoolExecutor:
@@ -95,16 +108,34 @@ def launch(kernel, dim: int, inputs: list, outputs: list, device=None, workers: 
 
 
 def map_blocks(work: Callable[[slice], None], count: int, block: int, workers: int | None = None) -> None:
-    """``work(items)`` for each slice of ``block`` consecutive items of ``count``, run concurrently on the
-    same pool as :func:`launch` (host array work: numpy releases the GIL in its loops). Each call must write
-    only its own items' outputs and launch no tiled kernel (the pool's threads would wait on themselves);
-    the result then does not depend on the threads. One thread, or one block, runs on the caller's."""
+    """``work(items)`` for each slice of ``block`` consecutive items of ``count``, run concurrently by
+    ``workers`` threads (default :func:`host_workers`) of the same pool as :func:`launch` (host array
+    work: numpy releases the GIL in its loops). Each call must write only its own items' outputs and
+    launch no tiled kernel (the pool's threads would wait on themselves); the result then does not
+    depend on the threads. One thread, or one block, runs on the caller's. A block's error is raised
+    here; the blocks not yet started are then skipped."""
     blocks = [slice(start, min(start + block, count)) for start in range(0, count, block)]
-    workers = cpu_workers() if workers is None else workers
-    if workers <= 1 or len(blocks) <= 1:
+    workers = min(host_workers() if workers is None else workers, len(blocks))
+    if workers <= 1:
         for items in blocks:
             work(items)
         return
-    futures = [_executor(workers).submit(work, items) for items in blocks]
+    pending, lock, failed = iter(blocks), threading.Lock(), threading.Event()
+
+    def drain() -> None:  # one thread's share: the next block not yet taken, until none is left
+        while not failed.is_set():
+            with lock:
+                items = next(pending, None)
+            if items is None:
+                return
+            try:
+                work(items)
+            except BaseException:
+                failed.set()
+                raise
+
+    # The pool keeps launch()'s size (a new size would make a new pool); only ``workers`` of it run here.
+    pool = _executor(max(workers, cpu_workers()))
+    futures = [pool.submit(drain) for _ in range(workers)]
     for f in futures:
         f.result()  # re-raise a block's error here
