@@ -11,8 +11,8 @@ What a reader sees is what :func:`~subedit.io.images.write_frames` gives: each f
 appear as one set, whole, or not at all. :meth:`FrameWriter.done` and :meth:`FrameWriter.close`
 report finished writes in the order the frames were handed over, a failed one (a full disk) with
 its exception and nothing published. Once a write has failed no further frame is handed to a
-writer (``subedit render`` stops with the error; a later frame already being written, with two
-writers, finishes and publishes its set or nothing), unless the writer keeps going (a farm chunk,
+writer (``subedit render`` stops with the error; later frames already being written, with several
+writers, each finish and publish their set or nothing), unless the writer keeps going (a farm chunk,
 which reports each frame's outcome).
 Each frame in flight holds its image and the writer's converted copy, so :meth:`FrameWriter.submit`
 bounds the frames in flight by the memory available as well as by the threads.
@@ -33,10 +33,12 @@ import numpy as np
 from . import colour, images, limits
 
 #: Writer threads: frames whose files are being written while the next one renders. OpenEXR
-#: compresses each file on its own pool of threads too; a second writer keeps a frame's serial
-#: parts (the open, the header, the checks and renames) from holding up the one after it: 19.2 against
-#: 23.3 ms a frame at 480x360 on a 2-core CPU (docs/benchmarks.md, fifth round of the frame figures).
-WRITE_THREADS = 2
+#: compresses each file on its own pool of threads too; more writers keep a frame's serial parts (the
+#: open, the header, the checks and renames) from holding up the ones after it. Seconds a frame of
+#: twelve writes of the demo frame through 1, 2 and 4 writers: 30.9, 21.4 and 18.4 ms at 1920x1080 on
+#: an H200's 16-core host; 15.3-15.6, 12.1-13.3 and 10.5 ms at 480x360 on a 2-core CPU, where 1920x1080
+#: gave 137, 124 and 119 ms (docs/benchmarks.md, seventh round of the frame figures).
+WRITE_THREADS = 4
 
 #: Host memory one frame in flight costs per pixel: its RGB float32 image and the writer's
 #: converted copy (OpenImageIO's, or the display image), 2 x 12 bytes.

@@ -23,14 +23,13 @@ import weakref
 
 import numpy as np
 
-from ..io import limits
+from ..io import frame_writer, limits
 from ..kernels.device import wp
 from .passes import Image
 
-#: Returned arrays of one shape kept for later frames: the frames in flight (the one rendering, the
-#: one its caller still holds, and one per writer thread: :data:`subedit.io.frame_writer.WRITE_THREADS`),
-#: plus one.
-KEEP = 5
+#: Returned arrays of one shape kept for later frames: as many as frames are in flight (the one
+#: rendering, the one its caller still holds, and one per writer thread).
+KEEP = frame_writer.WRITE_THREADS + 2
 
 
 class _Loan:
