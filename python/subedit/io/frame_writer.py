@@ -37,7 +37,8 @@ from . import colour, images, limits
 #: open, the header, the checks and renames) from holding up the ones after it. Seconds a frame of
 #: twelve writes of the demo frame through 1, 2 and 4 writers: 30.9, 21.4 and 18.4 ms at 1920x1080 on
 #: an H200's 16-core host; 15.3-15.6, 12.1-13.3 and 10.5 ms at 480x360 on a 2-core CPU, where 1920x1080
-#: gave 137, 124 and 119 ms (docs/benchmarks.md, seventh round of the frame figures).
+#: gave 137, 124 and 119 ms (docs/benchmarks.md, "Seventh round: the image read back
+#: into kept arrays").
 WRITE_THREADS = 4
 
 #: Host memory one frame in flight costs per pixel: its RGB float32 image and the writer's

@@ -3,7 +3,8 @@
 A GPU's image reaches the host by a copy. Into a fresh host array, as ``wp.array.numpy()`` makes
 one, the copy waits for the new pages and goes through the driver's staging buffer: 17-26 ms for a
 1920x1080 frame's colour and alpha on an H200's host, more than the frame's passes together. Into a
-kept page-locked (pinned) array the same copy takes 0.6-0.7 ms (docs/benchmarks.md, "Frames").
+kept page-locked (pinned) array the same copy takes 0.6-0.7 ms (docs/benchmarks.md, "Seventh round:
+the image read back into kept arrays").
 
 :class:`HostImages` keeps such arrays and lends one to each frame. A frame's image is a numpy view
 whose base is the loan (:class:`_Loan`); every view made of it, by the caller, the frame writer or
