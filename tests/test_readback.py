@@ -2,8 +2,8 @@
 
 A kept array may go to a later frame only when nothing can still read the frame it held: these
 tests hold views the way a caller and a frame writer do and check that no array is lent twice. A
-GPU's copy into the kept arrays is the one part they cannot run here; the benchmark's frames
-compare it with a fresh copy (benchmarks/frame.py).
+GPU's copy into the kept arrays is the one part they cannot run here: the last test compares it with
+a fresh copy where CUDA is available (CI has no GPU; the GPU runs call it).
 """
 
 from __future__ import annotations

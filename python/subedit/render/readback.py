@@ -70,7 +70,8 @@ class HostImages:
         if array is None:
             limits.check_allocation(like.capacity, f"the {like.shape[0]:,} pixels' image on the host")
             array = wp.empty(like.shape, dtype=like.dtype, device="cpu", pinned=like.device.is_cuda)
-            self.allocated += 1
+            with self._lock:
+                self.allocated += 1
         loan = _Loan()
         loan.array = array
         loan.__array_interface__ = dict(array.numpy().__array_interface__)
