@@ -8,12 +8,17 @@ generation time, the time only to decode the images (one thread, and a pool of i
 decoding threads: the floor of issue 16's goal, ingest at most 1.5 x that), ingest wall time, the process
 CPU of a pooled read and of ingest (fairer than walls where other work shares the cores),
 tracemalloc peak, ru_maxrss growth and their ratios to the tensor's bytes; ``--threads 1 2 4 ...``
-adds the pooled read and ingest at each decoding thread count; ``--breakdown`` times what ingest does
-beyond reading, each part alone: first touching a fresh tensor's memory, and the direct store over the
-images held in memory, on one thread and on ingest's decoding threads; ``--json`` writes them.
+adds the pooled read and ingest at each decoding thread count; ``--processes 4 8 ...`` the read alone
+in that many forked processes (Linux), each decoding a contiguous share of the images: opening an image
+holds the GIL, so threads stop gaining after a few and processes show what the read could be without it
+(docs/benchmarks.md, "Host work on a few threads, and where ingest stands on 16 cores"). They fork from
+a child process that has started no thread of its own (forking a process whose pools are running is not
+safe). ``--breakdown`` times what ingest does beyond reading, each part alone: first touching a fresh
+tensor's memory, and the direct store over the images held in memory, on one thread and on ingest's
+decoding threads; ``--json`` writes them.
 
 Usage: python benchmarks/ingest.py [--size N] [--keep DIR] [--photons P] [--capture DIR] [--threads N ...]
-       [--breakdown] [--json FILE]
+       [--processes N ...] [--breakdown] [--json FILE]
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import multiprocessing
 import os
 import resource
 import subprocess
@@ -131,6 +137,34 @@ def thread_sweep(folder: Path, counts: list[int], repeats: int = 2) -> list[dict
     return rows
 
 
+def _read_share(share: tuple[list[str], int, int]) -> int:
+    """Decode one worker process's images; their count (the pixels stay in the worker)."""
+    paths, width, height = share
+    with textures.one_thread_per_image():
+        for path in paths:
+            capture.read_capture_image(Path(path), width, height)
+    return len(paths)
+
+
+def process_read(folder: Path, counts: list[int], repeats: int = 2) -> list[dict]:
+    """Best-of-``repeats`` seconds to decode every image in each count of forked processes (module notes)."""
+    manifest = capture.read_manifest(folder)
+    paths = [str(folder / image.file) for image in manifest.images]
+    rows = []
+    for workers in counts:
+        size = -(-len(paths) // workers)
+        shares = [(paths[i:i + size], manifest.width, manifest.height) for i in range(0, len(paths), size)]
+        best = float("inf")
+        for _ in range(repeats):
+            start = time.perf_counter()
+            with multiprocessing.get_context("fork").Pool(workers) as pool:
+                if sum(pool.map(_read_share, shares)) != len(paths):
+                    raise RuntimeError("a worker process did not read its share")
+            best = min(best, time.perf_counter() - start)
+        rows.append({"processes": workers, "read_s": best})
+    return rows
+
+
 def breakdown(folder: Path) -> dict:
     """Seconds of ingest's work beyond reading, each part alone: first touching a fresh tensor (its float32 Rd,
     uint8 counts and bool zeros, one byte a page), and the direct store (``_ImageStore``, every pixel a beam once)
@@ -206,13 +240,21 @@ def main() -> int:
     parser.add_argument("--json", type=Path, default=None, help="also write the figures to this JSON file")
     parser.add_argument("--threads", type=int, nargs="+", default=None,
                         help="also time the read and ingest with each of these decoding thread counts")
+    parser.add_argument("--processes", type=int, nargs="+", default=None,
+                        help="also time only reading the images in each of these counts of forked processes (Linux)")
     parser.add_argument("--breakdown", action="store_true",
                         help="also time ingest's parts beyond reading alone: a fresh tensor's first touch, the store")
     parser.add_argument("--measure", type=Path, default=None, help=argparse.SUPPRESS)  # the child's entry
+    parser.add_argument("--process-read", type=Path, default=None, help=argparse.SUPPRESS)  # the same
     args = parser.parse_args()
     if args.measure is not None:
         print(json.dumps(measure(args.measure)))
         return 0
+    if args.process_read is not None:
+        print(json.dumps(process_read(args.process_read, args.processes or [1])))
+        return 0
+    if args.processes and "fork" not in multiprocessing.get_all_start_methods():
+        parser.error("--processes needs the fork start method (Linux)")
     with tempfile.TemporaryDirectory(prefix="subedit-ingest-") as tmp:
         if args.capture is not None:
             manifest = capture.read_manifest(args.capture)
@@ -228,6 +270,12 @@ def main() -> int:
         report(args.size, args.pitch, args.radius, built, figures)
         if args.threads:
             figures["threads"] = thread_sweep(folder, args.threads)
+        if args.processes:
+            child = subprocess.run([sys.executable, __file__, "--process-read", str(folder), "--processes",
+                                    *(str(n) for n in args.processes)], capture_output=True, text=True, check=True)
+            figures["processes"] = json.loads(child.stdout.splitlines()[-1])
+            for row in figures["processes"]:
+                print(f"processes {row['processes']:3d}   read {row['read_s']:.3f} s", flush=True)
         if args.breakdown:
             figures["breakdown"] = breakdown(folder)
         if args.json is not None:
