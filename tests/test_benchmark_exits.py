@@ -4,6 +4,7 @@ stderr naming the file and exit code 2, not a traceback."""
 from __future__ import annotations
 
 import ast
+import json
 import subprocess
 import sys
 
@@ -86,3 +87,15 @@ def test_a_failed_subedit_command_reports_its_own_line_and_code(tmp_path):
     assert run.stderr.strip().splitlines() == [
         f"benchmarks/frame.py: error: subedit render failed (exit code 2): subedit render: error: "
         f"{tmp_path / 'missing.usda'}: stage file not found"]
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="forked processes: Linux")
+def test_ingest_reads_a_capture_in_forked_processes(tmp_path):
+    """``ingest.py --processes``: every image read by the workers of each count (the script checks their tally)."""
+    run = _script("ingest.py", "--size", "12", "--pitch", "0.5", "--radius", "1.5", "--processes", "1", "3",
+                  "--json", str(tmp_path / "ingest.json"))
+    assert run.returncode == 0, run.stderr
+    assert [line.split()[:2] for line in run.stdout.splitlines() if line.startswith("processes")] == [
+        ["processes", "1"], ["processes", "3"]]
+    rows = json.loads((tmp_path / "ingest.json").read_text())["processes"]
+    assert [row["processes"] for row in rows] == [1, 3] and all(row["read_s"] > 0 for row in rows)
