@@ -169,7 +169,7 @@ def breakdown(folder: Path) -> dict:
     """Seconds of ingest's work beyond reading, each part alone: first touching a fresh tensor (its float32 Rd,
     uint8 counts and bool zeros, one byte a page), and the direct store (``_ImageStore``, every pixel a beam once)
     into that tensor, now touched, of the images decoded beforehand and held in memory, on one thread and on a
-    pool of ingest's decoding threads. Their sum beside the pooled read shows what ingest's overlap and contention
+    pool of ingest's decoding threads, in ingest's runs of images. Their sum beside the pooled read shows what ingest's overlap and contention
     cost."""
     manifest = capture.read_manifest(folder)
     offsets = stencil_offsets(manifest.max_radius_mm, manifest.pixel_pitch_mm)
@@ -197,8 +197,8 @@ def breakdown(folder: Path) -> dict:
     figures["store_one_thread_s"] = time.perf_counter() - start
     workers = ingest_module.decoding_threads()
     start = time.perf_counter()
-    with ThreadPoolExecutor(workers) as pool:
-        for _ in pool.map(lambda j: store(j, images[j]), range(len(images))):
+    with ThreadPoolExecutor(workers) as pool:  # in runs of images, as ingest queues them (one task a run)
+        for _ in ingest_module._map_runs(pool, lambda j: store(j, images[j]), len(images), workers):
             pass
     figures["store_pool_s"], figures["store_pool_threads"] = time.perf_counter() - start, workers
     print(f"parts     first touch of a fresh tensor {figures['touch_s']:.2f} s; the store alone (images in memory) "
