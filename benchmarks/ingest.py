@@ -169,8 +169,8 @@ def breakdown(folder: Path) -> dict:
     """Seconds of ingest's work beyond reading, each part alone: first touching a fresh tensor (its float32 Rd,
     uint8 counts and bool zeros, one byte a page), and the direct store (``_ImageStore``, every pixel a beam once)
     into that tensor, now touched, of the images decoded beforehand and held in memory, on one thread and on a
-    pool of ingest's decoding threads, in ingest's runs of images. Their sum beside the pooled read shows what ingest's overlap and contention
-    cost."""
+    pool of ingest's decoding threads, in ingest's runs of images. Their sum beside the pooled read shows what
+    ingest's overlap and contention cost."""
     manifest = capture.read_manifest(folder)
     offsets = stencil_offsets(manifest.max_radius_mm, manifest.pixel_pitch_mm)
     shape = (manifest.num_points, len(offsets), 3)
