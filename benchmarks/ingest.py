@@ -40,6 +40,7 @@ from pathlib import Path
 # Benchmark the working tree, not whatever copy of the package the virtualenv last installed.
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "python"))
 
+import exits  # noqa: E402  (one line and exit code 2 for bad input, as the tools)
 import numpy as np  # noqa: E402
 from fitbench.stages import read_only  # noqa: E402
 from subedit import capture  # noqa: E402
@@ -229,6 +230,14 @@ def report(size: int, pitch: float, radius: float, built: dict, figures: dict) -
           f"= {figures['rss_growth_bytes'] / tensor:.3f} x tensor")
 
 
+def _child(*args: str):
+    """Run this script in a fresh process with hidden ``args``; its last line of output, read as JSON."""
+    child = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True)
+    if child.returncode != 0:
+        raise exits.CommandFailed(f"benchmarks/ingest.py {args[0]}", child.returncode, child.stderr)
+    return json.loads(child.stdout.splitlines()[-1])
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--size", type=int, default=260, help="pixels per side of the sample (default 260)")
@@ -255,6 +264,8 @@ def main() -> int:
         return 0
     if args.processes and "fork" not in multiprocessing.get_all_start_methods():
         parser.error("--processes needs the fork start method (Linux)")
+    if any(n < 1 for n in args.processes or []):
+        parser.error(f"--processes {' '.join(map(str, args.processes))}: every count must be at least 1")
     with tempfile.TemporaryDirectory(prefix="subedit-ingest-") as tmp:
         if args.capture is not None:
             manifest = capture.read_manifest(args.capture)
@@ -264,16 +275,12 @@ def main() -> int:
         else:
             folder = args.keep if args.keep is not None else Path(tmp) / "capture"
             built = build(folder, args.size, args.pitch, args.radius, args.photons)
-        child = subprocess.run([sys.executable, __file__, "--measure", str(folder)],
-                               capture_output=True, text=True, check=True)
-        figures = json.loads(child.stdout.splitlines()[-1])
+        figures = _child("--measure", str(folder))
         report(args.size, args.pitch, args.radius, built, figures)
         if args.threads:
             figures["threads"] = thread_sweep(folder, args.threads)
         if args.processes:
-            child = subprocess.run([sys.executable, __file__, "--process-read", str(folder), "--processes",
-                                    *(str(n) for n in args.processes)], capture_output=True, text=True, check=True)
-            figures["processes"] = json.loads(child.stdout.splitlines()[-1])
+            figures["processes"] = _child("--process-read", str(folder), "--processes", *map(str, args.processes))
             for row in figures["processes"]:
                 print(f"processes {row['processes']:3d}   read {row['read_s']:.3f} s", flush=True)
         if args.breakdown:
@@ -284,6 +291,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    import exits
-
     sys.exit(exits.run(main))
