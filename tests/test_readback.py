@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import gc
 import threading
+import types
 
 import numpy as np
 import pytest
@@ -122,3 +123,22 @@ def test_gpu_images_are_copied_exactly_and_a_held_frame_is_never_overwritten():
     gc.collect()
     assert np.array_equal(held.rgb, first.rgb) and np.array_equal(held.alpha, first.alpha)
     assert pool.allocated == 4  # frame 0's pair, and one pair reused by frames 1-3
+
+
+def test_a_refused_page_lock_falls_back_to_a_pageable_array(monkeypatch):
+    """Where the driver will not lock more memory, the kept array is an ordinary host array, not an error."""
+    empty = readback.wp.empty
+    asked = []
+
+    def refusing(*args, pinned=False, **kwargs):
+        asked.append(pinned)
+        if pinned:
+            raise RuntimeError("Failed to allocate 72 bytes on device 'cpu'")
+        return empty(*args, pinned=pinned, **kwargs)
+
+    monkeypatch.setattr(readback.wp, "empty", refusing)
+    rgb, _ = device_arrays()
+    gpu_like = types.SimpleNamespace(shape=rgb.shape, dtype=rgb.dtype, capacity=rgb.capacity,
+                                     device=types.SimpleNamespace(is_cuda=True))
+    array, view = readback.HostImages().lend(gpu_like)
+    assert asked == [True, False] and not array.pinned and view.shape == (6, 3)

@@ -39,6 +39,17 @@ class _Loan:
     __slots__ = ("__array_interface__", "__weakref__", "array")
 
 
+def _host_array(like: wp.array) -> wp.array:
+    """A host array shaped as ``like``: page-locked for a GPU's array, pageable where the driver refuses to lock
+    more memory (a container's limit), which still keeps the allocation out of later frames."""
+    if like.device.is_cuda:
+        try:
+            return wp.empty(like.shape, dtype=like.dtype, device="cpu", pinned=True)
+        except RuntimeError:  # Warp's allocation failure: fall back, the copy is then a few ms slower
+            pass
+    return wp.empty(like.shape, dtype=like.dtype, device="cpu", pinned=False)
+
+
 class HostImages:
     """Kept page-locked host arrays for the camera pass's images (module notes); one per render session."""
 
@@ -69,7 +80,7 @@ class HostImages:
             array = free.pop() if free else None
         if array is None:
             limits.check_allocation(like.capacity, f"the {like.shape[0]:,} pixels' image on the host")
-            array = wp.empty(like.shape, dtype=like.dtype, device="cpu", pinned=like.device.is_cuda)
+            array = _host_array(like)
             with self._lock:
                 self.allocated += 1
         loan = _Loan()
