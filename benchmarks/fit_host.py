@@ -11,7 +11,9 @@ are shared, where the kernels' walls swing with the load. Stages (best of ``--re
   the noise sums on the fit's device (``ForwardModel.noise_floor``), also making the system and the
   forward model they run on, as ``fit_tensor`` does;
 * ``start``: the window start's knots from window sums (``fitting.window_start``);
-* ``outer``: the albedo check of ``--steps`` outer steps (``fitting._albedo`` over every point);
+* ``outer``: the albedo check of ``--steps`` outer steps (``fitting._albedo`` over every point; where the
+  library runs it on the fit's device, ``NormalSystem.albedos``, with the knots' upload that the fit makes
+  each step anyway);
 * ``post``: the tails (``extrapolate_tails``) and the stored material (``stored_material``: the
   re-parameterisation and the projected shapes, on ``n + 1`` knots).
 
@@ -88,7 +90,11 @@ def host_stages(folder: Path, segments: int, steps: int, repeats: int) -> dict:
     window = solver.ForwardModel(system, rd, measurements, node_r, node_w).window_sums()
     start_s, x = best_of(repeats, fitting.window_start, *window, floor)
     points = np.ones(tensor.num_points, bool)
-    outer_s, _ = best_of(repeats, lambda: [fitting._albedo(x, points, rs) for _ in range(steps)])
+    if hasattr(solver.NormalSystem, "albedos"):  # on the fit's device, from each step's upload of the knots
+        outer_s, _ = best_of(repeats, lambda: [fitting._albedo(system, fitting._device(x, system), points)
+                                               for _ in range(steps)])
+    else:
+        outer_s, _ = best_of(repeats, lambda: [fitting._albedo(x, points, rs) for _ in range(steps)])
 
     def post():
         tails = fitting.extrapolate_tails(x, window[1])

@@ -56,12 +56,16 @@ def reference_noise_sums(tensor):
     return noise_sums
 
 
-def reference_albedo(x, points, max_radius) -> np.ndarray:
-    """The outer steps' albedo check by the general segment_moments formula, profile by profile's last axis."""
-    mono = np.array(x[points].transpose(0, 2, 1), dtype=np.float64)
+def reference_albedo(system, x, points) -> np.ndarray:
+    """The outer steps' albedo check by the general segment_moments formula on the host, profile by profile's
+    last axis, from the same uploaded (float32) knots."""
+    max_radius = system.stencil.max_radius
+    mono = np.array(x.numpy()[points].transpose(0, 2, 1), dtype=np.float64)
     mono[..., 0] = np.maximum(mono[..., 0], mono[..., 1])
     mono = np.minimum.accumulate(mono, axis=-1)
-    return 2.0 * np.pi * profile.segment_moments(mono, profile.knots(max_radius, mono.shape[-1] - 1)).sum(-1)
+    with np.errstate(invalid="ignore"):  # -inf - -inf in a zero tail, taken as flat
+        moments = profile.segment_moments(mono, profile.knots(max_radius, mono.shape[-1] - 1))
+    return 2.0 * np.pi * moments.sum(-1)
 
 
 def reference_pixel_quadrature(offsets, pixel_pitch, nodes=stencil.PIXEL_NODES) -> tuple[np.ndarray, np.ndarray]:
@@ -103,7 +107,8 @@ def test_the_fast_fit_gives_the_reference_material(tensor, monkeypatch):
     """The whole fit, with every replaced helper swapped back for its reference formula, stores the same
     material: the same float32 operations in the same order, so equal to float32 rounding (in practice
     bit for bit; 1e-6 relative allows a reordered sum). The albedo check's and the pixel table's inputs
-    differ by float64 rounding (1e-9 relative at most), far below any stopping tolerance."""
+    differ by float64 rounding (1e-9 relative at most; the device's albedos 2e-10, see
+    test_device_albedos_equal_the_segment_moments), far below any stopping tolerance."""
     options = fit.FitOptions(segments=8, outer_iters=3)
     fast = fit.fit_tensor(tensor, options)
     with monkeypatch.context() as patch:
@@ -188,15 +193,40 @@ def test_the_stored_material_is_the_same_in_blocks_on_any_number_of_threads(monk
     phat = np.log(0.4) - r / rng.uniform(0.2, 0.8, (5, 9, 3, 1)) + 0.05 * rng.standard_normal((5, 9, 3, n + 1))
     monkeypatch.setattr(fitting, "STORE_BLOCK", phat.size)  # one block, on the caller's thread
     whole = fitting.stored_material(phat, rs, 0.25, shapes=shapes, shape_segments=2 * n)
-    x, points = np.moveaxis(phat.reshape(-1, 3, n + 1), 2, 1), rng.random(45) < 0.7
-    albedo = fitting._albedo(x, points, rs)
-    monkeypatch.setattr(fitting, "STORE_BLOCK", 7)  # 20 blocks (and blocks of 2 points for the albedos)
+    monkeypatch.setattr(fitting, "STORE_BLOCK", 7)  # 20 blocks
     for threads in ("1", "3"):
         monkeypatch.setenv("SUBEDIT_CPU_THREADS", threads)
         blocked = fitting.stored_material(phat, rs, 0.25, shapes=shapes, shape_segments=2 * n)
         for name in ("albedo", "range", "shape"):
             np.testing.assert_array_equal(getattr(blocked, name), getattr(whole, name))
-        np.testing.assert_array_equal(fitting._albedo(x, points, rs), albedo)
+
+
+def test_device_albedos_equal_the_segment_moments(tensor, monkeypatch):
+    """The outer steps' albedo check on the fit's device (solver.monotone_albedos) is the host's general
+    segment_moments formula on the same knots made monotone. The kernel forms e^s - 1 without an expm1: E2's
+    numerator cancels to eps / s^2 relative at the series' edge |s| = 1e-3, about 2e-10, hence rtol 1e-9.
+    Tiled on 1 and 3 CPU threads it gives the same bits (each point its own). The knots cover both
+    branches, flat (series) and steep segments, a rising tail and a dip at r = 0 that monotone lifts, and
+    a -inf tail (a zero profile's), which adds nothing."""
+    system = _system(tensor)
+    m, n1 = system.shape
+    rng = np.random.default_rng(11)
+    r = np.linspace(0.0, 1.0, n1)
+    knots = np.log(0.5) - r[None, :, None] / rng.uniform(0.05, 0.6, (m, 1, 3))
+    knots += 0.05 * rng.standard_normal(knots.shape)
+    knots[0] = -1.0                            # flat: every segment by the series
+    knots[1, -3:] += 2.0                       # a rising tail, cut by the running minimum
+    knots[2, 0] = knots[2, 1] - 3.0            # a dip at r = 0, lifted to knot 1
+    knots[3, 5:] = -np.inf                     # a zero tail
+    x = solver.wp.array(knots.astype(np.float32), dtype=solver.wp.vec3, device="cpu")
+    points = np.ones(m, bool)
+    got = {}
+    for threads in ("1", "3"):
+        monkeypatch.setenv("SUBEDIT_CPU_THREADS", threads)
+        got[threads] = fitting._albedo(system, x, points)
+    np.testing.assert_array_equal(got["1"], got["3"])
+    np.testing.assert_allclose(got["1"], reference_albedo(system, x, points), rtol=1e-9, atol=0)
+    assert np.all(np.isfinite(got["1"])) and np.all(got["1"] > 0)
 
 
 def test_inexact_outer_steps(tensor, monkeypatch):

@@ -647,8 +647,10 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     measured = supported & tensor.captured
     outer = 0
     unmeasured = ~tensor.captured
-    # Each step's albedos are the next step's "before" (computed once), over the measured points only.
-    before = _albedo(x, measured, rs) if refine else None
+    # Each step's albedos are the next step's "before" (computed once), over the measured points only, from the
+    # upload of the knots that the next step linearises at.
+    x_device = _device(x, system) if refine else None
+    before = _albedo(system, x_device, measured) if refine else None
     if refine:
         if windowed:
             energy = window[0].sum(axis=1)[measured] / 2.0
@@ -659,7 +661,7 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
     forcing, gradient = inexact_steps(options.tol)
     while refine and outer < options.outer_iters:
         begin = time.perf_counter()
-        x_device = _device(x, system)  # one upload: the targets' linearisation point and the solve's start
+        # x_device, one upload: the targets' linearisation point, the solve's start and the last albedo check's.
         # The CPU's one pass returns the right-hand side of the step from x_device instead.
         delta_rhs = forward.retarget(x_device, options.weights, floor, local=local)
         solver.wp.synchronize_device(system.device)
@@ -676,7 +678,8 @@ def fit_tensor(tensor: StencilTensor, options: FitOptions | None = None,
         history.extend(result.history)
         if progress:  # the window start has no first solve: the steps carry the progress
             progress(iterations, result.residual)
-        after = _albedo(x, measured, rs)
+        x_device = _device(x, system)
+        after = _albedo(system, x_device, measured)
         change = np.abs(after / np.maximum(before, 1e-30) - 1.0)
         before = after
         changes.append(float(np.nanmax(change)) if change.size else 0.0)
@@ -773,19 +776,11 @@ def inexact_steps(tol: float) -> tuple[float, Callable[[solver.SolveResult], flo
     return FORCING_MAX, next_forcing
 
 
-def _albedo(x: np.ndarray, points: np.ndarray, max_radius: float) -> np.ndarray:
-    """Albedos ``(p, 3)`` at the ``points`` mask of the knots ``x`` ``(m, n + 1, 3)`` made monotone, as they are
-    stored (:func:`monotone_log_profiles`): a rising knot in a tail that no data reaches moves no stored albedo.
-    Knot-major throughout (the outer steps' check runs it once a step), in blocks of points on all cores."""
-    chosen = np.flatnonzero(points)
-    out = np.empty((len(chosen), 3))
-
-    def block(items: slice) -> None:
-        knots = monotone_log_profiles(np.moveaxis(x[chosen[items]], 1, 0), axis=0)  # (n + 1, p, 3)
-        out[items] = profile.albedo(knots, max_radius, axis=0)
-
-    tiling.map_blocks(block, len(chosen), _point_block())
-    return out
+def _albedo(system: solver.NormalSystem, x, points: np.ndarray) -> np.ndarray:
+    """Albedos ``(p, 3)`` at the ``points`` mask of the uploaded knots ``x`` made monotone, as they would be
+    stored (:meth:`solver.NormalSystem.albedos`): a rising knot in a tail that no data reaches moves no
+    stored albedo. The outer steps' convergence check, once a step."""
+    return system.albedos(x)[points]
 
 
 def _device(x: np.ndarray, system: solver.NormalSystem):
@@ -879,7 +874,7 @@ PROJECT_BLOCK = 1024
 
 
 def _point_block() -> int:
-    """Points per block of the per-point host work (the window start, the tails, the outer steps' albedo check):
+    """Points per block of the per-point host work (the window start, the tails):
     as many profiles as a block of :func:`stored_material`, three a point. Read at each call, so that a test
     setting :data:`STORE_BLOCK` sets both."""
     return max(1, STORE_BLOCK // 3)

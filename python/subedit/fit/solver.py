@@ -620,6 +620,54 @@ def relative_error(y: wp.array2d(dtype=wp.vec3), valid: wp.array2d(dtype=wp.vec3
     err[i] = wp.where(den > 0.0, wp.sqrt(num / wp.max(den, 1.0e-30)), -1.0)
 
 
+#: 2 pi to float64 precision (``wp.pi`` is a float32 constant in a kernel).
+TWO_PI = wp.constant(2.0 * np.pi)
+
+
+@wp.func
+def radial_moment(a: wp.float64, s: wp.float64, k: wp.float64) -> wp.float64:
+    """``e^a (k E1(s) + E2(s))``, ``E1 = (e^s - 1) / s``, ``E2 = (e^s (s - 1) + 1) / s^2``: a radial segment's
+    ``int e^f r dr`` over ``h^2``, ``f`` rising by ``s`` from ``a`` at ``r = k h`` (profile._knot_moments).
+
+    Their series where ``|s| < 1e-3`` (exact to ~1e-14); elsewhere ``e^s - 1`` without an ``expm1``, whose
+    cancellation in E2's numerator leaves at most ``eps / s^2`` ~ 2e-10 relative: far below the outer
+    steps' tolerance of 1e-3, the one use (:meth:`NormalSystem.albedos`)."""
+    e1 = wp.float64(0.0)
+    e2 = wp.float64(0.0)
+    if wp.abs(s) < wp.float64(1.0e-3):
+        e1 = wp.float64(1.0) + s / wp.float64(2.0) + s * s / wp.float64(6.0) + s * s * s / wp.float64(24.0)
+        e2 = wp.float64(0.5) + s / wp.float64(3.0) + s * s / wp.float64(8.0) + s * s * s / wp.float64(30.0)
+    else:
+        excess = wp.exp(s) - wp.float64(1.0)
+        e1 = excess / s
+        e2 = (excess * (s - wp.float64(1.0)) + s) / (s * s)
+    return wp.exp(a) * (k * e1 + e2)
+
+
+@wp.kernel
+def monotone_albedos(x: wp.array2d(dtype=wp.vec3), h: wp.float64, first_item: int, out: wp.array(dtype=wp.vec3d)):
+    """``C = 2 pi h^2 sum_k e^(a_k) (k E1(s_k) + E2(s_k))`` of point i's knots made non-increasing: the albedo
+    the fit would store (fitting.monotone_log_profiles, then profile.albedo; docs/design.md section 3).
+
+    Knot 0 is lifted to knot 1, then a running minimum runs outward; a segment whose rise is not finite
+    (a ``-inf`` knot) is taken as flat, as profile.albedo takes it."""
+    i = wp.tid() + first_item
+    n = x.shape[1] - 1
+    total = wp.vec3d()
+    for c in range(3):
+        a = wp.float64(wp.max(x[i, 0][c], x[i, 1][c]))
+        sum_c = wp.float64(0.0)
+        for k in range(n):
+            b = wp.min(wp.float64(x[i, k + 1][c]), a)
+            s = b - a
+            if not wp.isfinite(s):
+                s = wp.float64(0.0)
+            sum_c += radial_moment(a, s, wp.float64(k))
+            a = b
+        total[c] = wp.float64(TWO_PI) * h * h * sum_c
+    out[i] = total
+
+
 # --------------------------------------------------------------------------- driver
 
 
@@ -797,6 +845,14 @@ class NormalSystem:
         self.gather(self.pairs, rhs, 0.0, 0.0, rhs)
         self.precondition(rhs, x, factor=self._factor(self_factor=2.0))
         return x
+
+    def albedos(self, x: wp.array) -> np.ndarray:
+        """Albedos ``(m, 3)`` (float64) of the knots ``x`` made monotone, as they would be stored (the outer
+        steps' convergence check): one pass on the system's device (:func:`monotone_albedos`)."""
+        out = wp.empty(self.shape[0], dtype=wp.vec3d, device=self.device)
+        self.launch(monotone_albedos, self.shape[0], [x, wp.float64(self.stencil.max_radius / self.stencil.segments)],
+                    [out], min_items=TILE_POINTS)
+        return out.numpy()
 
     def errors(self, x: wp.array, valid: np.ndarray) -> np.ndarray:
         """Per-point relative error of the fitted Rd (-1 where a point has no valid pair)."""
