@@ -368,3 +368,32 @@ def test_window_start_without_gaps_is_the_log_mean(monkeypatch):
     gap = count.copy()
     gap[0, 2] = 0.0
     np.testing.assert_array_equal(fitting.window_start(total, gap, floor)[1:], x[1:])
+
+
+@pytest.mark.parametrize("factor", [1, 2])
+def test_stored_profiles_on_the_device_equal_the_host_steps(monkeypatch, factor):
+    """solver.stored_profiles runs fitting._stored_rows' steps (monotone, re-parameterised, projected,
+    consistent) one thread a profile in float64. The float64 paths agree to ~1e-15 but order some sums
+    and the normalisation differently, so the float32 values stored agree to one rounding (rtol 2^-23),
+    over noisy, steep and shallow profiles, a flat one (alpha = rs), a rising tail and a dip at r = 0.
+    In launches of 7 profiles (a small scratch bound) tiled on 3 threads they are one launch's bits."""
+    rng = np.random.default_rng(5)
+    n, rs, pitch = 8, 2.0, 0.25
+    r = np.linspace(0.0, rs, n + 1)
+    rows = np.log(0.4) - r / rng.uniform(0.05, 1.5, (60, 1)) + 0.05 * rng.standard_normal((60, n + 1))
+    rows[0] = -1.0                   # flat: the range is rs, the projection's systems all of one slope
+    rows[1, -3:] += 2.0              # a rising tail, cut by the running minimum
+    rows[2, 0] = rows[2, 1] - 3.0    # a dip at r = 0, lifted to knot 1
+    m = factor * n
+    host = fitting._stored_rows(rows, rs, pitch, m, "projected", None)
+    device = fitting.stored_rows_on_device(rows, rs, pitch, m, "cpu")
+    for name, h, d in zip(("albedo", "range", "shape"), host, device, strict=True):
+        assert d.dtype == np.float32, name
+        np.testing.assert_allclose(d, h.astype(np.float32), rtol=2.0**-23, atol=0, err_msg=name)
+    assert device[1][0] == rs
+    monkeypatch.setattr(solver, "STORED_SCRATCH_BYTES", 7 * 8 * (solver.STORED_SLOTS * (m + 1) + 2 * (n + 1)))
+    monkeypatch.setenv("SUBEDIT_CPU_THREADS", "3")
+    for d, again in zip(device, fitting.stored_rows_on_device(rows, rs, pitch, m, "cpu"), strict=True):
+        np.testing.assert_array_equal(again, d)
+    whole = fitting.stored_material(rows.reshape(4, 5, 3, n + 1), rs, pitch, shape_segments=m, device="cpu")
+    np.testing.assert_array_equal(whole.shape.reshape(60, m + 1), device[2])

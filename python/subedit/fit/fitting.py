@@ -742,7 +742,7 @@ def store(phat: np.ndarray, tensor: StencilTensor, forward: solver.ForwardModel,
     for factor in factors:
         m = factor * n
         stored = stored_material(phat, tensor.max_radius_mm, tensor.pixel_pitch_mm, radii=tensor.radii_mm,
-                                 shapes=options.shapes, shape_segments=m)
+                                 shapes=options.shapes, shape_segments=m, device=forward.device)
         error_map = stored_errors(forward, stored)
         tried[m], kept[m] = _errors(error_map, measured)[1][1], (stored, error_map)
         if tried[m] <= (1.0 + STORAGE_TOLERANCE) * model_error:
@@ -809,7 +809,7 @@ def stored_errors(forward: solver.ForwardModel, material: SubEditMaterial) -> np
 
 def stored_material(phat: np.ndarray, max_radius: float, pixel_pitch: float, *,
                     radii: np.ndarray | None = None, shapes: str = "projected",
-                    shape_segments: int | None = None) -> SubEditMaterial:
+                    shape_segments: int | None = None, device=None) -> SubEditMaterial:
     """The material as stored: re-parameterised, with shapes made non-increasing and normalised.
 
     Albedo and range are the fitted profiles' own (sections 3.1-3.2). The shape on its knots
@@ -820,6 +820,10 @@ def stored_material(phat: np.ndarray, max_radius: float, pixel_pitch: float, *,
     ``lattice`` the fit over the stencil's distinct radii ``radii`` (mm; default the pixel lattice of
     ``pixel_pitch`` within ``max_radius``, :func:`project_shapes_on_radii`), which fits the error
     metric's radii best but bends between them and renders worse.
+
+    With a ``device`` (the fit's), projected shapes are stored one thread a profile there
+    (:func:`stored_rows_on_device`; the host's float64 steps, so the same float32 values to within
+    one rounding); otherwise, and for the other ``shapes``, in numpy blocks on the host's threads.
     """
     if shapes not in SHAPES:
         raise OptionError("shapes", shapes, f"expected one of {', '.join(SHAPES)}")
@@ -830,18 +834,49 @@ def stored_material(phat: np.ndarray, max_radius: float, pixel_pitch: float, *,
     if shapes == "lattice" and radii is None:
         radii = stencil_radii(stencil_offsets(max_radius, pixel_pitch), max_radius, pixel_pitch)
     rows = np.asarray(phat, np.float64).reshape(-1, n + 1)
-    albedo, alpha = np.empty(len(rows), np.float32), np.empty(len(rows), np.float32)
-    shape = np.empty((len(rows), m + 1), np.float32)
+    if device is not None and shapes == "projected":
+        albedo, alpha, shape = stored_rows_on_device(rows, max_radius, pixel_pitch, m, device)
+    else:
+        albedo, alpha = np.empty(len(rows), np.float32), np.empty(len(rows), np.float32)
+        shape = np.empty((len(rows), m + 1), np.float32)
 
-    def store_rows(items: slice) -> None:
-        albedo[items], alpha[items], shape[items] = _stored_rows(rows[items], max_radius, pixel_pitch, m, shapes,
-                                                                 radii)
+        def store_rows(items: slice) -> None:
+            albedo[items], alpha[items], shape[items] = _stored_rows(rows[items], max_radius, pixel_pitch, m,
+                                                                     shapes, radii)
 
-    # Every profile is stored on its own, so blocks of them run on all cores (the same values on any number).
-    tiling.map_blocks(store_rows, len(rows), STORE_BLOCK)
+        # Every profile is stored on its own, so blocks of them run on all cores (the same values on any number).
+        tiling.map_blocks(store_rows, len(rows), STORE_BLOCK)
     lead = np.shape(phat)[:-1]
     return SubEditMaterial(albedo=albedo.reshape(lead), range=alpha.reshape(lead), shape=shape.reshape(lead + (m + 1,)),
                            max_radius=max_radius, pixel_pitch=pixel_pitch, segments=n)
+
+
+def stored_rows_on_device(rows: np.ndarray, max_radius: float, pixel_pitch: float, m: int, device
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`stored_material`'s projected albedo, range and shape (float32) of log profiles ``(B, n + 1)``,
+    one thread a profile on ``device`` (:func:`solver.stored_profiles`: :func:`_stored_rows`' steps in
+    float64), in launches whose scratch stays within :data:`solver.STORED_SCRATCH_BYTES`."""
+    wp = solver.wp
+    dev = solver.resolve_device(device) if isinstance(device, str) else wp.get_device(device)
+    count, n1 = rows.shape
+    chunk = max(1, min(count, solver.STORED_SCRATCH_BYTES // (8 * (solver.STORED_SLOTS * (m + 1) + 2 * n1))))
+    u = wp.array(profile.shape_knots(m), dtype=wp.float64, device=dev)
+    mono = wp.empty((n1, chunk), dtype=wp.float64, device=dev)
+    work = wp.empty((solver.STORED_SLOTS, m + 1, chunk), dtype=wp.float64, device=dev)
+    albedo, alpha = np.empty(count, np.float32), np.empty(count, np.float32)
+    shape = np.empty((count, m + 1), np.float32)
+    constants = [wp.float64(max_radius), wp.float64(pixel_pitch), wp.float64(np.log(profile.RANGE_EPS)),
+                 wp.vec2d(*_GAUSS_X), wp.vec2d(*_GAUSS_W)]
+    for start in range(0, count, chunk):
+        part = slice(start, min(start + chunk, count))
+        size = part.stop - part.start
+        out = [wp.empty(size, dtype=wp.float32, device=dev), wp.empty(size, dtype=wp.float32, device=dev),
+               wp.empty((size, m + 1), dtype=wp.float32, device=dev)]
+        knots = wp.array(np.ascontiguousarray(rows[part], np.float64), dtype=wp.float64, device=dev)
+        tiling.launch(solver.stored_profiles, size, [knots, u, *constants, mono, work], out, device=dev,
+                      min_items=solver.TILE_POINTS)
+        albedo[part], alpha[part], shape[part] = (a.numpy() for a in out)
+    return albedo, alpha, shape
 
 
 def _stored_rows(rows: np.ndarray, max_radius: float, pixel_pitch: float, m: int, shapes: str,

@@ -1710,3 +1710,221 @@ def _pair_array(values: np.ndarray, device) -> wp.array:
     """An ``(m, K, 3)`` array of float32 as a ``vec3`` device array: the same memory on the CPU, a copy on CUDA."""
     host = np.ascontiguousarray(values, np.float32)
     return wp.array(host, dtype=wp.vec3, device=device, copy=device.is_cuda)
+
+
+# --------------------------------------------------------------------------- the stored material
+# fitting.stored_material's projected shapes, one thread a profile (docs/design.md section 2.8): the same
+# steps as its host path (fitting._stored_rows), in float64, each profile from its own knots only. Scratch
+# rows are knot-major, (knot, profile), so that a GPU's threads read consecutive addresses.
+
+#: Scratch arrays of ``m + 1`` knots per profile: the prior (sampled shape), the tridiagonal system, the
+#: Thomas factors and the two solves' vectors.
+_PRIOR, _DIAG, _UPPER, _RHS, _FACTOR, _DENOM, _GRAD = (wp.constant(slot) for slot in range(7))
+STORED_SLOTS = 7
+#: Bytes of scratch one launch of :func:`stored_profiles` may hold; more profiles go in several launches.
+STORED_SCRATCH_BYTES = 256 << 20
+
+
+@wp.func
+def knot_value(x: wp.array2d(dtype=wp.float64), b: int, t: wp.float64, n: int) -> wp.float64:
+    """Eq. 5 at knot coordinate ``t = r n / rs`` of knot-major log profile ``b``, the segment clamped to
+    ``[0, n - 1]`` (profile._interp_last_axis)."""
+    k = wp.clamp(int(wp.floor(t)), 0, n - 1)
+    w = t - wp.float64(k)
+    return (wp.float64(1.0) - w) * x[k, b] + w * x[k + 1, b]
+
+
+@wp.func
+def log_shape_integral(z: wp.array3d(dtype=wp.float64), slot: int, b: int, m: int) -> wp.float64:
+    """``2 pi int_0^1 S(u) u du`` of the log shape ``z[slot, :, b]`` on ``m + 1`` knots (profile.shape_integral)."""
+    total = wp.float64(0.0)
+    for q in range(m):
+        s = z[slot, q + 1, b] - z[slot, q, b]
+        if not wp.isfinite(s):
+            s = wp.float64(0.0)
+        total += radial_moment(z[slot, q, b], s, wp.float64(q))
+    return wp.float64(TWO_PI) * total / wp.float64(m * m)
+
+
+@wp.func
+def thomas_solve(work: wp.array3d(dtype=wp.float64), slot: int, b: int, m: int):
+    """Solve the factored tridiagonal system for the right-hand side in ``work[slot, :, b]``, in place
+    (fitting._thomas_solve): forward elimination, then back substitution."""
+    work[slot, 0, b] = work[slot, 0, b] / work[_DENOM, 0, b]
+    for q in range(1, m + 1):
+        work[slot, q, b] = (work[slot, q, b] - work[_UPPER, q - 1, b] * work[slot, q - 1, b]) / work[_DENOM, q, b]
+    for j in range(m):
+        q = m - 1 - j
+        work[slot, q, b] = work[slot, q, b] - work[_FACTOR, q, b] * work[slot, q + 1, b]
+
+
+@wp.func
+def hat_moments(s: wp.float64) -> wp.vec3d:
+    """``Em(s) = int_0^1 e^(s t) t^(m-1) dt`` for m = 1, 2, 3 (profile._gradient_block), their series where
+    ``|s| < 1e-2``; elsewhere from ``e^s - 1`` (E3's numerator cancels to ``eps / s^3``, 2e-10 at the switch)."""
+    if wp.abs(s) < wp.float64(1.0e-2):
+        s2 = s * s
+        return wp.vec3d(wp.float64(1.0) + s / wp.float64(2.0) + s2 / wp.float64(6.0) + s2 * s / wp.float64(24.0)
+                        + s2 * s2 / wp.float64(120.0),
+                        wp.float64(0.5) + s / wp.float64(3.0) + s2 / wp.float64(8.0) + s2 * s / wp.float64(30.0)
+                        + s2 * s2 / wp.float64(144.0),
+                        wp.float64(1.0 / 3.0) + s / wp.float64(4.0) + s2 / wp.float64(10.0) + s2 * s / wp.float64(36.0)
+                        + s2 * s2 / wp.float64(168.0))
+    excess = wp.exp(s) - wp.float64(1.0)
+    s2 = s * s
+    return wp.vec3d(excess / s, (excess * (s - wp.float64(1.0)) + s) / s2,
+                    (excess * (s2 - wp.float64(2.0) * s + wp.float64(2.0)) + s2 - wp.float64(2.0) * s) / (s2 * s))
+
+
+@wp.kernel
+def stored_profiles(rows: wp.array2d(dtype=wp.float64), u: wp.array(dtype=wp.float64), max_radius: wp.float64,
+                    pixel_pitch: wp.float64, log_eps: wp.float64, gauss_x: wp.vec2d, gauss_w: wp.vec2d,
+                    mono: wp.array2d(dtype=wp.float64), work: wp.array3d(dtype=wp.float64), first_item: int,
+                    albedo: wp.array(dtype=wp.float32), alpha_out: wp.array(dtype=wp.float32),
+                    shape: wp.array2d(dtype=wp.float32)):
+    """Profile ``b``'s stored albedo, range and shape (fitting.stored_material, ``shapes="projected"``):
+
+    1. the log profile made non-increasing (fitting.monotone_log_profiles);
+    2. ``C = 2 pi int P r dr`` (section 3.1) and ``alpha``, where ``P`` falls to RANGE_EPS of its peak (3.2);
+    3. the shape sampled at ``alpha u_q`` and normalised (profile.log_profile_to_params), rounded with
+       ``alpha`` to float32 as stored;
+    4. its least-squares projection over ``[0, alpha]`` (fitting.project_shapes: two Gauss nodes on each
+       part of a shape segment split at the radial knot inside), the tridiagonal normal equations solved
+       with the energy kept by a Lagrange step (fitting._solve_shapes);
+    5. made consistent: relative to its peak, non-increasing, floored at SHAPE_FLOOR, normalised
+       (profile.consistent_shape).
+    """
+    b = wp.tid() + first_item
+    n = rows.shape[1] - 1
+    m = u.shape[0] - 1
+    h = max_radius / wp.float64(n)
+    # 1. monotone
+    mono[0, b] = wp.max(rows[b, 0], rows[b, 1])
+    for k in range(1, n + 1):
+        mono[k, b] = wp.min(rows[b, k], mono[k - 1, b])
+    peak = mono[0, b]
+    # 2. albedo and range
+    total = wp.float64(0.0)
+    last = int(0)
+    for k in range(n):
+        s = mono[k + 1, b] - mono[k, b]
+        if not wp.isfinite(s):
+            s = wp.float64(0.0)
+        total += radial_moment(mono[k, b], s, wp.float64(k))
+    c = wp.float64(TWO_PI) * h * h * total
+    threshold = peak + log_eps
+    for k in range(n + 1):
+        if mono[k, b] >= threshold:
+            last = k
+    alpha = max_radius
+    if last < n:
+        p0 = mono[last, b]
+        p1 = mono[last + 1, b]
+        frac = wp.float64(1.0)
+        if p0 > p1:
+            frac = wp.clamp((p0 - threshold) / (p0 - p1), wp.float64(0.0), wp.float64(1.0))
+        alpha = (wp.float64(last) + frac) * h
+    # 3. the sampled shape, normalised, as float32 (the projection's prior and pinned last knot)
+    log_offset = wp.float64(2.0) * wp.log(alpha) - wp.log(c)
+    for q in range(m + 1):
+        work[_PRIOR, q, b] = knot_value(mono, b, alpha * u[q] * (wp.float64(n) / max_radius), n) + log_offset
+    norm = wp.log(log_shape_integral(work, _PRIOR, b, m))
+    alpha32 = wp.float32(alpha)
+    a = wp.float64(alpha32)
+    for q in range(m + 1):
+        sampled = wp.float64(wp.float32(wp.exp(work[_PRIOR, q, b] - norm)))
+        work[_PRIOR, q, b] = wp.log(wp.max(sampled, wp.float64(1.0e-300)))
+        work[_DIAG, q, b] = wp.float64(0.0)
+        work[_UPPER, q, b] = wp.float64(0.0)
+        work[_RHS, q, b] = wp.float64(0.0)
+    # 4. the projection's normal equations, segment by segment
+    offset = wp.log(c) - wp.float64(2.0) * wp.log(a)
+    area = wp.float64(TWO_PI) / (pixel_pitch * pixel_pitch)
+    for q in range(m):
+        r0 = a * u[q]
+        r1 = a * u[q + 1]
+        split = wp.min((wp.floor(r0 / h) + wp.float64(1.0)) * h, r1)
+        first = wp.min(int(wp.floor(r0 / h)), n - 1)
+        for part in range(2):
+            lo = r0
+            length = split - r0
+            k = first
+            if part == 1:
+                lo = split
+                length = r1 - split
+                k = wp.min(first + 1, n - 1)
+            for g in range(2):
+                r = lo + length * gauss_x[g]
+                weight = area * r * length * gauss_w[g]
+                w = (r - r0) / (r1 - r0)
+                t = r * (wp.float64(n) / max_radius) - wp.float64(k)
+                log_p = (wp.float64(1.0) - t) * mono[k, b] + t * mono[k + 1, b]
+                weight = weight * wp.exp(wp.float64(2.0) * (log_p - peak))
+                target = log_p - offset
+                lower = weight * (wp.float64(1.0) - w)
+                work[_DIAG, q, b] += lower * (wp.float64(1.0) - w)
+                work[_DIAG, q + 1, b] += weight * w * w
+                work[_RHS, q, b] += lower * target
+                work[_RHS, q + 1, b] += weight * w * target
+                work[_UPPER, q, b] += lower * w
+    # ... solved: a ridge toward the prior, the last knot pinned to it, then Thomas's elimination
+    largest = wp.float64(0.0)
+    for q in range(m + 1):
+        largest = wp.max(largest, work[_DIAG, q, b])
+    ridge = wp.float64(1.0e-6) * largest + wp.float64(1.0e-300)
+    largest = wp.float64(0.0)
+    for q in range(m + 1):
+        work[_DIAG, q, b] += ridge
+        work[_RHS, q, b] += ridge * work[_PRIOR, q, b]
+        largest = wp.max(largest, work[_DIAG, q, b])
+    pin = wp.float64(1.0e6) * largest
+    work[_DIAG, m, b] += pin
+    work[_RHS, m, b] += pin * work[_PRIOR, m, b]
+    work[_DENOM, 0, b] = work[_DIAG, 0, b]
+    work[_FACTOR, 0, b] = work[_UPPER, 0, b] / work[_DIAG, 0, b]
+    for q in range(1, m + 1):
+        work[_DENOM, q, b] = work[_DIAG, q, b] - work[_UPPER, q - 1, b] * work[_FACTOR, q - 1, b]
+        work[_FACTOR, q, b] = wp.float64(0.0)
+        if q < m:
+            work[_FACTOR, q, b] = work[_UPPER, q, b] / work[_DENOM, q, b]
+    thomas_solve(work, _RHS, b, m)  # z0, the log shape before the energy's constraint
+    base = log_shape_integral(work, _RHS, b, m)
+    # the integral's gradient in each log knot (profile.shape_integral_gradient), then v = H^-1 grad
+    hs = wp.float64(1.0) / wp.float64(m)
+    for q in range(m + 1):
+        work[_GRAD, q, b] = wp.float64(0.0)
+    for q in range(m):
+        e = hat_moments(work[_RHS, q + 1, b] - work[_RHS, q, b])
+        scale = wp.exp(work[_RHS, q, b]) * hs
+        u0 = wp.float64(q) * hs
+        whole = scale * (u0 * e[0] + hs * e[1])
+        upper = scale * (u0 * e[1] + hs * e[2])
+        work[_GRAD, q, b] += wp.float64(TWO_PI) * (whole - upper)
+        work[_GRAD, q + 1, b] += wp.float64(TWO_PI) * upper
+    dot = wp.float64(0.0)
+    for q in range(m + 1):
+        work[_DIAG, q, b] = work[_GRAD, q, b]  # the gradient kept for the dot product
+    thomas_solve(work, _GRAD, b, m)
+    for q in range(m + 1):
+        dot += work[_DIAG, q, b] * work[_GRAD, q, b]
+    lam = (wp.float64(1.0) - base) / wp.max(dot, wp.float64(1.0e-300))
+    # 5. consistent: relative to the peak, non-increasing, floored, normalised (logs in _PRIOR)
+    top = wp.float64(0.0)
+    for q in range(m + 1):
+        work[_PRIOR, q, b] = wp.exp(work[_RHS, q, b] + lam * work[_GRAD, q, b])
+        top = wp.max(top, work[_PRIOR, q, b])
+    usable = top >= wp.float64(2.2250738585072014e-308)
+    running = wp.float64(1.0)
+    for q in range(m + 1):
+        relative = wp.float64(1.0)
+        if usable:
+            relative = work[_PRIOR, q, b] / top
+        if q == 0:
+            running = relative
+        running = wp.min(running, relative)
+        work[_PRIOR, q, b] = wp.log(wp.max(running, wp.float64(1.0e-12)))
+    norm = wp.log(log_shape_integral(work, _PRIOR, b, m))
+    for q in range(m + 1):
+        shape[b, q] = wp.float32(wp.exp(work[_PRIOR, q, b] - norm))
+    albedo[b] = wp.float32(c)
+    alpha_out[b] = alpha32
