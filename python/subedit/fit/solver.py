@@ -19,6 +19,10 @@ needed and results are deterministic. The preconditioner is the exact pentadiago
 block of every point (its data part is tridiagonal, ``L^T L`` pentadiagonal), factored by a banded
 Cholesky per point. Dot products accumulate in float64 in fixed chunks, so CPU and CUDA sums
 differ only by float32 rounding of the vectors themselves.
+
+The module also holds the fit's other kernels, so that they compile as one module: the pixel-area
+forward model (the noise-aware steps' targets, the errors), the outer steps' albedo check
+(:func:`monotone_albedos`) and the stored material's projected shapes (:func:`stored_profiles`).
 """
 
 from __future__ import annotations
@@ -631,7 +635,8 @@ def radial_moment(a: wp.float64, s: wp.float64, k: wp.float64) -> wp.float64:
 
     Their series where ``|s| < 1e-3`` (exact to ~1e-14); elsewhere ``e^s - 1`` without an ``expm1``, whose
     cancellation in E2's numerator leaves at most ``eps / s^2`` ~ 2e-10 relative: far below the outer
-    steps' tolerance of 1e-3, the one use (:meth:`NormalSystem.albedos`)."""
+    steps' tolerance of 1e-3 (:meth:`NormalSystem.albedos`) and the float32 rounding of a stored shape's
+    normalisation (:func:`stored_profiles`)."""
     e1 = wp.float64(0.0)
     e2 = wp.float64(0.0)
     if wp.abs(s) < wp.float64(1.0e-3):
