@@ -1080,23 +1080,18 @@ def _thomas_solve(factor: tuple[np.ndarray, np.ndarray, np.ndarray], rhs: np.nda
     return np.ascontiguousarray(np.moveaxis(x, 0, -1))
 
 
-def monotone_log_profiles(phat: np.ndarray, axis: int = -1) -> np.ndarray:
-    """Fitted log profiles made non-increasing in r before re-parameterising (knots along ``axis``).
+def monotone_log_profiles(phat: np.ndarray) -> np.ndarray:
+    """Fitted log profiles ``(..., n + 1)`` made non-increasing in r before re-parameterising.
 
     Noise can leave a spike or a dip along r; taking the albedo from the raw profile and then
     flattening only the shape would move the spike's energy into the core. A dip at r = 0 (a
     lost or saturated self pixel) is lifted to the next knot, then a running minimum runs outward,
     so albedo, range and shape all describe the same decaying profile. The result is a float64
-    copy in C order (with ``axis=0``, knot-major, the running minimum is one of consecutive rows).
+    copy (the device's steps: :func:`solver.monotone_albedos`, :func:`solver.stored_profiles`).
     """
     mono = np.array(phat, dtype=np.float64, order="C")
-    knots = np.moveaxis(mono, axis, 0)
-    knots[0] = np.maximum(knots[0], knots[1])
-    if axis % mono.ndim == mono.ndim - 1:
-        return np.minimum.accumulate(mono, axis=-1)
-    for q in range(1, len(knots)):  # row by row: ufunc.accumulate would stride along the outer axis
-        np.minimum(knots[q], knots[q - 1], out=knots[q])
-    return mono
+    mono[..., 0] = np.maximum(mono[..., 0], mono[..., 1])
+    return np.minimum.accumulate(mono, axis=-1)
 
 
 def fit_errors(system: solver.NormalSystem, phat: np.ndarray, valid: np.ndarray
