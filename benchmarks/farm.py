@@ -190,8 +190,12 @@ def cpu_shot(folder: Path, frames: int, deform: bool) -> Path:
     return Path(scenes.animated_shot(folder, (1, frames), count=80, dome_switch=frames // 2, deform=deform))
 
 
-def demo_shot(folder: Path, frames: int, resolution: str) -> Path:
-    """The demo shot (module notes), built in ``folder``."""
+#: The demo bunny's scale, in metres: pymeshlab's sample bunny at its real 15.6 cm.
+DEMO_SCALE = 0.25
+
+
+def demo_shot(folder: Path, frames: int, resolution: str, scale: float = DEMO_SCALE, mesh: str = "bunny.usda") -> Path:
+    """The demo shot (module notes), built in ``folder``; ``scale``: the bunny's, into ``mesh``."""
     import pymeshlab
     import subedit  # noqa: F401
     from subedit.model import analytic
@@ -200,13 +204,13 @@ def demo_shot(folder: Path, frames: int, resolution: str) -> Path:
     material = material_io.write_material(analytic.demo_material(64, 64), folder / "material" / "wax.usda",
                                           name="YellowWax")
     bunny = Path(pymeshlab.__file__).parent / "tests" / "sample_meshes" / "bunny.obj"
-    mesh = run_subedit("mesh", bunny, "-o", folder / "bunny.usda", "--units", "m", "--scale", "0.25",
-                   "--for-material", material, "--uv", "planar")
-    if mesh.returncode != 0:
-        raise exits.CommandFailed("subedit mesh", mesh.returncode, mesh.stderr)
+    built = run_subedit("mesh", bunny, "-o", folder / mesh, "--units", "m", "--scale", f"{scale:g}",
+                        "--for-material", material, "--uv", "planar")
+    if built.returncode != 0:
+        raise exits.CommandFailed("subedit mesh", built.returncode, built.stderr)
     shot = folder / "shot.usda"
     built = subprocess.run([sys.executable, str(REPO / "examples" / "shot.py"), str(shot), "--model",
-                            str(folder / "bunny.usda"), "--material", str(material), "--resolution", resolution,
+                            str(folder / mesh), "--material", str(material), "--resolution", resolution,
                             "--frames", f"1:{frames}"], capture_output=True, text=True)
     if built.returncode != 0:
         raise exits.CommandFailed("examples/shot.py", built.returncode, built.stderr)

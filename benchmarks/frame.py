@@ -27,6 +27,11 @@ Writes ``docs/benchmarks/frame_DEVICE.json`` and ``frame_DEVICE.png`` (every sta
     python benchmarks/frame.py --device cpu --resolution 480x360 --frames 3 --culling
     python benchmarks/frame.py --device cuda --resolution 1920x1080 --frames 24 --culling
     python benchmarks/frame.py --build-only --keep build/frame-shot --resolution 1920x1080   # a shot to carry
+    python benchmarks/frame.py --build-only --keep build/frame-large --model-scale 0.75       # 9x the points
+
+``--model-scale 0.75`` builds the bunny three times larger, remeshed at the same edge (about 207,000
+shading points instead of 23,894): on a GPU the demo bunny's scatter pass is a launch or two whatever it
+gathers, so culling's effect on the pass is measured on the larger one.
 
 The GPU machine has no pymeshlab: build the shot with ``--build-only --keep DIR`` here and pass
 ``--shot DIR/demo/shot.usda`` there. Where the toolkit is not installed it runs from this checkout.
@@ -46,7 +51,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import exits  # noqa: E402  (one line and exit code 2 for bad input, as the tools)
-from farm import demo_shot, run_subedit  # noqa: E402  (the demo shot, built one way for every benchmark)
+from farm import DEMO_SCALE, demo_shot, run_subedit  # noqa: E402  (the demo shot, built one way for every benchmark)
 
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "docs" / "benchmarks"
@@ -105,9 +110,11 @@ def add_area_light_and_close_up(shot: Path) -> Path:
     return shot
 
 
-def build(folder: Path, frames: int, resolution: str) -> Path:
+def build(folder: Path, frames: int, resolution: str, scale: float = DEMO_SCALE) -> Path:
+    """The demo shot with the area light and close-up; a larger bunny's mesh is written as crate (a third the size)."""
     folder.mkdir(parents=True, exist_ok=True)
-    return add_area_light_and_close_up(demo_shot(folder, frames, resolution))
+    mesh = "bunny.usda" if scale == DEMO_SCALE else "bunny.usdc"
+    return add_area_light_and_close_up(demo_shot(folder, frames, resolution, scale, mesh))
 
 
 def render_command(shot: Path, out: Path, frames: int, resolution: str, device: str) -> dict:
@@ -221,6 +228,8 @@ def main() -> int:
     parser.add_argument("--repeat", type=int, default=2, help="culling: frames after the first, best taken")
     parser.add_argument("--writers", type=int, nargs="*", default=[],
                         help="also: per-frame seconds of 12 writes of the last frame through 1, 2, ... writer threads")
+    parser.add_argument("--model-scale", type=float, default=DEMO_SCALE,
+                        help=f"the bunny's scale (default {DEMO_SCALE:g}: 15.6 cm); 0.75: 9 times the shading points")
     parser.add_argument("--shot", type=Path, help="an existing benchmark shot (--build-only --keep DIR)")
     parser.add_argument("--keep", type=Path, help="keep the shot and renders in this folder")
     parser.add_argument("--build-only", action="store_true", help="build the shot (in --keep) and stop")
@@ -231,7 +240,7 @@ def main() -> int:
     work.mkdir(parents=True, exist_ok=True)
     use_source_tree(work)
     try:
-        shot = args.shot or build(work / "demo", max(args.frames, 3), resolution)
+        shot = args.shot or build(work / "demo", max(args.frames, 3), resolution, args.model_scale)
         if args.build_only:
             print(f"built {shot}")
             return 0
