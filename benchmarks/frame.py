@@ -14,9 +14,10 @@ Figures:
   ``readback``, the image's copy to the host, and ``write``, the wait for a writer thread, which add up
   to the frame's ``total``), ``written`` (the write itself, behind the next frame's render); the whole
   command's wall time.
-* ``writers`` (``--writers 1 2 4``): the last frame's image written 12 times through
-  :class:`subedit.io.frame_writer.FrameWriter` with each count of writer threads: seconds a frame (what
-  the render loop waits for when the writes are the slower part) and each write's own.
+* ``writers`` (``--writers 1 2 4``, ``--compressions zip zip:1 none``): the last frame's image written 12
+  times through :class:`subedit.io.frame_writer.FrameWriter` with each count of writer threads and each
+  EXR compression (``subedit render --compression``): seconds a frame (what the render loop waits for
+  when the writes are the slower part), each write's own, and the file's size.
 * ``culling`` (``--culling``): in one process, the renderer's session (:class:`RenderSession`, what
   ``subedit render`` runs) on the full view and the close-up, with culling on and off: the scatter
   pass's seconds (best of ``--repeat`` frames after the first), the points each pass computed, and the
@@ -172,10 +173,10 @@ def culling(shot: Path, resolution: tuple[int, int], device: str, repeat: int) -
     return out
 
 
-def writers(image: Path, counts: list[int], frames: int, folder: Path) -> dict:
+def writers(image: Path, counts: list[int], frames: int, folder: Path, compressions: list[str]) -> dict:
     """Seconds per frame of ``frames`` writes of a rendered frame's image through ``FrameWriter`` with each
-    count of writer threads (what the render loop waits for when the writes are slower than its frames),
-    and one write alone."""
+    count of writer threads and each EXR compression (what the render loop waits for when the writes are
+    slower than its frames), the files' size, and one write alone."""
     import numpy as np
     from subedit.io import frame_writer, images, textures
 
@@ -185,14 +186,18 @@ def writers(image: Path, counts: list[int], frames: int, folder: Path) -> dict:
     start = time.perf_counter()
     images.write_frames([folder / "alone.exr"], rgb, {})
     out["one write alone"] = time.perf_counter() - start
-    for threads in counts:
-        start = time.perf_counter()
-        with frame_writer.FrameWriter(threads=threads) as writer:
-            for k in range(frames):
-                writer.submit(k, [folder / f"w{threads}.{k:04d}.exr"], rgb, {})
-            written = writer.close()
-        out[f"{threads} writer(s)"] = {"per_frame": (time.perf_counter() - start) / frames,
-                                       "write": sum(w.seconds for w in written) / frames}
+    for compression in compressions:
+        for threads in counts:
+            start = time.perf_counter()
+            with frame_writer.FrameWriter(threads=threads, compression=compression) as writer:
+                for k in range(frames):
+                    writer.submit(k, [folder / f"w{threads}.{k:04d}.exr"], rgb, {})
+                written = writer.close()
+            name = f"{threads} writer(s)" if compression == images.RENDER_COMPRESSION else \
+                f"{threads} writer(s), {compression}"
+            out[name] = {"per_frame": (time.perf_counter() - start) / frames,
+                         "write": sum(w.seconds for w in written) / frames,
+                         "megabytes": written[-1].paths[0].stat().st_size / 1e6}
     return out
 
 
@@ -226,6 +231,8 @@ def main() -> int:
     parser.add_argument("--frames", type=int, default=3, help="frames 1..N (default 3)")
     parser.add_argument("--culling", action="store_true", help="also the culling figures (module notes)")
     parser.add_argument("--repeat", type=int, default=2, help="culling: frames after the first, best taken")
+    parser.add_argument("--compressions", nargs="+", default=["zip"], metavar="NAME",
+                        help="writers: these EXR compressions (subedit render --compression; default zip)")
     parser.add_argument("--writers", type=int, nargs="*", default=[],
                         help="also: per-frame seconds of 12 writes of the last frame through 1, 2, ... writer threads")
     parser.add_argument("--model-scale", type=float, default=DEMO_SCALE,
@@ -269,10 +276,10 @@ def main() -> int:
                     print(f"{name}: {value:.2e}")
         if args.writers:
             last = sorted((work / "frames").glob("f.*.exr"))[-1]
-            result["writers"] = writers(last, args.writers, 12, work / "writes")
+            result["writers"] = writers(last, args.writers, 12, work / "writes", args.compressions)
             for name, value in result["writers"].items():
-                shown = (f"{1e3 * value['per_frame']:.1f} ms a frame ({1e3 * value['write']:.1f} ms each write)"
-                         if isinstance(value, dict) else f"{1e3 * value:.1f} ms")
+                shown = (f"{1e3 * value['per_frame']:.1f} ms a frame ({1e3 * value['write']:.1f} ms each write, "
+                         f"{value['megabytes']:.1f} MB)" if isinstance(value, dict) else f"{1e3 * value:.1f} ms")
                 print(f"{name}: {shown}")
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / f"frame_{args.device}.json").write_text(json.dumps(result, indent=2))

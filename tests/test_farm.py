@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import OpenImageIO as oiio
 import pytest
 from subedit import capture
 from subedit.errors import InputError
@@ -235,6 +236,9 @@ def test_resume_renders_nothing_when_done_and_exactly_the_changed_frames(dask_cl
     # A different option is a different key: every frame again.
     code, other, _ = _farm_json(*args, "--resume", "--dome-samples", "64")
     assert code == 0 and other["rendered"] == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    code, other, _ = _farm_json(*args, "--resume", "--dome-samples", "64", "--compression", "piz")
+    assert code == 0 and other["rendered"] == [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]  # the files differ, so does the key
+    assert {oiio.ImageInput.open(str(p)).spec().getattribute("compression") for p in out.glob("s.*.exr")} == {"piz"}
 
 
 def test_dask_cli_scheduler_and_worker_serve_the_job(shot, serial, tmp_path):
@@ -322,7 +326,7 @@ def test_bad_farm_options_exit_2(shot, tmp_path):
 def test_openjd_template_validates_and_a_task_runs_with_openjd_run(shot, serial, tmp_path):
     job = shot.parent / "job.yaml"  # beside the stage: its paths are defaults relative to the template
     code, out, err = subedit("farm", "openjd", shot, "-o", job, "--frames", FRAMES, "--render-output",
-                             shot.parent / "renders" / "s.####.exr", *RES, "--json")
+                             shot.parent / "renders" / "s.####.exr", *RES, "--compression", "zip:1", "--json")
     assert code == 0, err
     record = json.loads(out)
     assert record["tasks"] == 6 and record["task_parameter"] == "Frame" and record["required_parameters"] == []
@@ -332,7 +336,8 @@ def test_openjd_template_validates_and_a_task_runs_with_openjd_run(shot, serial,
     assert template["specificationVersion"] == "jobtemplate-2023-09"
     task = template["steps"][0]["parameterSpace"]["taskParameterDefinitions"][0]
     assert task == {"name": "Frame", "type": "INT", "range": "1-6"}
-    assert template["steps"][0]["script"]["actions"]["onRun"]["args"][-2:] == ["--resolution", "32x32"]
+    assert template["steps"][0]["script"]["actions"]["onRun"]["args"][-4:] == ["--resolution", "32x32",
+                                                                              "--compression", "zip:1"]
     run = subprocess.run([str(BIN / "openjd"), "run", str(job), "--step", "Render", "--task-param", "Frame=3",
                           "-p", f"Subedit={BIN / 'subedit'}"], capture_output=True, text=True, cwd=tmp_path)
     assert run.returncode == 0, run.stdout + run.stderr

@@ -82,6 +82,53 @@ def test_render_exr_half_and_ntsc_rate(tmp_path):
     assert tuple(spec.getattribute("FramesPerSecond")) == (24000, 1001)
 
 
+def _smooth(height: int = 96, width: int = 128) -> np.ndarray:
+    """A smooth HDR image whose float32 mantissas repeat across rows: zlib levels give different sizes on it."""
+    y, x = np.mgrid[0:height, 0:width].astype(np.float32)
+    return np.stack([np.sin(x / 9.0) ** 2 * 4.0, y / height, np.full_like(x, 0.18)], axis=-1).astype(np.float32)
+
+
+@pytest.mark.parametrize("compression", ["none", "rle", "zips", "zip", "piz", "zip:1", "zips:9", "ZIP:4"])
+def test_render_exr_lossless_compressions_keep_every_bit(tmp_path, compression):
+    rgb = _smooth()
+    path = images.write_render_exr(tmp_path / "c.exr", rgb, compression=compression)
+    pixels, spec = _read(path)
+    assert spec.getattribute("compression") == compression.lower().partition(":")[0]
+    np.testing.assert_array_equal(_by_name(pixels, spec), rgb)
+
+
+def test_render_exr_compression_levels_and_lossy_quality_reach_the_file(tmp_path):
+    """zip's zlib level changes the file (1 against 9), and a DWA quality is written with the file."""
+    rgb = _smooth()
+    sizes = {level: images.write_render_exr(tmp_path / f"{level}.exr", rgb, compression=f"zip:{level}").stat().st_size
+             for level in (1, 9)}
+    assert sizes[1] > sizes[9]  # were the level dropped, both would be OpenEXR's default level's size
+    path = images.write_render_exr(tmp_path / "dwaa.exr", rgb, compression="dwaa:90")
+    _, spec = _read(path)
+    assert spec.getattribute("compression") == "dwaa" and spec.getattribute("openexr:dwaCompressionLevel") == 90.0
+
+
+@pytest.mark.parametrize("text, expected", [("zip", "zip"), (" PIZ ", "piz"), ("zip:01", "zip:1"),
+                                            ("dwab:45.0", "dwab:45"), ("dwaa:2.5", "dwaa:2.5")])
+def test_exr_compression_names_are_normalised(text, expected):
+    assert images.exr_compression(text) == expected
+
+
+@pytest.mark.parametrize("text, problem", [("bogus", "not an EXR compression"), ("htj2k", "not an EXR compression"),
+                                           ("zip:0", "1 to 9"), ("zip:10", "1 to 9"), ("zips:x", "1 to 9"),
+                                           ("piz:3", "piz takes no level"), ("dwaa:-1", "positive"),
+                                           ("dwaa:nan", "positive"), ("", "not an EXR compression")])
+def test_exr_compression_refuses_what_openimageio_would_replace_with_zip(tmp_path, text, problem):
+    from subedit.errors import OptionError
+
+    with pytest.raises(OptionError, match=problem) as caught:
+        images.exr_compression(text)
+    assert caught.value.option == "compression"
+    with pytest.raises(OptionError):
+        images.write_render_exr(tmp_path / "x.exr", _ramp(), compression=text)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_render_exr_accepts_gf_matrix(tmp_path):
     from pxr import Gf
 

@@ -283,6 +283,14 @@ def test_render_command_frames_outputs_and_json(wax_shot, tmp_path):
     spec = oiio.ImageInput.open(str(out / "wax.0103.exr")).spec()
     assert (spec.width, spec.height) == (8, 6) and spec.getattribute("subedit:frame") == 103.0
     assert spec.getattribute("subedit:camera") == "/Cam" and spec.getattribute("oiio:ColorSpace") == "lin_rec709_scene"
+    assert spec.getattribute("compression") == "zip"  # the default
+    result = run_subedit("render", wax_shot, "-o", out / "piz.exr", "-o", out / "piz.png", "--resolution", "8x6",
+                         "--compression", "PIZ")
+    assert result.returncode == 0, result.stderr
+    piz = oiio.ImageInput.open(str(out / "piz.exr"))
+    assert piz.spec().getattribute("compression") == "piz"
+    np.testing.assert_array_equal(piz.read_image(oiio.FLOAT), oiio.ImageInput.open(str(out / "wax.0101.exr"))
+                                  .read_image(oiio.FLOAT))  # lossless: the static shot, bit for bit
 
     def products(stage):
         settings = UsdRender.Settings.Define(stage, "/Render/Settings")
@@ -304,6 +312,7 @@ def test_render_command_bad_input_exits_2_with_one_line(wax_shot, tmp_path):
         (["--resolution", "12"], "resolution must be WxH"),
         (["--view", "Nope"], "Nope"),
         (["--camera", "/Nowhere"], "/Nowhere: camera not found on the stage"),
+        (["--compression", "zip:12"], "--compression 'zip:12': a zip level is a whole number from 1 to 9"),
     ]
     for extra, message in cases:
         result = run_subedit("render", wax_shot, "-o", tmp_path / "x.exr", *extra)

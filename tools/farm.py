@@ -138,7 +138,7 @@ def _render(args: argparse.Namespace) -> int:
     frames = render_tool.stage_frames(args)
     outputs = render_tool.frame_outputs(args, args.stage, frames)
     plan = jobs.plan_render(args.stage, frames, outputs, render_tool.render_options(args), args.prims, args.camera,
-                            args.settings, args.display, args.view, args.half, args.resume)
+                            args.settings, args.display, args.view, args.half, args.resume, args.compression)
     report = jobs.RenderReport([], [w.frame for w in plan.skipped], [], 0, 0.0)
     with jobs.locked_folders([p for w in plan.work for p in w.outputs]):
         if plan.todo:

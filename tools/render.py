@@ -65,7 +65,7 @@ def add_render_options(parser: argparse.ArgumentParser, outputs: bool = True) ->
     is the job template: ``outputs`` False leaves ``-o OUT`` out); returns their actions, so a job
     template can write them back as ``subedit render`` flags."""
     from subedit.errors import InputError
-    from subedit.io import colour
+    from subedit.io import colour, images
     from subedit.render.shot import RenderOptions
 
     try:
@@ -102,6 +102,11 @@ def add_render_options(parser: argparse.ArgumentParser, outputs: bool = True) ->
     add_option(parser, RenderOptions, "area_samples", "points per sphere or rect light (default {default})")
     parser.add_argument("--no-background", action="store_true", help="black where rays miss (not the dome)")
     parser.add_argument("--half", action="store_true", help="write EXRs as half floats")
+    parser.add_argument("--compression", default=images.RENDER_COMPRESSION, metavar="NAME",
+                        help=f"EXR compression (default {images.RENDER_COMPRESSION}): none, rle, zips, zip, piz, "
+                        "lossless; pxr24, b44, b44a "
+                        "(half only), dwaa, dwab, lossy; zip:1-9 and zips:1-9 set the zlib level (1: fastest), "
+                        "dwaa:Q and dwab:Q the quality (45)")
     parser.add_argument("--json", action="store_true",
                         help="print per-frame seconds, shading points (per material kind) and pairs")
     return parser._actions[first:]
@@ -170,6 +175,7 @@ def check_options(args: argparse.Namespace):
     if args.resolution is not None:  # before the scene is set up, not after its passes
         from subedit.io import limits
         limits.check_image_size(*args.resolution, shot.BYTES_PER_PIXEL, "--resolution")
+    args.compression = images.exr_compression(args.compression)
     config = material_io.stage_colour_config(stage_io.open_stage(args.stage, Usd.Stage.LoadNone))
     images.resolve_display_view(args.display, args.view, config)
     return config
@@ -250,8 +256,8 @@ def run(args: argparse.Namespace) -> int:
         report(last)
 
     try:
-        with frame_writer.FrameWriter(display=args.display, view=args.view, half=args.half,
-                                      config=config) as writer:
+        with frame_writer.FrameWriter(display=args.display, view=args.view, half=args.half, config=config,
+                                      compression=args.compression) as writer:
             try:
                 render_all(writer)
             except BaseException:

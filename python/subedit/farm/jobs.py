@@ -31,6 +31,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from ..errors import InputError
+from ..io import images
 from ..render.shot import RenderOptions
 from ..usd import material_io, scene
 from . import keys
@@ -183,14 +184,14 @@ class RenderPlan:
 def plan_render(stage: str | os.PathLike, frames: list[float], outputs: list[list[str]],
                 options: RenderOptions, prims: list[str] | None = None, camera: str | None = None,
                 settings: str | None = None, display: str | None = None, view: str | None = None,
-                half: bool = False, resume: bool = False) -> RenderPlan:
+                half: bool = False, resume: bool = False, compression: str = images.RENDER_COMPRESSION) -> RenderPlan:
     """Key every frame (:mod:`subedit.farm.keys`) and, with ``resume``, skip those whose outputs all carry
     their key. ``outputs[i]`` are frame ``i``'s files; paths are made absolute for the workers."""
     stage_path = os.path.abspath(stage)
     opened, _ = scene.open_render_stage(stage_path, prims, camera, settings)  # what the workers compose
     config = material_io.stage_colour_config(opened)
     described = {**asdict(options), "prims": prims, "camera": camera, "settings": settings, "display": display,
-                 "view": view, "half": half, "color_config": config.describe()}
+                 "view": view, "half": half, "compression": compression, "color_config": config.describe()}
     stage_keys = keys.stage_keys(opened, described)
     work = [FrameWork(float(f), tuple(os.path.abspath(p) for p in files), stage_keys.frame(float(f)))
             for f, files in zip(frames, outputs, strict=True)]
@@ -199,7 +200,7 @@ def plan_render(stage: str | os.PathLike, frames: list[float], outputs: list[lis
     todo = [w for w, d in zip(work, done, strict=True) if not d]
     job = RenderJob(stage=stage_path, options=options, stage_key=stage_keys.stage,
                     prims=tuple(prims) if prims else None, camera=camera, settings=settings, display=display,
-                    view=view, half=half, sequence=len(todo) > 1)
+                    view=view, half=half, compression=compression, sequence=len(todo) > 1)
     return RenderPlan(job, work, todo, skipped)
 
 

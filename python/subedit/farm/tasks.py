@@ -25,6 +25,7 @@ from contextlib import ExitStack
 from dataclasses import dataclass, field
 
 from ..errors import SubEditError
+from ..io import images
 from ..render.shot import RenderOptions, RenderSession
 from .keys import KEY_ATTRIBUTE
 
@@ -44,6 +45,7 @@ class RenderJob:
     display: str | None = None
     view: str | None = None
     half: bool = False
+    compression: str = images.RENDER_COMPRESSION
     sequence: bool = False
 
 
@@ -172,7 +174,8 @@ def render_chunk(job: RenderJob, frames: list[FrameWork]) -> list[FrameResult]:
                 frame = session.render(None if math.isnan(work.frame) else work.frame)
                 if writer is None:  # the stage's colour config is known once its session is open
                     writer = stack.enter_context(frame_writer.FrameWriter(
-                        display=job.display, view=job.view, half=job.half, config=_Worker.config, keep_going=True))
+                        display=job.display, view=job.view, half=job.half, config=_Worker.config, keep_going=True,
+                        compression=job.compression))
                 meta = {**frame.metadata(job.stage), KEY_ATTRIBUTE: work.key}
                 passes = {k: v for k, v in frame.seconds.items() if k != "total"}
                 wait = writer.submit(index, list(work.outputs), frame.image.rgb, meta)

@@ -59,15 +59,17 @@ class Written:
 
 class FrameWriter:
     """Writes frames' output sets on ``threads`` background threads (module notes); ``display``,
-    ``view``, ``half`` and ``config`` are those of :func:`subedit.io.images.write_frames`;
+    ``view``, ``half``, ``config`` and ``compression`` are those of :func:`subedit.io.images.write_frames`;
     ``keep_going``: frames are still taken after one failed (a farm chunk's), else none are. Use it
     as a context manager: leaving the block by an exception waits for the writes running."""
 
     def __init__(self, threads: int = WRITE_THREADS, display: str | None = None, view: str | None = None,
-                 half: bool = False, config: colour.ColourConfig | None = None, keep_going: bool = False) -> None:
+                 half: bool = False, config: colour.ColourConfig | None = None, keep_going: bool = False,
+                 compression: str = images.RENDER_COMPRESSION) -> None:
         self.threads = max(1, int(threads))
         self.keep_going = keep_going
-        self._options = {"display": display, "view": view, "half": half, "config": config}
+        self._options = {"display": display, "view": view, "half": half, "config": config,
+                         "compression": images.exr_compression(compression)}
         self._pool = ThreadPoolExecutor(max_workers=self.threads, thread_name_prefix="subedit-write")
         self._pending: deque[tuple[Hashable, Future]] = deque()
         self._in_flight: int | None = None  # set by the first frame's size (submit)

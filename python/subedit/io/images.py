@@ -19,6 +19,7 @@ never sees a half-written frame and a failed write leaves no debris.
 
 from __future__ import annotations
 
+import math
 import numbers
 import os
 from fractions import Fraction
@@ -27,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import OpenImageIO as oiio
 
-from ..errors import InputError
+from ..errors import InputError, OptionError
 from . import atomic, colour, textures
 
 #: Colour space of rendered pixels under the built-in config: linear Rec.709 primaries, D65,
@@ -43,10 +44,42 @@ COLOR_CONFIG_ATTR = "ocio:config"
 EXR_SUFFIXES = (".exr",)
 DISPLAY_SUFFIXES = (".png", ".jpg", ".jpeg")
 
+#: OpenEXR's compressions, by OpenImageIO's names. zip (zlib, 16 rows a block) and zips (one row) take a zlib
+#: level 1-9 (``zip:1``: faster, a few percent larger; OpenEXR's default is 4), dwaa and dwab a quality
+#: (``dwaa:45``, OpenEXR's default). The lossy ones: pxr24 (float32 kept to 24 bits), b44 and b44a (they
+#: compress half channels only: with ``--half``), dwaa and dwab (DCT).
+EXR_COMPRESSIONS = ("none", "rle", "zips", "zip", "piz", "pxr24", "b44", "b44a", "dwaa", "dwab")
+LOSSY_EXR_COMPRESSIONS = ("pxr24", "b44", "b44a", "dwaa", "dwab")
+#: A render's EXRs unless asked otherwise: lossless, and OpenEXR's most common choice for renders.
+RENDER_COMPRESSION = "zip"
+
 #: Metadata keys that are EXR standard attributes of type rational: a float passed for one is
 #: written as a fraction under OIIO's name for it, so OpenEXR's typed accessors can read it.
 _RATIONAL_ATTRIBUTES = {"framesPerSecond": "FramesPerSecond"}
 _INT32 = (-(2**31), 2**31 - 1)
+
+
+def exr_compression(text: str) -> str:
+    """``text`` as the EXR compression OpenImageIO is to write (:data:`EXR_COMPRESSIONS`, ``zip:LEVEL``,
+    ``dwaa:QUALITY``), normalised; :class:`OptionError` if it is none (OpenImageIO would write zip instead)."""
+    name, sep, level = str(text).strip().lower().partition(":")
+    if name not in EXR_COMPRESSIONS:
+        raise OptionError("compression", text, f"not an EXR compression (one of {', '.join(EXR_COMPRESSIONS)})")
+    if not sep:
+        return name
+    if name in ("zip", "zips"):
+        if not (level.isdigit() and 1 <= int(level) <= 9):
+            raise OptionError("compression", text, "a zip level is a whole number from 1 to 9")
+        return f"{name}:{int(level)}"
+    if name in ("dwaa", "dwab"):
+        try:
+            quality = float(level)
+        except ValueError:
+            quality = math.nan
+        if not (math.isfinite(quality) and quality > 0):
+            raise OptionError("compression", text, "a DWA quality is a positive number (OpenEXR's default: 45)")
+        return f"{name}:{quality:g}"
+    raise OptionError("compression", text, f"{name} takes no level")
 
 
 # --- OCIO display transforms ---------------------------------------------------------------------
@@ -161,9 +194,11 @@ def _set_attribute(spec: oiio.ImageSpec, key: str, value, text_only: bool = Fals
 
 
 def write_render_exr(path: str | os.PathLike, rgb: np.ndarray, metadata: dict | None = None,
-                     half: bool = False, config: colour.ColourConfig | None = None, staged: Path | None = None
-                     ) -> Path:
+                     half: bool = False, config: colour.ColourConfig | None = None, staged: Path | None = None,
+                     compression: str = RENDER_COMPRESSION) -> Path:
     """Write linear ``rgb`` ``(H, W, 3)`` as an R, G, B EXR tagged with the config's ``scene_linear``, atomically.
+
+    ``compression``: one :func:`exr_compression` accepts.
 
     The Rec.709 chromaticities are written only for ``lin_rec709_scene`` (another config's linear
     space may have other primaries; its name is the tag).
@@ -177,7 +212,7 @@ def write_render_exr(path: str | os.PathLike, rgb: np.ndarray, metadata: dict | 
     height, width, _ = pixels.shape
     spec = oiio.ImageSpec(width, height, 3, oiio.HALF if half else oiio.FLOAT)
     spec.channelnames = ("R", "G", "B")
-    spec.attribute("compression", "zip")
+    spec.attribute("compression", exr_compression(compression))
     # OIIO also writes this as the EXR ``colorInteropID`` attribute; chromaticities serve readers
     # that predate colour interop IDs.
     config = _config(config)
@@ -234,16 +269,18 @@ def write_display_image(path: str | os.PathLike, rgb: np.ndarray, display: str |
 
 def write_frame(path: str | os.PathLike, rgb: np.ndarray, metadata: dict | None = None,
                 display: str | None = None, view: str | None = None, half: bool = False,
-                config: colour.ColourConfig | None = None, staged: Path | None = None) -> Path:
-    """Write a rendered frame by extension: ``.exr`` linear, ``.png``/``.jpg``/``.jpeg`` for display
-    (atomically, or into ``staged`` for a caller that publishes it)."""
+                config: colour.ColourConfig | None = None, staged: Path | None = None,
+                compression: str = RENDER_COMPRESSION) -> Path:
+    """Write a rendered frame by extension: ``.exr`` linear (``half``, ``compression``), ``.png``/``.jpg``/``.jpeg``
+    for display (atomically, or into ``staged`` for a caller that publishes it)."""
     path = Path(path)
     suffix = path.suffix.lower()
     config = _config(config)
     if suffix in EXR_SUFFIXES:
         if display is not None or view is not None:
             resolve_display_view(display, view, config)  # an EXR is not display-referred, but a typo is still an error
-        return write_render_exr(path, rgb, metadata, half=half, config=config, staged=staged)
+        return write_render_exr(path, rgb, metadata, half=half, config=config, staged=staged,
+                                compression=compression)
     if suffix in DISPLAY_SUFFIXES:
         return write_display_image(path, rgb, display, view, metadata=metadata, config=config, staged=staged)
     found = f"'{path.suffix}'" if path.suffix else "(no extension)"
@@ -252,11 +289,11 @@ def write_frame(path: str | os.PathLike, rgb: np.ndarray, metadata: dict | None 
 
 def write_frames(paths: list[str | os.PathLike], rgb: np.ndarray, metadata: dict | None = None,
                  display: str | None = None, view: str | None = None, half: bool = False,
-                 config: colour.ColourConfig | None = None) -> list[Path]:
+                 config: colour.ColourConfig | None = None, compression: str = RENDER_COMPRESSION) -> list[Path]:
     """Write one frame's outputs (``-o a.exr -o b.png``) as one set (:func:`subedit.io.atomic.replace_files`):
     every file written and checked before the first is renamed into place, so a failure publishes none."""
     with atomic.replace_files(paths, "rendered frame", sync=False) as staged:  # each writer syncs its file
-        return [write_frame(path, rgb, metadata, display, view, half, config, staged=tmp)
+        return [write_frame(path, rgb, metadata, display, view, half, config, staged=tmp, compression=compression)
                 for path, tmp in zip(paths, staged, strict=True)]
 
 
