@@ -103,10 +103,9 @@ def add_render_options(parser: argparse.ArgumentParser, outputs: bool = True) ->
     parser.add_argument("--no-background", action="store_true", help="black where rays miss (not the dome)")
     parser.add_argument("--half", action="store_true", help="write EXRs as half floats")
     parser.add_argument("--compression", default=images.RENDER_COMPRESSION, metavar="NAME",
-                        help=f"EXR compression (default {images.RENDER_COMPRESSION}): none, rle, zips, zip, piz, "
-                        "lossless; pxr24, b44, b44a "
-                        "(half only), dwaa, dwab, lossy; zip:1-9 and zips:1-9 set the zlib level (1: fastest), "
-                        "dwaa:Q and dwab:Q the quality (45)")
+                        help=f"EXR compression (default {images.RENDER_COMPRESSION}): lossless none, rle, zips, zip, "
+                        "piz; lossy pxr24, b44, b44a (half only), dwaa, dwab; zip:1-9 and zips:1-9 set the zlib "
+                        "level (1: fastest; zip alone is 4), dwaa:Q and dwab:Q the quality (45)")
     parser.add_argument("--json", action="store_true",
                         help="print per-frame seconds, shading points (per material kind) and pairs")
     return parser._actions[first:]

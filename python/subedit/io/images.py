@@ -49,7 +49,6 @@ DISPLAY_SUFFIXES = (".png", ".jpg", ".jpeg")
 #: (``dwaa:45``, OpenEXR's default). The lossy ones: pxr24 (float32 kept to 24 bits), b44 and b44a (they
 #: compress half channels only: with ``--half``), dwaa and dwab (DCT).
 EXR_COMPRESSIONS = ("none", "rle", "zips", "zip", "piz", "pxr24", "b44", "b44a", "dwaa", "dwab")
-LOSSY_EXR_COMPRESSIONS = ("pxr24", "b44", "b44a", "dwaa", "dwab")
 #: A render's EXRs unless asked otherwise: lossless, and OpenEXR's most common choice for renders.
 RENDER_COMPRESSION = "zip"
 
