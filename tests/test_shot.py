@@ -284,8 +284,7 @@ def test_render_command_frames_outputs_and_json(wax_shot, tmp_path):
     assert (spec.width, spec.height) == (8, 6) and spec.getattribute("subedit:frame") == 103.0
     assert spec.getattribute("subedit:camera") == "/Cam" and spec.getattribute("oiio:ColorSpace") == "lin_rec709_scene"
     assert spec.getattribute("compression") == "zip"  # the default
-    result = run_subedit("render", wax_shot, "-o", out / "piz.exr", "-o", out / "piz.png", "--resolution", "8x6",
-                         "--compression", "PIZ")
+    result = run_subedit("render", wax_shot, "-o", out / "piz.exr", "--resolution", "8x6", "--compression", "PIZ")
     assert result.returncode == 0, result.stderr
     piz = oiio.ImageInput.open(str(out / "piz.exr"))
     assert piz.spec().getattribute("compression") == "piz"
