@@ -271,6 +271,7 @@ def test_render_command_frames_outputs_and_json(wax_shot, tmp_path):
     assert result.returncode == 0, result.stderr
     record = json.loads(result.stdout)
     assert [f["frame"] for f in record["frames"]] == [101.0, 103.0]
+    assert record["exr"] == {"compression": "zip", "half": False}
     first = record["frames"][0]
     assert first["outputs"] == [str(out / "wax.0101.exr"), str(out / "wax.0101.png")]
     assert first["resolution"] == [8, 6] and first["shading_points"] == 17 * 17 and first["pairs"] > 0

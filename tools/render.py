@@ -267,6 +267,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         display, view = images.resolve_display_view(args.display, args.view, config)
         print_json({"stage": args.stage, "device": args.device,
+                    "exr": {"compression": args.compression, "half": args.half},
                     "color_config": {**config.describe(), "scene_linear": images.render_color_space(config),
                                      "display": display, "view": view},
                     "frames": records})
