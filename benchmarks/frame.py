@@ -28,7 +28,7 @@ Writes ``docs/benchmarks/frame_DEVICE.json`` and ``frame_DEVICE.png`` (every sta
     python benchmarks/frame.py --device cpu --resolution 480x360 --frames 3 --culling
     python benchmarks/frame.py --device cuda --resolution 1920x1080 --frames 24 --culling
     python benchmarks/frame.py --build-only --keep build/frame-shot --resolution 1920x1080   # a shot to carry
-    python benchmarks/frame.py --build-only --keep build/frame-large --model-scale 0.75       # 9x the points
+    python benchmarks/frame.py --build-only --keep build/frame-large --model-scale 0.75       # 8.6x the points
 
 ``--model-scale 0.75`` builds the bunny three times larger, remeshed at the same edge (about 207,000
 shading points instead of 23,894): on a GPU the demo bunny's scatter pass is a launch or two whatever it
@@ -236,7 +236,7 @@ def main() -> int:
     parser.add_argument("--writers", type=int, nargs="*", default=[],
                         help="also: per-frame seconds of 12 writes of the last frame through 1, 2, ... writer threads")
     parser.add_argument("--model-scale", type=float, default=DEMO_SCALE,
-                        help=f"the bunny's scale (default {DEMO_SCALE:g}: 15.6 cm); 0.75: 9 times the shading points")
+                        help=f"the bunny's scale (default {DEMO_SCALE:g}: 15.6 cm); 0.75: 8.6 times the shading points")
     parser.add_argument("--shot", type=Path, help="an existing benchmark shot (--build-only --keep DIR)")
     parser.add_argument("--keep", type=Path, help="keep the shot and renders in this folder")
     parser.add_argument("--build-only", action="store_true", help="build the shot (in --keep) and stop")
