@@ -18,7 +18,7 @@ LIBRARY = REPO / "python" / "subedit"
 #: ``testing`` sits above everything and nothing imports it.
 LAYERS = {
     "errors": 0,
-    "model": 1,
+    "model": 1, "cores": 1,
     "io": 2, "kernels": 2,
     "capture": 3, "usd": 3,
     "simulate": 4, "fit": 4, "edit": 4, "mesh": 4,
@@ -30,7 +30,7 @@ HEAVY = ("warp", "pxr", "OpenImageIO", "PyOpenColorIO", "pymeshlab", "MaterialX"
 #: The heavy packages each part may import directly (numpy, scipy and the standard library are
 #: open to all); anything else it reaches through a lower layer.
 HEAVY_ALLOWED = {
-    "errors": set(), "model": set(), "capture": set(), "simulate": set(), "fit": set(),
+    "errors": set(), "cores": set(), "model": set(), "capture": set(), "simulate": set(), "fit": set(),
     "io": {"OpenImageIO", "PyOpenColorIO"},
     "kernels": {"warp"},
     "usd": {"pxr"},

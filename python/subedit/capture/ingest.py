@@ -22,6 +22,7 @@ from typing import TypeVar
 
 import numpy as np
 
+from .. import cores
 from ..errors import InputError
 from ..io import limits, textures
 from ..model.material import CHANNELS
@@ -375,14 +376,11 @@ def chunk_entries(tensor_entries: int) -> int:
 
 
 def decoding_threads(threads: int | None = None) -> int:
-    """Decoding threads for ``threads``; None: the cores this process may run on, at most :data:`DECODING_THREADS`."""
+    """Decoding threads for ``threads``; None: :func:`subedit.cores.threads` (the cores this process may
+    run on, or ``SUBEDIT_CPU_THREADS``), at most :data:`DECODING_THREADS`."""
     if threads is not None:
         return max(1, int(threads))
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(cores, DECODING_THREADS))
+    return min(cores.threads(), DECODING_THREADS)
 
 
 def read_images(manifest: CaptureManifest, threads: int | None = None,

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import cores
 from ..errors import InputError
 from ..io import atomic, colour
 from ..model import profile
@@ -256,7 +257,7 @@ def hallucinate(photo: np.ndarray, source: SubEditMaterial, assignments, guide: 
 def normalisers(shape: np.ndarray) -> np.ndarray:
     """:func:`subedit.model.profile.shape_integral` of ``(H, W, 3, n + 1)`` shapes, by row bands on threads
     (numpy releases the GIL in its loops; each shape's integral depends on that shape alone)."""
-    bands = np.array_split(np.arange(shape.shape[0]), os.cpu_count() or 1)
+    bands = np.array_split(np.arange(shape.shape[0]), cores.threads())
     with ThreadPoolExecutor(max_workers=len(bands)) as pool:
         parts = pool.map(lambda rows: profile.shape_integral(shape[rows[0]:rows[-1] + 1]), [b for b in bands if len(b)])
         return np.concatenate(list(parts))

@@ -28,7 +28,6 @@ The area weighting makes the innermost annuli, where the energy is densest, coun
 
 from __future__ import annotations
 
-import os
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import nullcontext
 from dataclasses import dataclass
@@ -40,6 +39,7 @@ try:
 except ImportError:  # a source checkout on a kernels-only node (the loss benchmark): BLAS keeps its threads
     threadpool_limits = None
 
+from .. import cores
 from ..errors import InputError
 from ..model import profile
 from ..model.material import SubEditMaterial
@@ -264,7 +264,7 @@ def fit_burley(material: SubEditMaterial) -> BurleyFit:
     # on one thread meanwhile: the chunks already fill the cores, and OpenBLAS's own threads, woken
     # for every block's matrix products and spinning between them, took as much CPU as the fit itself.
     one_blas_thread = threadpool_limits(limits=1, user_api="blas") if threadpool_limits else nullcontext()
-    with one_blas_thread, ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+    with one_blas_thread, ThreadPoolExecutor(max_workers=cores.threads()) as pool:
         list(pool.map(fit_rows, range(0, len(shapes), CHUNK)))
     grid = _grid(n)
     at_bound = int(np.count_nonzero((t <= grid[0] * (1 + 1e-9)) | (t >= grid[-1] * (1 - 1e-9))))

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from pxr import Sdf, Usd
 
+from .. import cores
 from ..errors import InputError
 from ..io import atomic, colour, heatmaps, textures
 from ..model.material import SubEditMaterial
@@ -185,7 +186,7 @@ def export_material(prim: Usd.Prim, target: str, out_path: Path, out: atomic.Out
         return out.published_path(entries[key])
 
     first = sorted(writers, key=lambda key: key != material_io.SHAPE)  # the longest job starts first
-    with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+    with ThreadPoolExecutor(max_workers=cores.threads()) as pool:
         published = dict(zip(first, pool.map(write, first), strict=True))
     files = {key: published[key] for key in writers}
     staged = {key: entry.staged for key, entry in entries.items()}

@@ -18,6 +18,7 @@ import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 
+from .. import cores
 from ..errors import InputError
 
 #: The interface a local cluster listens on: this machine only.
@@ -46,7 +47,7 @@ LOCAL_CONFIG = {"distributed.worker.profile.enabled": False, "distributed.admin.
 def default_workers(gpu: bool) -> int:
     """Local workers when none are asked for: one per core on the CPU, one GPU worker otherwise (the
     command line asks Warp how many GPUs there are)."""
-    return 1 if gpu else max(1, len(os.sched_getaffinity(0)))
+    return 1 if gpu else cores.available()
 
 
 def local_cluster(workers: int, gpu: bool = False):
@@ -65,10 +66,10 @@ def local_cluster(workers: int, gpu: bool = False):
             # The cores are shared out: each worker's CPU launches run on its share of them
             # (kernels.tiling), so N workers on N cores do not each start a thread per core. A
             # SUBEDIT_CPU_THREADS already set is the user's and is inherited as it is.
-            share = max(1, len(os.sched_getaffinity(0)) // workers)
-            threads = os.environ.get("SUBEDIT_CPU_THREADS", "").strip() or str(share)
+            share = max(1, cores.available() // workers)
+            threads = os.environ.get(cores.THREADS_VARIABLE, "").strip() or str(share)
             return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                                host=LOCALHOST, silence_logs=LOCAL_LOG_LEVEL, env={"SUBEDIT_CPU_THREADS": threads},
+                                host=LOCALHOST, silence_logs=LOCAL_LOG_LEVEL, env={cores.THREADS_VARIABLE: threads},
                                 preload=[PRELOAD])
         return _gpu_cluster(workers)
 

@@ -16,12 +16,11 @@ most :data:`HOST_THREADS` of its threads at once (:func:`host_workers`).
 
 from __future__ import annotations
 
-import os
 import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 
-from ..errors import InputError
+from .. import cores
 from .device import wp
 
 #: Tiles per worker thread: small enough that an uneven tile (shadowed points, background pixels)
@@ -43,18 +42,9 @@ _pool_lock = threading.Lock()
 
 
 def cpu_workers() -> int:
-    """The threads a tiled CPU launch uses: the cores this process may run on (``SUBEDIT_CPU_THREADS``
-    overrides; 1 turns tiling off)."""
-    env = os.environ.get("SUBEDIT_CPU_THREADS", "").strip()
-    if env:
-        try:
-            return max(1, int(env))
-        except ValueError:
-            raise InputError(f"SUBEDIT_CPU_THREADS={env!r}: not a whole number of threads") from None
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not Linux
-        return max(1, os.cpu_count() or 1)
+    """The threads a tiled CPU launch uses: :func:`subedit.cores.threads` (the cores this process may run
+    on; ``SUBEDIT_CPU_THREADS`` overrides, 1 turns tiling off)."""
+    return cores.threads()
 
 
 def host_workers() -> int:
