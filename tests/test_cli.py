@@ -132,7 +132,7 @@ def test_flag_defaults_come_from_the_library():
 
     fit_args = _parsed("fit", "cap", "-o", "x.usda")
     assert {k: fit_args[k] for k in ("segments", "lam", "max_radius", "weights", "tol", "max_iters", "device",
-                                 "forward", "ior", "shape_refinement")} == \
+                                 "forward", "ior", "shape_refinement", "far_nodes")} == \
         {k: v for k, v in dataclasses.asdict(FitOptions()).items() if k in fit_args}
     render_args = _parsed("render", "shot.usda")
     assert {k: v for k, v in dataclasses.asdict(RenderOptions()).items() if k in render_args} == \

@@ -206,11 +206,31 @@ def test_cli_rejects_bad_options(tmp_path, truth, args, message):
     ({"segments": 1}, "segments"), ({"lam": -1.0}, "lam"), ({"max_radius": 0.0}, "max_radius"),
     ({"weights": "bogus"}, "weights"), ({"forward": "bogus"}, "forward"),
     ({"ior": 0.5}, "ior"), ({"tol": 1.0}, "tol"), ({"max_iters": -1}, "max_iters"),
+    ({"far_nodes": 17}, "far_nodes"), ({"far_nodes": 4, "forward": "centre"}, "far_nodes"),
 ])
 def test_options_name_the_field_not_a_flag(options, field):
     with pytest.raises(OptionError) as info:
         fit.FitOptions(**options).check()
     assert info.value.option == field and str(info.value).startswith(f"{field} ") and "--" not in str(info.value)
+
+
+def test_far_nodes_flag_reaches_the_fit(tmp_path, truth):
+    """``--far-nodes 4`` fits what ``FitOptions(far_nodes=4)`` fits (bit for bit: the same code and data), which
+    differs from the default's centre samples; with ``--forward centre`` it is refused (it would change nothing)."""
+    capture.generate_capture(truth, tmp_path / "cap", beams="all", noise=None)
+    result = run_subedit("fit", tmp_path / "cap", "-o", tmp_path / "far.usda", "--segments", str(SEGMENTS),
+                         "--far-nodes", "4", "--material-name", "Wax")
+    assert result.returncode == 0, result.stderr
+    stage = stage_io.open_stage(tmp_path / "far.usda")
+    written = material_io.read_material(stage.GetPrimAtPath("/Wax"))
+    far, _ = fit.fit_capture(tmp_path / "cap", fit.FitOptions(segments=SEGMENTS, far_nodes=4))
+    centre, _ = fit.fit_capture(tmp_path / "cap", fit.FitOptions(segments=SEGMENTS))
+    np.testing.assert_array_equal(written.albedo, far.material.albedo)
+    assert np.abs(far.material.albedo - centre.material.albedo).max() > 1e-4  # the far pixels' area reached the fit
+    refused = run_subedit("fit", tmp_path / "cap", "-o", tmp_path / "x.usda", "--far-nodes", "4", "--forward", "centre")
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr
+    assert "--far-nodes 4: applies only to the pixel forward model" in refused.stderr
+    assert not (tmp_path / "x.usda").exists()
 
 
 def test_a_radius_beyond_the_capture_names_the_option(exact):

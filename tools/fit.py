@@ -93,6 +93,11 @@ def add_fit_options(parser: argparse.ArgumentParser, material_name_default: bool
                f"default): the fewest of {', '.join(map(str, fitting.SHAPE_REFINEMENTS))} whose stored error is "
                f"at most {1 + fitting.STORAGE_TOLERANCE:g} times the fitted profiles'", type=refinement_value,
                metavar="{auto,N}")
+    add_option(parser, FitOptions, "far_nodes", "with --forward pixel: radial nodes (1 to "
+               f"{fitting.PIXEL_NODES}) that average each pixel beyond the first ring over its area, as the "
+               f"{fitting.PIXEL_NODES} nodes of the near pixels do (default: its centre; with 4, the albedo's "
+               "+0.5-0.7 %% at pitches of 0.4-0.5 mm becomes +0.4-0.5 %%, for 1.4-1.7 times the CPU time)",
+               type=int, metavar="N")
     add_option(parser, FitOptions, "ior", "refractive index to store as subedit:ior (default: the capture "
                "manifest's ior, else 1)", type=float)
     if material_name_default:
@@ -115,7 +120,7 @@ def fit_options(args: argparse.Namespace):
     options = fit.FitOptions(segments=segments.REFERENCE_SEGMENTS if args.segments == AUTO else args.segments,
                              lam=args.lam, max_radius=args.max_radius, weights=args.weights, tol=args.tol,
                              max_iters=args.max_iters, device=args.device, forward=args.forward, ior=args.ior,
-                             shape_refinement=args.shape_refinement)
+                             far_nodes=args.far_nodes, shape_refinement=args.shape_refinement)
     options.check()
     return options
 

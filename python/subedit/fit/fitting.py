@@ -138,6 +138,8 @@ class FitOptions:
             raise OptionError("shapes", self.shapes, f"expected one of {', '.join(SHAPES)}")
         if self.far_nodes is not None and not 1 <= self.far_nodes <= PIXEL_NODES:
             raise OptionError("far_nodes", self.far_nodes, f"expected 1 to {PIXEL_NODES} (or None: pixel centres)")
+        if self.far_nodes is not None and self.forward != "pixel":
+            raise OptionError("far_nodes", self.far_nodes, "applies only to the pixel forward model (forward = pixel)")
         if not (isinstance(self.shape_refinement, int) and 0 <= self.shape_refinement <= MAX_SHAPE_REFINEMENT):
             raise OptionError("shape_refinement", self.shape_refinement,
                               f"expected a whole number from 1 to {MAX_SHAPE_REFINEMENT}, or 0 (auto)")
