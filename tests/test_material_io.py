@@ -159,8 +159,13 @@ def test_open_stage_errors(tmp_path):
         stage_io.open_stage(tmp_path / "missing.usda")
     bad = tmp_path / "bad.usda"
     bad.write_text("#usda 1.0\ndef Xform \"A\" {\n  float x = \n}\n")
-    with pytest.raises(InputError, match="bad.usda: cannot open stage"):
-        stage_io.open_stage(bad)
+    with pytest.raises(InputError, match=r"bad.usda: cannot open stage \(.*bad.usda:3:\d+: ") as info:
+        stage_io.open_stage(bad)  # USD's first error, the parse error with its line, named
+    assert "Error in" not in str(info.value) and "Failed to open layer" not in str(info.value)
+    text = tmp_path / "notes.txt"
+    text.write_text("not a stage\n")
+    with pytest.raises(InputError, match=r"notes.txt: cannot open stage \(Cannot determine file format for @.*@\)$"):
+        stage_io.open_stage(text)
 
 
 def test_material_rejects_inconsistent_arrays(small_material):

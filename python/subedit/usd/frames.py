@@ -22,6 +22,7 @@ from collections.abc import Iterable
 from pxr import Tf, Usd, UsdUtils
 
 from ..errors import InputError
+from .stage_io import usd_reason
 
 #: The frame value of ``Usd.TimeCode.Default()`` (NaN): ``Usd.TimeCode(DEFAULT_TIME).IsDefault()``.
 DEFAULT_TIME = Usd.TimeCode.Default().GetValue()
@@ -40,19 +41,12 @@ def is_default_time(frame: float) -> bool:
     return math.isnan(frame)
 
 
-def _usd_reason(exc: Tf.ErrorException) -> str:
-    """The message of a Tf error without its 'Error in ... at line ... in file ...' preamble."""
-    text = " ".join(str(exc).split())
-    reason = text.rsplit(" : '", 1)[-1]
-    return reason[:-1] if reason.endswith("'") else reason
-
-
 def _frame_range(spec: str, part: str) -> UsdUtils.TimeCodeRange:
     where = f"frame spec {part!r}" + (f" in {spec!r}" if part != spec else "")
     try:
         time_range = UsdUtils.TimeCodeRange.CreateFromFrameSpec(part)
     except Tf.ErrorException as exc:
-        raise InputError(f"invalid {where}: {_usd_reason(exc)}") from exc
+        raise InputError(f"invalid {where}: {usd_reason(exc)}") from exc
     if not part:
         raise InputError(f"invalid {where}: empty (use e.g. 101, 101:110 or 101:110x2)")
     if not time_range.IsValid():

@@ -6,7 +6,6 @@ Needs only usd-core (no image libraries), so scene extraction can run where Open
 from __future__ import annotations
 
 import os
-import re
 from pathlib import Path
 
 from pxr import Sdf, Tf, Usd, UsdGeom
@@ -20,6 +19,17 @@ DEFAULT_TIME = Usd.TimeCode.Default()
 LAYER_SUFFIXES = (".usd", ".usda", ".usdc")
 
 
+def usd_reason(exc: Tf.ErrorException, limit: int = 300) -> str:
+    """The first message of a USD error, without its "Error in ... at line ... in file ..." preamble.
+
+    USD raises one exception for a chain of errors, the cause first ("Cannot determine file format",
+    a parse error with its line) and then what failed because of it ("Failed to open layer").
+    """
+    messages = [" ".join(str(getattr(error, "commentary", "")).split()) for error in exc.args]
+    messages = [m for m in messages if m] or [" ".join(str(exc).split())]
+    return messages[0][:limit]
+
+
 def open_stage(path: str | os.PathLike, load: Usd.Stage.InitialLoadSet = Usd.Stage.LoadAll) -> Usd.Stage:
     """Open a stage; a missing or unreadable file raises :class:`InputError` naming it."""
     path = Path(path)
@@ -28,8 +38,7 @@ def open_stage(path: str | os.PathLike, load: Usd.Stage.InitialLoadSet = Usd.Sta
     try:
         stage = Usd.Stage.Open(str(path), load)
     except Tf.ErrorException as exc:
-        reason = " ".join(str(exc).split())
-        raise InputError(f"{path}: cannot open stage ({reason[:300]})") from exc
+        raise InputError(f"{path}: cannot open stage ({usd_reason(exc)})") from exc
     if stage is None:
         raise InputError(f"{path}: cannot open stage")
     return stage
@@ -47,9 +56,7 @@ def save_layer(layer: Sdf.Layer, path: str | os.PathLike | None = None) -> Path:
         try:
             exported = layer.Export(str(tmp))
         except Tf.ErrorException as exc:  # e.g. a full disk: USD raises rather than returning False
-            first = re.search(r"'([^']+)'", str(exc))  # USD's first message: the write's own error
-            reason = first[1] if first else " ".join(str(exc).split())[:200]
-            raise InputError(f"{path}: cannot write layer ({reason})") from exc
+            raise InputError(f"{path}: cannot write layer ({usd_reason(exc, 200)})") from exc
         if not exported:
             raise InputError(f"{path}: cannot write layer")
     return path
