@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import subedit
-from pxr import Sdf, Usd
+from pxr import Sdf, Tf, Usd
 from subedit.io import textures
 from subedit.usd import material_io
 from subedit_tools import main as subedit_main
@@ -138,16 +138,20 @@ def test_failed_edit_leaves_no_new_layer(scene):
 def test_internal_errors_are_exit_3_and_environment_errors_exit_2(monkeypatch, capfd, scene):
     from subedit_tools import check
 
+    (scene / "notes.txt").write_text("not a layer\n")
+    with pytest.raises(Tf.ErrorException) as usd_error:  # USD's own error, escaping a tool: its first message
+        Usd.Stage.Open(str(scene / "notes.txt"))
     for exc, code, said in [(ZeroDivisionError("bug"), 3, "internal error ZeroDivisionError: bug (rerun with --debug"),
                             (MemoryError(), 2, "not enough memory"),
                             (PermissionError(13, "Permission denied", "/x/y.usda"), 2, "/x/y.usda: Permission denied"),
-                            (RecursionError(), 2, "nested too deeply")]:
+                            (RecursionError(), 2, "nested too deeply"),
+                            (usd_error.value, 2, "USD: Cannot determine file format for @")]:
         def boom(args, exc=exc):
             raise exc
         monkeypatch.setattr(check, "run", boom)
         assert subedit_main.main(["check", str(scene / "shot.usda")]) == code
         err = capfd.readouterr().err
-        assert err.count("\n") == 1 and said in err and "Traceback" not in err
+        assert err.count("\n") == 1 and said in err and "Traceback" not in err and "Error in" not in err
     with pytest.raises(ZeroDivisionError):  # --debug lets it through, with its traceback
         monkeypatch.setattr(check, "run", lambda args: 1 / 0)
         subedit_main.main(["check", str(scene / "shot.usda"), "--debug"])

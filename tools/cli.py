@@ -62,7 +62,9 @@ def failure(exc: BaseException, flags: dict[str, str]) -> tuple[int, str]:
     if isinstance(exc, RecursionError):
         return EXIT_BAD_INPUT, "input nested too deeply to read"
     if _is_usd_error(exc):
-        return EXIT_BAD_INPUT, "USD: " + one_line(exc)
+        from subedit.usd.stage_io import usd_reason  # USD is loaded: it raised this
+
+        return EXIT_BAD_INPUT, "USD: " + usd_reason(exc, 400)
     if isinstance(exc, UnicodeError):
         return EXIT_BAD_INPUT, f"not UTF-8 text ({one_line(exc)})"
     return EXIT_INTERNAL, (f"internal error {type(exc).__name__}: {one_line(exc, 200)} "
