@@ -100,6 +100,10 @@ def test_cli_list_and_json_summary(tmp_path):
     (["homogeneous", "-o", "x", "--set", "g=2"], "g = 2.0 must lie in"),
     (["homogeneous", "-o", "x", "--device", "cuda"], "not available"),
     (["homogeneous"], "needs MATERIAL and -o"),
+    (["homogeneous", "-o", "x", "--photons", "-5"], "--photons -5: must be at least 1"),
+    (["homogeneous", "-o", "x", "--pitch", "-0.2"], "--pitch -0.2: must be positive"),
+    (["homogeneous", "-o", "x", "--pitch", "0"], "--pitch 0: must be positive"),
+    (["homogeneous", "-o", "x", "--max-radius", "nan"], "--max-radius nan: must be positive"),
 ])
 def test_cli_bad_input_exits_2(tmp_path, args, message):
     result = run_subedit("simulate", *args)

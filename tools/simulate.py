@@ -106,10 +106,12 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("simulate needs MATERIAL and -o DIR (or --list)")
     entry = volumes.library_entry(args.material)
     width, height = args.size or entry.size
-    pitch = args.pitch or entry.pitch
-    max_radius = args.max_radius or entry.max_radius
-    if pitch <= 0 or max_radius <= 0 or args.photons < 1:
-        raise InputError("--pitch and --max-radius must be positive and --photons at least 1")
+    pitch = entry.pitch if args.pitch is None else args.pitch  # not `or`: --pitch 0 is refused, not ignored
+    max_radius = entry.max_radius if args.max_radius is None else args.max_radius
+    for flag, value, ok in (("--pitch", pitch, pitch > 0), ("--max-radius", max_radius, max_radius > 0),
+                            ("--photons", args.photons, args.photons >= 1)):
+        if not ok:  # NaN fails its comparison too
+            raise InputError(f"{flag} {value:g}: must be {'at least 1' if flag == '--photons' else 'positive'}")
     settings = parse_settings(args.set)
     volume = entry.volume(width, height, pitch, settings)
     provenance = {"material": entry.name, "settings": {k: v for k, v in vars(settings).items() if v is not None}}
