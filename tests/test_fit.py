@@ -203,7 +203,8 @@ def test_cli_rejects_bad_options(tmp_path, truth, args, message):
 
 
 @pytest.mark.parametrize("options,field", [
-    ({"segments": 1}, "segments"), ({"lam": -1.0}, "lam"), ({"max_radius": 0.0}, "max_radius"),
+    ({"segments": 1}, "segments"), ({"lam": -1.0}, "lam"), ({"lam": float("inf")}, "lam"),
+    ({"max_radius": 0.0}, "max_radius"),
     ({"weights": "bogus"}, "weights"), ({"forward": "bogus"}, "forward"),
     ({"ior": 0.5}, "ior"), ({"tol": 1.0}, "tol"), ({"max_iters": -1}, "max_iters"),
     ({"far_nodes": 17}, "far_nodes"), ({"far_nodes": 4, "forward": "centre"}, "far_nodes"),

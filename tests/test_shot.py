@@ -313,6 +313,8 @@ def test_render_command_bad_input_exits_2_with_one_line(wax_shot, tmp_path):
         (["--view", "Nope"], "Nope"),
         (["--camera", "/Nowhere"], "/Nowhere: camera not found on the stage"),
         (["--compression", "zip:12"], "--compression 'zip:12': a zip level is a whole number from 1 to 9"),
+        (["--cutoff", "inf"], "--cutoff inf: must lie in (0, 1]"),  # once rendered with a gather grid of infinite cells
+        (["--cutoff", "0"], "--cutoff 0: must lie in (0, 1]"),
     ]
     for extra, message in cases:
         result = run_subedit("render", wax_shot, "-o", tmp_path / "x.exr", *extra)

@@ -97,7 +97,7 @@ def add_render_options(parser: argparse.ArgumentParser, outputs: bool = True) ->
                         "colorConfiguration says otherwise)")
     parser.add_argument("--view", help=f"OCIO view for PNG/JPEG (default {view!r}; {views})")
     add_option(parser, RenderOptions, "cutoff",
-               "gather radius in scattering ranges (default {default}: the whole profile; less is faster)")
+               "gather radius in scattering ranges, in (0, 1] (default {default}: the whole profile; less is faster)")
     add_option(parser, RenderOptions, "dome_samples", "directions per dome light (default {default})")
     add_option(parser, RenderOptions, "area_samples", "points per sphere or rect light (default {default})")
     parser.add_argument("--no-background", action="store_true", help="black where rays miss (not the dome)")
@@ -167,8 +167,9 @@ def check_options(args: argparse.Namespace):
     from subedit.render import shot
     from subedit.usd import material_io, stage_io
 
-    if not args.cutoff > 0:
-        raise InputError(f"--cutoff must be positive, not {args.cutoff}")
+    if not 0 < args.cutoff <= 1:  # NaN too; beyond 1 the profile is zero, so a larger gather only costs time
+        raise InputError(f"--cutoff {args.cutoff:g}: must lie in (0, 1] (1 gathers the whole profile, which is "
+                         "zero beyond its range)")
     if args.dome_samples < 1 or args.area_samples < 1:
         raise InputError("--dome-samples and --area-samples must be at least 1")
     if args.resolution is not None:  # before the scene is set up, not after its passes

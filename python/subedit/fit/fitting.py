@@ -124,8 +124,8 @@ class FitOptions:
             raise OptionError("segments", self.segments, "need at least 2")
         if self.segments > MAX_SEGMENTS:
             raise OptionError("segments", self.segments, f"at most {MAX_SEGMENTS}")
-        if not self.lam >= 0:  # NaN too
-            raise OptionError("lam", self.lam, "must be >= 0")
+        if not 0 <= self.lam < float("inf"):  # NaN too; an infinite weight leaves no data term (NaN residuals)
+            raise OptionError("lam", self.lam, "must be a finite number >= 0")
         if self.curvature_prior is not None and not 0 < self.curvature_prior < float("inf"):
             raise OptionError("curvature_prior", self.curvature_prior, "must be a positive number (or None)")
         if self.max_radius is not None and not 0 < self.max_radius < float("inf"):
