@@ -137,7 +137,7 @@ class FitOptions:
         if self.shapes not in SHAPES:
             raise OptionError("shapes", self.shapes, f"expected one of {', '.join(SHAPES)}")
         if self.far_nodes is not None and not 1 <= self.far_nodes <= PIXEL_NODES:
-            raise OptionError("far_nodes", self.far_nodes, f"expected 1 to {PIXEL_NODES} (or None: pixel centres)")
+            raise OptionError("far_nodes", self.far_nodes, f"expected 1 to {PIXEL_NODES} (or unset: pixel centres)")
         if self.far_nodes is not None and self.forward != "pixel":
             raise OptionError("far_nodes", self.far_nodes, "applies only to the pixel forward model (forward = pixel)")
         if not (isinstance(self.shape_refinement, int) and 0 <= self.shape_refinement <= MAX_SHAPE_REFINEMENT):
